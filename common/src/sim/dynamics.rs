@@ -1,0 +1,149 @@
+//! The continuous-time model: a pure derivative of the mechanical state under inputs that are
+//! held constant over one substep.
+
+use nalgebra::{Matrix3, Quaternion, Vector3};
+
+use super::params::Params;
+use super::payload::{Cable, CableState};
+use super::state::{rotation_from_quaternion, State, StateDot};
+
+/// Constants derived once from [`Params`], in the form the derivative uses.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Model {
+    pub(crate) gravity: f64,
+    /// Translational mass of the quadrotor body; includes the payload when it is carried rigidly.
+    pub(crate) mass_quad: f64,
+    pub(crate) inertia: Matrix3<f64>,
+    pub(crate) inertia_inv: Matrix3<f64>,
+    /// The free payload and its cable; `None` for the no-payload quadrotor.
+    pub(crate) payload: Option<(f64, Cable)>,
+    pub(crate) hook_body: Vector3<f64>,
+    /// Rotor hub positions relative to the centre of mass, body frame.
+    pub(crate) rotor_arms_body: [Vector3<f64>; 4],
+    pub(crate) yaw_coeffs: [f64; 4],
+    pub(crate) thrust_gains: [f64; 4],
+    pub(crate) quad_drag: (f64, f64),
+    pub(crate) payload_drag: (f64, f64),
+}
+
+/// Inputs held constant over a substep.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub(crate) struct Inputs {
+    /// Collective thrust along body z, N.
+    pub(crate) thrust: f64,
+    /// Rotor moment about the centre of mass, body frame, N·m.
+    pub(crate) moment_body: Vector3<f64>,
+    /// External force on the quadrotor (disturbance, ground push), world frame, N.
+    pub(crate) force_world: Vector3<f64>,
+    /// External torque on the quadrotor, body frame, N·m.
+    pub(crate) torque_body: Vector3<f64>,
+}
+
+impl Model {
+    pub(crate) fn new(p: &Params) -> Self {
+        let inertia = p.inertia();
+        // Validated positive definite, so the inverse exists.
+        let inertia_inv = inertia.try_inverse().unwrap_or_else(Matrix3::identity);
+        let com = Vector3::from(p.quad.com_offset_body);
+        let payload = p.has_free_payload().then(|| {
+            let cable = Cable::new(
+                p.quad.mass,
+                p.payload.mass,
+                p.payload.cable_length,
+                p.cable.natural_frequency,
+                p.cable.damping_ratio,
+            );
+            (p.payload.mass, cable)
+        });
+        let mass_quad = if payload.is_some() { p.quad.mass } else { p.quad.mass + p.payload.mass };
+        Self {
+            gravity: p.gravity,
+            mass_quad,
+            inertia,
+            inertia_inv,
+            payload,
+            hook_body: p.hook_from_com_body(),
+            rotor_arms_body: p.rotors.positions_body.map(|r| Vector3::from(r) - com),
+            yaw_coeffs: p.rotors.yaw_moment_coeffs,
+            thrust_gains: p.rotors.thrust_gains,
+            quad_drag: (p.aero.quad_drag_linear, p.aero.quad_drag_quadratic),
+            payload_drag: (p.aero.payload_drag_linear, p.aero.payload_drag_quadratic),
+        }
+    }
+
+    /// Collective thrust (N) and rotor moment about the centre of mass (body frame, N·m) for the
+    /// actual rotor thrusts `f` (before the per-rotor gains).
+    pub(crate) fn rotor_wrench(&self, f: &[f64; 4]) -> (f64, Vector3<f64>) {
+        let mut thrust = 0.0;
+        let mut moment = Vector3::zeros();
+        for i in 0..4 {
+            let fi = self.thrust_gains[i] * f[i];
+            let arm = &self.rotor_arms_body[i];
+            thrust += fi;
+            // arm × (0, 0, fi) + κ fi e3
+            moment += Vector3::new(arm.y * fi, -arm.x * fi, self.yaw_coeffs[i] * fi);
+        }
+        (thrust, moment)
+    }
+
+    /// Hook position and velocity, world frame.
+    #[inline]
+    pub(crate) fn hook(&self, s: &State, rot: &Matrix3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let pos = s.pos_world + rot * self.hook_body;
+        let vel = s.vel_world + rot * s.omega_body.cross(&self.hook_body);
+        (pos, vel)
+    }
+
+    /// The cable's condition in state `s` (tension 0 without a free payload).
+    pub(crate) fn cable_state(&self, s: &State) -> Option<CableState> {
+        let (_, cable) = self.payload.as_ref()?;
+        let rot = rotation_from_quaternion(&s.attitude);
+        let (hp, hv) = self.hook(s, rot.matrix());
+        Some(cable.evaluate(&hp, &hv, &s.payload_pos_world, &s.payload_vel_world))
+    }
+}
+
+#[inline]
+fn drag(v: &Vector3<f64>, (lin, quad): (f64, f64)) -> Vector3<f64> {
+    if lin == 0.0 && quad == 0.0 {
+        return Vector3::zeros();
+    }
+    -v * (lin + quad * v.norm())
+}
+
+/// ẋ = f(x, u): Newton–Euler for the quadrotor, the payload and the cable between them.
+#[inline]
+pub(crate) fn derivative(m: &Model, s: &State, u: &Inputs) -> StateDot {
+    let rot = rotation_from_quaternion(&s.attitude);
+    let rot = rot.matrix();
+    let e3 = Vector3::z();
+    let mut force = rot.column(2) * u.thrust - e3 * (m.mass_quad * m.gravity)
+        + u.force_world
+        + drag(&s.vel_world, m.quad_drag);
+    let mut moment = u.moment_body + u.torque_body;
+    let (payload_vel_world, payload_acc_world) = match &m.payload {
+        Some((mass_p, cable)) => {
+            let (hp, hv) = m.hook(s, rot);
+            let c = cable.evaluate(&hp, &hv, &s.payload_pos_world, &s.payload_vel_world);
+            let pull = c.direction_world * c.tension;
+            force -= pull;
+            moment -= m.hook_body.cross(&(rot.transpose() * pull));
+            let acc = (pull + drag(&s.payload_vel_world, m.payload_drag)) / *mass_p
+                - e3 * m.gravity;
+            (s.payload_vel_world, acc)
+        }
+        // Carried rigidly: overwritten from the hook after the substep.
+        None => (Vector3::zeros(), Vector3::zeros()),
+    };
+    let omega = &s.omega_body;
+    let omega_dot_body = m.inertia_inv * (moment - omega.cross(&(m.inertia * omega)));
+    let attitude_dot = s.attitude * Quaternion::from_parts(0.0, *omega) * 0.5;
+    StateDot {
+        vel_world: s.vel_world,
+        acc_world: force / m.mass_quad,
+        attitude_dot,
+        omega_dot_body,
+        payload_vel_world,
+        payload_acc_world,
+    }
+}

@@ -1,0 +1,27 @@
+//! The quadrotor with a cable-suspended point-mass payload.
+//!
+//! * [`params`]: every physical constant, with TOML presets.
+//! * [`dynamics`]: the pure continuous-time derivative (Newton–Euler on SO(3), cable).
+//! * [`integrator`]: RK4 or semi-implicit Euler over one substep.
+//! * [`actuation`]: delay, CTBR, rate PID, mixer, rotor lag.
+//! * [`Simulator`]: ties them together at 500 Hz under a 100 Hz command.
+
+mod actuation;
+mod disturbance;
+mod dynamics;
+mod integrator;
+mod params;
+mod payload;
+mod post_step;
+mod simulator;
+mod state;
+
+pub use actuation::{ctbr_setpoint, ctbr_thrust_action, Command, DelayLine, Mixer, RatePid, RotorLag};
+pub use disturbance::{ground_effect, Impulse};
+pub use params::{
+    ActuationParams, AeroParams, CableParams, GroundEffect, IntegratorParams, LagDiscretisation,
+    Params, PayloadParams, QuadParams, RateControllerParams, RotorParams, Scheme,
+};
+pub use payload::{Cable, CableState};
+pub use simulator::{Counters, Simulator, StepReport};
+pub use state::State;

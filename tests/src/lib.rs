@@ -1,0 +1,1 @@
+//! Cross-process end-to-end tests live in `tests/tests/`; they drive the real binaries.
