@@ -106,6 +106,10 @@ pub struct CableParams {
     pub damping_ratio: f64,
     /// Cables shorter than this are treated as a rigid attachment (no-payload layout), m.
     pub rigid_below: f64,
+    /// With RK4, a substep in which the cable goes taut or slack is redone as this many equal
+    /// micro-steps, so the kink in the tension costs the integrator little accuracy (1 = off).
+    /// Semi-implicit Euler never refines: its bounded energy error relies on a fixed step.
+    pub transition_refinement: u32,
 }
 
 /// Per-axis body-rate PID (roll, pitch, yaw) with anti-windup and output saturation.
@@ -260,7 +264,12 @@ impl Default for CableParams {
     fn default() -> Self {
         // ω_c h = 0.3 at 500 Hz: static stretch g_eff/ω_c² ≈ 0.49 mm (MuJoCo's rope limit: 0.4 mm)
         // and, critically damped, the reference's rebound ratio e⁻² ≈ 0.135.
-        Self { natural_frequency: 150.0, damping_ratio: 1.0, rigid_below: 1e-3 }
+        Self {
+            natural_frequency: 150.0,
+            damping_ratio: 1.0,
+            rigid_below: 1e-3,
+            transition_refinement: 8,
+        }
     }
 }
 
@@ -368,6 +377,12 @@ impl Params {
         check(c.natural_frequency > 0.0, "cable.natural_frequency", c.natural_frequency, "> 0 rad/s")?;
         check(c.damping_ratio >= 0.0, "cable.damping_ratio", c.damping_ratio, ">= 0")?;
         check(c.rigid_below >= 0.0, "cable.rigid_below", c.rigid_below, ">= 0 m")?;
+        check(
+            (1..=64).contains(&c.transition_refinement),
+            "cable.transition_refinement",
+            f64::from(c.transition_refinement),
+            "1 to 64",
+        )?;
         let rc = &self.rate_controller;
         check_all(&rc.kp, "rate_controller.kp", ">= 0", |v| v >= 0.0)?;
         check_all(&rc.ki, "rate_controller.ki", ">= 0", |v| v >= 0.0)?;

@@ -6,7 +6,7 @@ use super::actuation::{ctbr_setpoint, Command, DelayLine, Mixer, RatePid, RotorL
 use super::disturbance::{ground_effect, Impulse, ScheduledImpulse};
 use super::dynamics::{Inputs, Model};
 use super::integrator::integrate;
-use super::params::Params;
+use super::params::{Params, Scheme};
 use super::payload::CableState;
 use super::post_step::{floor, normalise};
 use super::state::State;
@@ -51,6 +51,8 @@ pub struct Simulator {
     tick: u64,
     impulse: Option<ScheduledImpulse>,
     ground_push_dir_world: Vector3<f64>,
+    /// Cable tension at the end of the last substep (0 when slack), N.
+    tension: f64,
     halted: bool,
     counters: Counters,
 }
@@ -82,6 +84,7 @@ impl Simulator {
             tick: 0,
             impulse: None,
             ground_push_dir_world: Vector3::z(),
+            tension: 0.0,
             halted: false,
             counters: Counters::default(),
         };
@@ -102,6 +105,11 @@ impl Simulator {
         self.impulse = None;
         self.ground_push_dir_world = Vector3::z();
         self.halted = false;
+        self.tension = self.current_tension();
+    }
+
+    fn current_tension(&self) -> f64 {
+        self.model.cable_state(&self.state).map_or(0.0, |c| c.tension)
     }
 
     /// The parameters this simulator was built with.
@@ -123,6 +131,7 @@ impl Simulator {
     pub fn set_state(&mut self, state: State) {
         self.state = state;
         normalise(&self.model, &mut self.state);
+        self.tension = self.current_tension();
     }
 
     /// Actual (lagged) rotor thrusts before the per-rotor gains, N.
@@ -243,9 +252,14 @@ impl Simulator {
             inputs.force_world += imp.impulse.force_world;
             inputs.torque_body += imp.impulse.torque_body;
         }
-        let h = self.params.integrator.dt;
-        let mut next = integrate(self.params.integrator.scheme, &self.model, &self.state, &inputs, h);
-        normalise(&self.model, &mut next);
+        let mut next = self.integrate(&self.state, &inputs, self.params.integrator.dt, 1);
+        let mut tension = self.model.cable_state(&next).map_or(0.0, |c| c.tension);
+        let refines = self.params.cable.transition_refinement > 1
+            && self.params.integrator.scheme == Scheme::Rk4;
+        if refines && (tension > 0.0) != (self.tension > 0.0) {
+            next = self.refine_transition(&inputs, &next);
+            tension = self.model.cable_state(&next).map_or(0.0, |c| c.tension);
+        }
         if let Some(quantity) = next.first_non_finite() {
             self.halted = true;
             return Err(SimError::NonFinite { quantity, time: self.time() });
@@ -256,8 +270,37 @@ impl Simulator {
         self.tick += 1;
         self.counters.substeps += 1;
         self.counters.ground_contacts += u64::from(contacts.quad_on_floor);
-        let tension = self.model.cable_state(&self.state).map_or(0.0, |c| c.tension);
+        if contacts.payload_on_floor || contacts.quad_on_floor {
+            tension = self.current_tension();
+        }
+        self.tension = tension;
         self.counters.taut_substeps += u64::from(tension > 0.0);
         Ok((contacts.quad_on_floor, tension))
+    }
+
+    /// Redoes a substep in which the cable went taut or slack. RK4 takes
+    /// `cable.transition_refinement` equal micro-steps. Semi-implicit Euler keeps its fixed
+    /// step: changing the step breaks the symplectic structure its bounded energy error relies
+    /// on (measured: splitting at the crossing tripled the energy error).
+    fn refine_transition(&self, inputs: &Inputs, first_try: &State) -> State {
+        match self.params.integrator.scheme {
+            Scheme::Rk4 => {
+                let pieces = self.params.cable.transition_refinement;
+                self.integrate(&self.state, inputs, self.params.integrator.dt, pieces)
+            }
+            Scheme::SemiImplicitEuler => *first_try,
+        }
+    }
+
+    /// `from` advanced by `h` under `inputs`, in `pieces` equal integrator steps.
+    fn integrate(&self, from: &State, inputs: &Inputs, h: f64, pieces: u32) -> State {
+        let scheme = self.params.integrator.scheme;
+        let h = h / f64::from(pieces);
+        let mut s = *from;
+        for _ in 0..pieces {
+            s = integrate(scheme, &self.model, &s, inputs, h);
+            normalise(&self.model, &mut s);
+        }
+        s
     }
 }
