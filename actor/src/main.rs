@@ -9,7 +9,10 @@ use roverfly_actor::demo;
 use roverfly_common::sim::Params;
 
 #[derive(Debug, Parser)]
-#[command(version, about = "RoVerFly actor: simulates quadrotor-payload episodes")]
+#[command(
+    version,
+    about = "RoVerFly actor: simulates quadrotor-payload episodes"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,
@@ -46,7 +49,12 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Cmd::DemoFlight { params, hover_z, drop, seconds } => {
+        Cmd::DemoFlight {
+            params,
+            hover_z,
+            drop,
+            seconds,
+        } => {
             let p = match &params {
                 Some(path) => Params::from_toml_file(path)
                     .with_context(|| format!("while loading {}", path.display()))?,
@@ -68,7 +76,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn print_report(r: &demo::DemoReport) {
-    println!("{:>7} {:>9} {:>11} {:>11} {:>10}", "t [s]", "z_Q [m]", "z_P [m]", "vz_P [m/s]", "T [N]");
+    println!(
+        "{:>7} {:>9} {:>11} {:>11} {:>10}",
+        "t [s]", "z_Q [m]", "z_P [m]", "vz_P [m/s]", "T [N]"
+    );
     for s in &r.samples {
         println!(
             "{:>7.2} {:>9.4} {:>11.4} {:>11.4} {:>10.4}",
@@ -76,11 +87,19 @@ fn print_report(r: &demo::DemoReport) {
         );
     }
     match r.snap {
-        Some((t, v)) => println!("cable snapped taut at t = {t:.3} s with the payload at {v:.3} m/s"),
+        Some((t, v)) => {
+            println!("cable snapped taut at t = {t:.3} s with the payload at {v:.3} m/s")
+        }
         None => println!("the cable never went taut"),
     }
-    println!("peak tension {:.2} N at t = {:.3} s", r.peak_tension.0, r.peak_tension.1);
-    println!("quadrotor dipped to z = {:.4} m (hover {:.2} m)", r.min_quad_z, r.hover_z);
+    println!(
+        "peak tension {:.2} N at t = {:.3} s",
+        r.peak_tension.0, r.peak_tension.1
+    );
+    println!(
+        "quadrotor dipped to z = {:.4} m (hover {:.2} m)",
+        r.min_quad_z, r.hover_z
+    );
     println!(
         "after the flight: quadrotor {:.4} m from its hover point; tension {:.4} N vs payload weight {:.4} N",
         r.final_quad_error, r.final_tension.0, r.final_tension.1

@@ -47,7 +47,9 @@ pub enum ParamsError {
 #[non_exhaustive]
 pub enum SimError {
     /// A substep produced a non-finite state; the state before that substep is kept.
-    #[error("simulation produced a non-finite {quantity} at t = {time:.4} s; the step was not taken")]
+    #[error(
+        "simulation produced a non-finite {quantity} at t = {time:.4} s; the step was not taken"
+    )]
     NonFinite {
         /// Which state component went non-finite.
         quantity: &'static str,

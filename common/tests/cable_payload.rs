@@ -26,12 +26,18 @@ fn t1_t2_hover_equilibrium_and_static_tension() {
     let a_c = ctbr_thrust_action(&p, total);
     assert!((a_c - (-0.388510)).abs() < 1e-6, "a_c = {a_c}");
     let stretch = static_stretch(&p);
-    let start = State::at_rest(Vector3::new(0.0, 0.0, 5.0), p.payload.cable_length + stretch);
+    let start = State::at_rest(
+        Vector3::new(0.0, 0.0, 5.0),
+        p.payload.cable_length + stretch,
+    );
     let cmd = Command::Ctbr([a_c, 0.0, 0.0, 0.0]);
     let mut s = sim(&p);
     s.reset(start, cmd);
     let tension = s.cable().expect("taut").tension;
-    assert!((tension - p.payload.mass * G).abs() < 1e-9 * p.payload.mass * G, "T = {tension}");
+    assert!(
+        (tension - p.payload.mass * G).abs() < 1e-9 * p.payload.mass * G,
+        "T = {tension}"
+    );
     let mut max_drift = 0.0f64;
     run(&mut s, cmd, 1000, |s| {
         let st = s.state();
@@ -86,7 +92,8 @@ fn swing(p: &Params, theta0: f64, seconds: f64) -> Pendulum {
     };
     let l = p.payload.cable_length + stretch;
     let mut start = State::at_rest(Vector3::new(0.0, 0.0, 10.0), 0.0);
-    start.payload_pos_world = start.pos_world + Vector3::new(l * theta0.sin(), 0.0, -l * theta0.cos());
+    start.payload_pos_world =
+        start.pos_world + Vector3::new(l * theta0.sin(), 0.0, -l * theta0.cos());
     let (mq, mp) = (p.quad.mass, p.payload.mass);
     let com0 = (start.pos_world * mq + start.payload_pos_world * mp) / (mq + mp);
     let cmd = equal_thrust((mq + mp) * p.gravity);
@@ -102,7 +109,11 @@ fn swing(p: &Params, theta0: f64, seconds: f64) -> Pendulum {
         max_com_drift = max_com_drift.max((com - com0).norm());
         max_tilt = max_tilt.max(st.unit_attitude().angle());
     });
-    Pendulum { period: mean_period(&upward_crossings(&samples)), max_com_drift, max_tilt }
+    Pendulum {
+        period: mean_period(&upward_crossings(&samples)),
+        max_com_drift,
+        max_tilt,
+    }
 }
 
 fn large_amplitude_period(l: f64, g_eff: f64, theta0: f64) -> f64 {
@@ -118,14 +129,21 @@ fn t3_pendulum_under_free_floating_quad() {
         p.payload.cable_length = length;
         let g_eff = G * (p.quad.mass + mass) / p.quad.mass;
         let small = 2.0 * PI * (length / g_eff).sqrt();
-        assert!((small - nominal).abs() < 1e-4, "closed form {small} vs table {nominal}");
+        assert!(
+            (small - nominal).abs() < 1e-4,
+            "closed form {small} vs table {nominal}"
+        );
         for theta0_deg in [5.0f64, 30.0] {
             let theta0 = theta0_deg.to_radians();
             let r = swing(&p, theta0, 20.0);
             let stretch_l = length + g_eff / p.cable.natural_frequency.powi(2);
             let expected = large_amplitude_period(stretch_l, g_eff, theta0);
             let rel = (r.period - expected).abs() / expected;
-            assert!(rel < 2e-4, "m_P {mass} l {length} θ0 {theta0_deg}°: {} vs {expected} ({rel:e})", r.period);
+            assert!(
+                rel < 2e-4,
+                "m_P {mass} l {length} θ0 {theta0_deg}°: {} vs {expected} ({rel:e})",
+                r.period
+            );
             assert!(r.max_com_drift < 1e-9, "CoM drift {}", r.max_com_drift);
             assert!(r.max_tilt < 1e-12, "quad tilted {}", r.max_tilt);
         }
@@ -148,9 +166,17 @@ fn t3b_fixed_pivot_limit() {
     let l_eff = 1.0 + G / p.cable.natural_frequency.powi(2);
     let expected = large_amplitude_period(l_eff, G * (1.0 + 0.1 / 1e6), theta0);
     assert!((2.0 * PI * (1.0 / G).sqrt() - 2.0061).abs() < 1e-4);
-    assert!((r.period - expected).abs() / expected < 2e-4, "{} vs {expected}", r.period);
+    assert!(
+        (r.period - expected).abs() / expected < 2e-4,
+        "{} vs {expected}",
+        r.period
+    );
     let free = swing(&bare_params(), theta0, 20.0).period;
-    assert!((r.period / free - 1.0) > 0.05, "fixed {} vs free {free}", r.period);
+    assert!(
+        (r.period / free - 1.0) > 0.05,
+        "fixed {} vs free {free}",
+        r.period
+    );
 }
 
 /// T4: a slack payload falls freely (exact for RK4) and the cable goes taut at √(2Δ/g).
@@ -184,15 +210,24 @@ fn t4_slack_free_fall_and_snap_time() {
                     assert!((err + 0.5 * G * h * t).abs() < 1e-12, "t {t}: err {err}")
                 }
             }
-            assert!((st.pos_world - start.pos_world).norm() < 1e-12, "quad moved");
+            assert!(
+                (st.pos_world - start.pos_world).norm() < 1e-12,
+                "quad moved"
+            );
             last_slack = (t, st.payload_vel_world.z);
         }
         let taut = s.time();
-        assert!(taut >= t_star - h && taut <= t_star + 2.0 * h, "{scheme:?}: taut at {taut}");
+        assert!(
+            taut >= t_star - h && taut <= t_star + 2.0 * h,
+            "{scheme:?}: taut at {taut}"
+        );
         // Speed at the snap, extrapolated from the last slack sample with ż = −g t.
         let v_star = -last_slack.1 + G * (t_star - last_slack.0);
         let tol = if scheme == Scheme::Rk4 { 1e-9 } else { G * h };
-        assert!((v_star - (2.0 * G * 0.5).sqrt()).abs() <= tol, "{scheme:?}: v* {v_star}");
+        assert!(
+            (v_star - (2.0 * G * 0.5).sqrt()).abs() <= tol,
+            "{scheme:?}: v* {v_star}"
+        );
     }
 }
 
@@ -214,7 +249,10 @@ fn tension_only_rebound(zeta: f64) -> f64 {
 #[test]
 fn t5_slack_to_taut_rebound_ratio() {
     for (zeta, table) in [(0.0, 1.0), (0.2, 0.572), (0.5, 0.298), (1.0, 0.1353)] {
-        assert!((tension_only_rebound(zeta) - table).abs() < 1e-3, "ζ {zeta}");
+        assert!(
+            (tension_only_rebound(zeta) - table).abs() < 1e-3,
+            "ζ {zeta}"
+        );
         let mut p = bare_params();
         p.gravity = 0.0;
         p.cable.natural_frequency = 50.0; // ω h = 0.1
@@ -226,13 +264,20 @@ fn t5_slack_to_taut_rebound_ratio() {
         let mut s = sim(&p);
         s.reset(start, cmd);
         run(&mut s, cmd, 300, |_| {});
-        assert_eq!(s.cable().expect("payload").tension, 0.0, "contact over after 0.6 s");
+        assert_eq!(
+            s.cable().expect("payload").tension,
+            0.0,
+            "contact over after 0.6 s"
+        );
         let st = s.state();
         let v_rel = (st.vel_world - st.payload_vel_world).z; // > 0: separating, < 0: closing
         let e = -v_rel / v0;
         let expected = tension_only_rebound(zeta);
         println!("ζ {zeta}: e = {e:.5}, closed form {expected:.5}");
-        assert!((e - expected).abs() < 0.01 * expected, "ζ {zeta}: e {e} vs {expected}");
+        assert!(
+            (e - expected).abs() < 0.01 * expected,
+            "ζ {zeta}: e {e} vs {expected}"
+        );
     }
 }
 
@@ -250,7 +295,10 @@ fn t5_momentum_through_impact_with_gravity() {
         let expected = p0 - Vector3::new(0.0, 0.0, p.payload.mass * G * s.time());
         worst = worst.max((linear_momentum(&p, s.state()) - expected).norm());
     });
-    assert!(s.counters().taut_substeps > 0, "the cable must have snapped");
+    assert!(
+        s.counters().taut_substeps > 0,
+        "the cable must have snapped"
+    );
     assert!(worst < 1e-12, "momentum error {worst}");
 }
 
@@ -292,7 +340,9 @@ fn max_energy_error(scheme: Scheme, slack_start: bool) -> f64 {
     s.reset(start, cmd);
     let e0 = energy(&s, &p, thrust);
     let mut worst = 0.0f64;
-    run(&mut s, cmd, 5000, |s| worst = worst.max((energy(s, &p, thrust) - e0).abs()));
+    run(&mut s, cmd, 5000, |s| {
+        worst = worst.max((energy(s, &p, thrust) - e0).abs())
+    });
     worst
 }
 

@@ -23,7 +23,12 @@ pub struct HoverController {
 impl HoverController {
     /// Gains that hold hover steadily for the nominal airframe, carrying `mass` kg in total.
     pub fn new(mass: f64) -> Self {
-        Self { kp: 4.0, kd: 3.0, k_att: 8.0, mass }
+        Self {
+            kp: 4.0,
+            kd: 3.0,
+            k_att: 8.0,
+            mass,
+        }
     }
 
     /// The CTBR command that drives the centre of mass to `target_world` (at rest, yaw 0).
@@ -35,14 +40,23 @@ impl HoverController {
         let body_z = rot.matrix().column(2).into_owned();
         let thrust = force.dot(&body_z).max(0.0);
         let z_des = force.try_normalize(1e-9).unwrap_or_else(Vector3::z);
-        let y_des = z_des.cross(&Vector3::x()).try_normalize(1e-9).unwrap_or_else(Vector3::y);
+        let y_des = z_des
+            .cross(&Vector3::x())
+            .try_normalize(1e-9)
+            .unwrap_or_else(Vector3::y);
         let x_des = y_des.cross(&z_des);
         let r_des = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x_des, y_des, z_des]));
         let e = (r_des.transpose() * rot).matrix() - (rot.transpose() * r_des).matrix();
         let e_rot = 0.5 * Vector3::new(e[(2, 1)], e[(0, 2)], e[(1, 0)]);
         let rates = -e_rot * self.k_att;
         let r = &p.actuation.max_rates;
-        let norm = |v: f64, m: f64| if m > 0.0 { (v / m).clamp(-1.0, 1.0) } else { 0.0 };
+        let norm = |v: f64, m: f64| {
+            if m > 0.0 {
+                (v / m).clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        };
         Command::Ctbr([
             ctbr_thrust_action(p, thrust).clamp(-1.0, 1.0),
             norm(rates.x, r[0]),

@@ -22,7 +22,10 @@ impl Command {
     pub fn check_finite(&self) -> Result<(), SimError> {
         let (Self::Ctbr(v) | Self::RotorThrusts(v)) = self;
         match v.iter().position(|x| !x.is_finite()) {
-            Some(index) => Err(SimError::NonFiniteCommand { index, value: v[index] }),
+            Some(index) => Err(SimError::NonFiniteCommand {
+                index,
+                value: v[index],
+            }),
             None => Ok(()),
         }
     }
@@ -39,7 +42,10 @@ pub struct DelayLine {
 impl DelayLine {
     /// A delay of `substeps`, initially full of `initial`.
     pub fn new(substeps: usize, initial: Command) -> Self {
-        Self { buf: vec![initial; substeps + 1], head: 0 }
+        Self {
+            buf: vec![initial; substeps + 1],
+            head: 0,
+        }
     }
 
     /// Delay in substeps.
@@ -151,7 +157,9 @@ impl RatePid {
         h: f64,
     ) -> Vector3<f64> {
         let e = setpoint - measured;
-        let de = self.prev_error.map_or_else(Vector3::zeros, |p| (e - p) / h);
+        let de = self
+            .prev_error
+            .map_or_else(Vector3::zeros, |p| (e - p) * (1.0 / h));
         self.prev_error = Some(e);
         let mut m = Vector3::zeros();
         for k in 0..3 {
@@ -193,7 +201,10 @@ impl RotorLag {
                 }
             }
         };
-        Self { alpha_up: alpha(tau_up), alpha_down: alpha(tau_down) }
+        Self {
+            alpha_up: alpha(tau_up),
+            alpha_down: alpha(tau_down),
+        }
     }
 
     /// The per-substep gains (α_up, α_down).
@@ -205,7 +216,11 @@ impl RotorLag {
     #[inline]
     pub fn apply(&self, actual: &mut [f64; 4], command: &[f64; 4]) {
         for (a, &c) in actual.iter_mut().zip(command) {
-            let alpha = if c > *a { self.alpha_up } else { self.alpha_down };
+            let alpha = if c > *a {
+                self.alpha_up
+            } else {
+                self.alpha_down
+            };
             *a += alpha * (c - *a);
         }
     }
@@ -261,7 +276,10 @@ mod tests {
         for _ in 0..10_000 {
             m = pid.update(&g, &Vector3::new(1.0, -1.0, 0.0), &Vector3::zeros(), 0.002);
         }
-        assert!((m.x - 0.1).abs() < 1e-15 && (m.y + 0.1).abs() < 1e-15 && m.z == 0.0, "{m}");
+        assert!(
+            (m.x - 0.1).abs() < 1e-15 && (m.y + 0.1).abs() < 1e-15 && m.z == 0.0,
+            "{m}"
+        );
     }
 
     #[test]

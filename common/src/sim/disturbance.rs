@@ -33,7 +33,11 @@ impl ScheduledImpulse {
     pub(crate) fn new(impulse: Impulse, h: f64) -> Self {
         let ticks = |t: f64| (t / h + 0.5 + 1e-9).floor().max(0.0) as u64;
         let first = ticks(impulse.start);
-        Self { impulse, first, end: first + ticks(impulse.duration) }
+        Self {
+            impulse,
+            first,
+            end: first + ticks(impulse.duration),
+        }
     }
 
     #[inline]
@@ -45,7 +49,11 @@ impl ScheduledImpulse {
 /// Ground-effect output at height `z` (m): an extra world force on the quadrotor (N) and a
 /// multiplier on its rotor thrust.
 #[inline]
-pub fn ground_effect(model: &GroundEffect, z: f64, push_dir_world: &Vector3<f64>) -> (Vector3<f64>, f64) {
+pub fn ground_effect(
+    model: &GroundEffect,
+    z: f64,
+    push_dir_world: &Vector3<f64>,
+) -> (Vector3<f64>, f64) {
     match *model {
         GroundEffect::Off => (Vector3::zeros(), 1.0),
         GroundEffect::Push { height, gain } => {
@@ -55,7 +63,11 @@ pub fn ground_effect(model: &GroundEffect, z: f64, push_dir_world: &Vector3<f64>
                 (Vector3::zeros(), 1.0)
             }
         }
-        GroundEffect::CheesemanBennett { rotor_radius, min_height, max_height } => {
+        GroundEffect::CheesemanBennett {
+            rotor_radius,
+            min_height,
+            max_height,
+        } => {
             if z >= max_height {
                 (Vector3::zeros(), 1.0)
             } else {

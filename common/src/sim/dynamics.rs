@@ -5,7 +5,7 @@ use nalgebra::{Matrix3, Quaternion, Vector3};
 
 use super::params::Params;
 use super::payload::{Cable, CableState};
-use super::state::{rotation_from_quaternion, State, StateDot};
+use super::state::{body_z_from_quaternion, rotation_from_quaternion, State, StateDot};
 
 /// Constants derived once from [`Params`], in the form the derivative uses.
 #[derive(Debug, Clone, PartialEq)]
@@ -13,11 +13,15 @@ pub(crate) struct Model {
     pub(crate) gravity: f64,
     /// Translational mass of the quadrotor body; includes the payload when it is carried rigidly.
     pub(crate) mass_quad: f64,
+    pub(crate) inv_mass_quad: f64,
     pub(crate) inertia: Matrix3<f64>,
     pub(crate) inertia_inv: Matrix3<f64>,
-    /// The free payload and its cable; `None` for the no-payload quadrotor.
+    /// The free payload's inverse mass (1/kg) and its cable; `None` for the no-payload
+    /// quadrotor.
     pub(crate) payload: Option<(f64, Cable)>,
     pub(crate) hook_body: Vector3<f64>,
+    /// Whether the hook is away from the centre of mass (otherwise the cable exerts no torque).
+    pub(crate) hook_offset: bool,
     /// Rotor hub positions relative to the centre of mass, body frame.
     pub(crate) rotor_arms_body: [Vector3<f64>; 4],
     pub(crate) yaw_coeffs: [f64; 4],
@@ -53,16 +57,22 @@ impl Model {
                 p.cable.natural_frequency,
                 p.cable.damping_ratio,
             );
-            (p.payload.mass, cable)
+            (1.0 / p.payload.mass, cable)
         });
-        let mass_quad = if payload.is_some() { p.quad.mass } else { p.quad.mass + p.payload.mass };
+        let mass_quad = if payload.is_some() {
+            p.quad.mass
+        } else {
+            p.quad.mass + p.payload.mass
+        };
         Self {
             gravity: p.gravity,
             mass_quad,
+            inv_mass_quad: 1.0 / mass_quad,
             inertia,
             inertia_inv,
             payload,
             hook_body: p.hook_from_com_body(),
+            hook_offset: p.hook_from_com_body() != Vector3::zeros(),
             rotor_arms_body: p.rotors.positions_body.map(|r| Vector3::from(r) - com),
             yaw_coeffs: p.rotors.yaw_moment_coeffs,
             thrust_gains: p.rotors.thrust_gains,
@@ -76,8 +86,8 @@ impl Model {
     pub(crate) fn rotor_wrench(&self, f: &[f64; 4]) -> (f64, Vector3<f64>) {
         let mut thrust = 0.0;
         let mut moment = Vector3::zeros();
-        for i in 0..4 {
-            let fi = self.thrust_gains[i] * f[i];
+        for (i, &fc) in f.iter().enumerate() {
+            let fi = self.thrust_gains[i] * fc;
             let arm = &self.rotor_arms_body[i];
             thrust += fi;
             // arm × (0, 0, fi) + κ fi e3
@@ -94,11 +104,21 @@ impl Model {
         (pos, vel)
     }
 
-    /// The cable's condition in state `s` (tension 0 without a free payload).
+    /// Hook position and velocity, computing the rotation only when the hook is offset.
+    #[inline(always)]
+    fn hook_of(&self, s: &State) -> (Vector3<f64>, Vector3<f64>) {
+        if self.hook_offset {
+            self.hook(s, rotation_from_quaternion(&s.attitude).matrix())
+        } else {
+            (s.pos_world, s.vel_world)
+        }
+    }
+
+    /// The cable's condition in state `s` (`None` without a free payload).
+    #[inline(always)]
     pub(crate) fn cable_state(&self, s: &State) -> Option<CableState> {
         let (_, cable) = self.payload.as_ref()?;
-        let rot = rotation_from_quaternion(&s.attitude);
-        let (hp, hv) = self.hook(s, rot.matrix());
+        let (hp, hv) = self.hook_of(s);
         Some(cable.evaluate(&hp, &hv, &s.payload_pos_world, &s.payload_vel_world))
     }
 }
@@ -112,35 +132,45 @@ fn drag(v: &Vector3<f64>, (lin, quad): (f64, f64)) -> Vector3<f64> {
 }
 
 /// ẋ = f(x, u): Newton–Euler for the quadrotor, the payload and the cable between them.
-#[inline]
+#[inline(always)]
 pub(crate) fn derivative(m: &Model, s: &State, u: &Inputs) -> StateDot {
-    let rot = rotation_from_quaternion(&s.attitude);
-    let rot = rot.matrix();
+    derivative_with_cable(m, s, u, m.cable_state(s))
+}
+
+/// [`derivative`] with the cable's condition in `s` already known (`None` without payload).
+#[inline(always)]
+pub(crate) fn derivative_with_cable(
+    m: &Model,
+    s: &State,
+    u: &Inputs,
+    cable: Option<CableState>,
+) -> StateDot {
     let e3 = Vector3::z();
-    let mut force = rot.column(2) * u.thrust - e3 * (m.mass_quad * m.gravity)
+    let mut force = body_z_from_quaternion(&s.attitude) * u.thrust - e3 * (m.mass_quad * m.gravity)
         + u.force_world
         + drag(&s.vel_world, m.quad_drag);
     let mut moment = u.moment_body + u.torque_body;
-    let (payload_vel_world, payload_acc_world) = match &m.payload {
-        Some((mass_p, cable)) => {
-            let (hp, hv) = m.hook(s, rot);
-            let c = cable.evaluate(&hp, &hv, &s.payload_pos_world, &s.payload_vel_world);
+    let (payload_vel_world, payload_acc_world) = match (&m.payload, cable) {
+        (Some((inv_mass_p, _)), Some(c)) => {
             let pull = c.direction_world * c.tension;
             force -= pull;
-            moment -= m.hook_body.cross(&(rot.transpose() * pull));
-            let acc = (pull + drag(&s.payload_vel_world, m.payload_drag)) / *mass_p
-                - e3 * m.gravity;
+            if m.hook_offset {
+                let rot = rotation_from_quaternion(&s.attitude);
+                moment -= m.hook_body.cross(&(rot.matrix().transpose() * pull));
+            }
+            let acc =
+                (pull + drag(&s.payload_vel_world, m.payload_drag)) * *inv_mass_p - e3 * m.gravity;
             (s.payload_vel_world, acc)
         }
         // Carried rigidly: overwritten from the hook after the substep.
-        None => (Vector3::zeros(), Vector3::zeros()),
+        _ => (Vector3::zeros(), Vector3::zeros()),
     };
     let omega = &s.omega_body;
     let omega_dot_body = m.inertia_inv * (moment - omega.cross(&(m.inertia * omega)));
     let attitude_dot = s.attitude * Quaternion::from_parts(0.0, *omega) * 0.5;
     StateDot {
         vel_world: s.vel_world,
-        acc_world: force / m.mass_quad,
+        acc_world: force * m.inv_mass_quad,
         attitude_dot,
         omega_dot_body,
         payload_vel_world,

@@ -2,22 +2,32 @@
 
 use nalgebra::{Quaternion, UnitQuaternion};
 
-use super::dynamics::{derivative, Inputs, Model};
+use super::dynamics::{derivative, derivative_with_cable, Inputs, Model};
 use super::params::Scheme;
+use super::payload::CableState;
 use super::state::{State, StateDot};
 
 /// Advances `s` by `h` with the chosen scheme (the quaternion is renormalised afterwards by
-/// [`super::post_step`]).
-#[inline]
-pub(crate) fn integrate(scheme: Scheme, m: &Model, s: &State, u: &Inputs, h: f64) -> State {
+/// [`super::post_step`]). `cable` is the cable's condition in `s`, which the caller usually
+/// knows from the previous substep.
+#[inline(always)]
+pub(crate) fn integrate(
+    scheme: Scheme,
+    m: &Model,
+    s: &State,
+    cable: Option<CableState>,
+    u: &Inputs,
+    h: f64,
+) -> State {
     match scheme {
-        Scheme::Rk4 => rk4(m, s, u, h),
-        Scheme::SemiImplicitEuler => semi_implicit_euler(m, s, u, h),
+        Scheme::Rk4 => rk4(m, s, cable, u, h),
+        Scheme::SemiImplicitEuler => semi_implicit_euler(m, s, cable, u, h),
     }
 }
 
-fn rk4(m: &Model, s: &State, u: &Inputs, h: f64) -> State {
-    let k1 = derivative(m, s, u);
+#[inline(always)]
+fn rk4(m: &Model, s: &State, cable: Option<CableState>, u: &Inputs, h: f64) -> State {
+    let k1 = derivative_with_cable(m, s, u, cable);
     let k2 = derivative(m, &s.advanced(&k1, 0.5 * h), u);
     let k3 = derivative(m, &s.advanced(&k2, 0.5 * h), u);
     let k4 = derivative(m, &s.advanced(&k3, h), u);
@@ -25,8 +35,15 @@ fn rk4(m: &Model, s: &State, u: &Inputs, h: f64) -> State {
 }
 
 /// v ← v + h a(x); x ← x + h v_new; Ω ← Ω + h Ω̇; q ← q ⊗ Exp(h Ω_new).
-fn semi_implicit_euler(m: &Model, s: &State, u: &Inputs, h: f64) -> State {
-    let d = derivative(m, s, u);
+#[inline(always)]
+fn semi_implicit_euler(
+    m: &Model,
+    s: &State,
+    cable: Option<CableState>,
+    u: &Inputs,
+    h: f64,
+) -> State {
+    let d = derivative_with_cable(m, s, u, cable);
     let vel_world = s.vel_world + d.acc_world * h;
     let payload_vel_world = s.payload_vel_world + d.payload_acc_world * h;
     let omega_body = s.omega_body + d.omega_dot_body * h;

@@ -16,7 +16,9 @@ mod post_step;
 mod simulator;
 mod state;
 
-pub use actuation::{ctbr_setpoint, ctbr_thrust_action, Command, DelayLine, Mixer, RatePid, RotorLag};
+pub use actuation::{
+    ctbr_setpoint, ctbr_thrust_action, Command, DelayLine, Mixer, RatePid, RotorLag,
+};
 pub use disturbance::{ground_effect, Impulse};
 pub use params::{
     ActuationParams, AeroParams, CableParams, GroundEffect, IntegratorParams, LagDiscretisation,

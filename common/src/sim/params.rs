@@ -256,7 +256,10 @@ impl Default for RotorParams {
 
 impl Default for PayloadParams {
     fn default() -> Self {
-        Self { mass: 0.1, cable_length: 1.0 }
+        Self {
+            mass: 0.1,
+            cable_length: 1.0,
+        }
     }
 }
 
@@ -287,7 +290,10 @@ impl Default for RateControllerParams {
 
 impl Default for ActuationParams {
     fn default() -> Self {
-        Self { max_rates: [3.0, 3.0, 1.5], delay: 0.02 }
+        Self {
+            max_rates: [3.0, 3.0, 1.5],
+            delay: 0.02,
+        }
     }
 }
 
@@ -298,7 +304,10 @@ impl Default for AeroParams {
             quad_drag_quadratic: 0.0,
             payload_drag_linear: 0.0,
             payload_drag_quadratic: 0.0,
-            ground_effect: GroundEffect::Push { height: 0.5, gain: 1.0 },
+            ground_effect: GroundEffect::Push {
+                height: 0.5,
+                gain: 1.0,
+            },
             floor: true,
         }
     }
@@ -306,15 +315,28 @@ impl Default for AeroParams {
 
 impl Default for IntegratorParams {
     fn default() -> Self {
-        Self { dt: 0.002, substeps: 5, scheme: Scheme::Rk4 }
+        Self {
+            dt: 0.002,
+            substeps: 5,
+            scheme: Scheme::Rk4,
+        }
     }
 }
 
-fn check(cond: bool, field: &'static str, value: f64, allowed: &'static str) -> Result<(), ParamsError> {
+fn check(
+    cond: bool,
+    field: &'static str,
+    value: f64,
+    allowed: &'static str,
+) -> Result<(), ParamsError> {
     if cond && value.is_finite() {
         Ok(())
     } else {
-        Err(ParamsError::OutOfRange { field, value, allowed })
+        Err(ParamsError::OutOfRange {
+            field,
+            value,
+            allowed,
+        })
     }
 }
 
@@ -324,22 +346,27 @@ fn check_all<const N: usize>(
     allowed: &'static str,
     pred: impl Fn(f64) -> bool,
 ) -> Result<(), ParamsError> {
-    values.iter().try_for_each(|&v| check(pred(v), field, v, allowed))
+    values
+        .iter()
+        .try_for_each(|&v| check(pred(v), field, v, allowed))
 }
 
 impl Params {
     /// Reads a preset from a TOML file; missing fields take their nominal defaults.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self, ParamsError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ParamsError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ParamsError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::from_toml_str(&text)
     }
 
     /// Parses and validates a TOML preset.
     pub fn from_toml_str(text: &str) -> Result<Self, ParamsError> {
-        let params: Self =
-            toml::from_str(text).map_err(|e| ParamsError::Parse { message: e.to_string() })?;
+        let params: Self = toml::from_str(text).map_err(|e| ParamsError::Parse {
+            message: e.to_string(),
+        })?;
         params.validate()?;
         Ok(params)
     }
@@ -350,9 +377,15 @@ impl Params {
         check(self.gravity >= 0.0, "gravity", self.gravity, ">= 0 m/s²")?;
         let q = &self.quad;
         check(q.mass > 0.0, "quad.mass", q.mass, "> 0 kg")?;
-        check_all(&q.inertia_diag, "quad.inertia_diag", "> 0 kg·m²", |v| v > 0.0)?;
-        check_all(&q.inertia_offdiag, "quad.inertia_offdiag", "finite", |_| true)?;
-        check_all(&q.com_offset_body, "quad.com_offset_body", "finite", |_| true)?;
+        check_all(&q.inertia_diag, "quad.inertia_diag", "> 0 kg·m²", |v| {
+            v > 0.0
+        })?;
+        check_all(&q.inertia_offdiag, "quad.inertia_offdiag", "finite", |_| {
+            true
+        })?;
+        check_all(&q.com_offset_body, "quad.com_offset_body", "finite", |_| {
+            true
+        })?;
         check_all(&q.hook_body, "quad.hook_body", "finite", |_| true)?;
         if self.inertia().cholesky().is_none() {
             return Err(ParamsError::OutOfRange {
@@ -365,18 +398,48 @@ impl Params {
         for p in &r.positions_body {
             check_all(p, "rotors.positions_body", "finite", |_| true)?;
         }
-        check_all(&r.yaw_moment_coeffs, "rotors.yaw_moment_coeffs", "finite", |_| true)?;
+        check_all(
+            &r.yaw_moment_coeffs,
+            "rotors.yaw_moment_coeffs",
+            "finite",
+            |_| true,
+        )?;
         check_all(&r.thrust_gains, "rotors.thrust_gains", "> 0", |v| v > 0.0)?;
-        check(r.max_thrust > 0.0, "rotors.max_thrust", r.max_thrust, "> 0 N")?;
+        check(
+            r.max_thrust > 0.0,
+            "rotors.max_thrust",
+            r.max_thrust,
+            "> 0 N",
+        )?;
         check(r.tau_up >= 0.0, "rotors.tau_up", r.tau_up, ">= 0 s")?;
         check(r.tau_down >= 0.0, "rotors.tau_down", r.tau_down, ">= 0 s")?;
         let p = &self.payload;
         check(p.mass >= 0.0, "payload.mass", p.mass, ">= 0 kg")?;
-        check(p.cable_length >= 0.0, "payload.cable_length", p.cable_length, ">= 0 m")?;
+        check(
+            p.cable_length >= 0.0,
+            "payload.cable_length",
+            p.cable_length,
+            ">= 0 m",
+        )?;
         let c = &self.cable;
-        check(c.natural_frequency > 0.0, "cable.natural_frequency", c.natural_frequency, "> 0 rad/s")?;
-        check(c.damping_ratio >= 0.0, "cable.damping_ratio", c.damping_ratio, ">= 0")?;
-        check(c.rigid_below >= 0.0, "cable.rigid_below", c.rigid_below, ">= 0 m")?;
+        check(
+            c.natural_frequency > 0.0,
+            "cable.natural_frequency",
+            c.natural_frequency,
+            "> 0 rad/s",
+        )?;
+        check(
+            c.damping_ratio >= 0.0,
+            "cable.damping_ratio",
+            c.damping_ratio,
+            ">= 0",
+        )?;
+        check(
+            c.rigid_below >= 0.0,
+            "cable.rigid_below",
+            c.rigid_below,
+            ">= 0 m",
+        )?;
         check(
             (1..=64).contains(&c.transition_refinement),
             "cable.transition_refinement",
@@ -387,11 +450,28 @@ impl Params {
         check_all(&rc.kp, "rate_controller.kp", ">= 0", |v| v >= 0.0)?;
         check_all(&rc.ki, "rate_controller.ki", ">= 0", |v| v >= 0.0)?;
         check_all(&rc.kd, "rate_controller.kd", ">= 0", |v| v >= 0.0)?;
-        check_all(&rc.integral_limit, "rate_controller.integral_limit", ">= 0 N·m", |v| v >= 0.0)?;
-        check_all(&rc.moment_limit, "rate_controller.moment_limit", ">= 0 N·m", |v| v >= 0.0)?;
+        check_all(
+            &rc.integral_limit,
+            "rate_controller.integral_limit",
+            ">= 0 N·m",
+            |v| v >= 0.0,
+        )?;
+        check_all(
+            &rc.moment_limit,
+            "rate_controller.moment_limit",
+            ">= 0 N·m",
+            |v| v >= 0.0,
+        )?;
         let a = &self.actuation;
-        check_all(&a.max_rates, "actuation.max_rates", ">= 0 rad/s", |v| v >= 0.0)?;
-        check(a.delay >= 0.0 && a.delay <= 1.0, "actuation.delay", a.delay, "0 to 1 s")?;
+        check_all(&a.max_rates, "actuation.max_rates", ">= 0 rad/s", |v| {
+            v >= 0.0
+        })?;
+        check(
+            a.delay >= 0.0 && a.delay <= 1.0,
+            "actuation.delay",
+            a.delay,
+            "0 to 1 s",
+        )?;
         self.validate_aero()?;
         self.validate_integrator()
     }
@@ -412,22 +492,41 @@ impl Params {
                 check(height >= 0.0, "aero.ground_effect.height", height, ">= 0 m")?;
                 check(gain >= 0.0, "aero.ground_effect.gain", gain, ">= 0 N/m")
             }
-            GroundEffect::CheesemanBennett { rotor_radius, min_height, max_height } => {
-                check(rotor_radius > 0.0, "aero.ground_effect.rotor_radius", rotor_radius, "> 0 m")?;
+            GroundEffect::CheesemanBennett {
+                rotor_radius,
+                min_height,
+                max_height,
+            } => {
+                check(
+                    rotor_radius > 0.0,
+                    "aero.ground_effect.rotor_radius",
+                    rotor_radius,
+                    "> 0 m",
+                )?;
                 check(
                     min_height > rotor_radius / 4.0,
                     "aero.ground_effect.min_height",
                     min_height,
                     "> rotor_radius / 4 (the multiplier is singular at z = R/4)",
                 )?;
-                check(max_height >= min_height, "aero.ground_effect.max_height", max_height, ">= min_height")
+                check(
+                    max_height >= min_height,
+                    "aero.ground_effect.max_height",
+                    max_height,
+                    ">= min_height",
+                )
             }
         }
     }
 
     fn validate_integrator(&self) -> Result<(), ParamsError> {
         let i = &self.integrator;
-        check(i.dt > 0.0 && i.dt <= 0.05, "integrator.dt", i.dt, "0 to 0.05 s")?;
+        check(
+            i.dt > 0.0 && i.dt <= 0.05,
+            "integrator.dt",
+            i.dt,
+            "0 to 0.05 s",
+        )?;
         check(
             (1..=1000).contains(&i.substeps),
             "integrator.substeps",
@@ -442,7 +541,10 @@ impl Params {
         };
         let omega_h = self.cable.natural_frequency * i.dt;
         if omega_h >= 0.9 * limit {
-            return Err(ParamsError::Unstable { omega_h, limit: 0.9 * limit });
+            return Err(ParamsError::Unstable {
+                omega_h,
+                limit: 0.9 * limit,
+            });
         }
         Ok(())
     }
@@ -462,7 +564,8 @@ impl Params {
     /// Whether the payload is simulated as a separate body on a cable (false: the no-payload
     /// quadrotor, payload point carried at the hook).
     pub fn has_free_payload(&self) -> bool {
-        self.payload.mass > 0.0 && self.payload.cable_length >= self.cable.rigid_below
+        self.payload.mass > 0.0
+            && self.payload.cable_length >= self.cable.rigid_below
             && self.payload.cable_length > 0.0
     }
 
@@ -504,14 +607,22 @@ mod tests {
 
     #[test]
     fn stiff_cable_is_refused_as_unstable() {
-        let err = Params::from_toml_str("[cable]\nnatural_frequency = 2000.0\n").expect_err("refuse");
+        let err =
+            Params::from_toml_str("[cable]\nnatural_frequency = 2000.0\n").expect_err("refuse");
         assert!(matches!(err, ParamsError::Unstable { .. }), "{err}");
     }
 
     #[test]
     fn delay_quantisation_rounds_to_nearest_substep() {
         let mut p = Params::default();
-        for (delay, n) in [(0.010, 5), (0.020, 10), (0.030, 15), (0.017, 9), (0.0169, 8), (0.0, 0)] {
+        for (delay, n) in [
+            (0.010, 5),
+            (0.020, 10),
+            (0.030, 15),
+            (0.017, 9),
+            (0.0169, 8),
+            (0.0, 0),
+        ] {
             p.actuation.delay = delay;
             assert_eq!(p.delay_substeps(), n, "delay {delay}");
         }

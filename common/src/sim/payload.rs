@@ -36,12 +36,16 @@ impl Cable {
     /// Constants for masses `mass_quad`, `mass_payload` (kg), length (m), ω_c (rad/s), ζ_c.
     pub fn new(mass_quad: f64, mass_payload: f64, length: f64, omega: f64, zeta: f64) -> Self {
         let mu = mass_quad * mass_payload / (mass_quad + mass_payload);
-        Self { length, stiffness: mu * omega * omega, damping: 2.0 * zeta * mu * omega }
+        Self {
+            length,
+            stiffness: mu * omega * omega,
+            damping: 2.0 * zeta * mu * omega,
+        }
     }
 
     /// Tension and geometry for the hook at `hook_pos`/`hook_vel` and the payload at
     /// `payload_pos`/`payload_vel` (world frame).
-    #[inline]
+    #[inline(always)]
     pub fn evaluate(
         &self,
         hook_pos: &Vector3<f64>,
@@ -53,13 +57,25 @@ impl Cable {
         let dist = d.norm();
         let stretch = dist - self.length;
         if stretch <= 0.0 || dist == 0.0 {
-            let direction_world = if dist > 0.0 { d / dist } else { Vector3::zeros() };
-            return CableState { stretch, tension: 0.0, direction_world };
+            let direction_world = if dist > 0.0 {
+                d / dist
+            } else {
+                Vector3::zeros()
+            };
+            return CableState {
+                stretch,
+                tension: 0.0,
+                direction_world,
+            };
         }
-        let u = d / dist;
+        let u = d * (1.0 / dist);
         let stretch_rate = u.dot(&(hook_vel - payload_vel));
         let tension = (self.stiffness * stretch + self.damping * stretch_rate).max(0.0);
-        CableState { stretch, tension, direction_world: u }
+        CableState {
+            stretch,
+            tension,
+            direction_world: u,
+        }
     }
 
     /// Elastic energy ½ k max(0, s)², J.

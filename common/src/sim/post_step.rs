@@ -16,7 +16,7 @@ pub(crate) struct Contacts {
 /// Renormalises the attitude and, without a free payload, places the payload point at the hook.
 #[inline]
 pub(crate) fn normalise(m: &Model, s: &mut State) {
-    s.attitude = s.attitude.normalize();
+    s.attitude *= 1.0 / s.attitude.norm();
     if m.payload.is_none() {
         let rot = rotation_from_quaternion(&s.attitude);
         let (pos, vel) = m.hook(s, rot.matrix());
@@ -38,7 +38,11 @@ pub(crate) fn floor(m: &Model, s: &mut State) -> Contacts {
         c.payload_on_floor = true;
         s.payload_pos_world.z = 0.0;
         let vz = s.payload_vel_world.z.max(0.0);
-        s.payload_vel_world = if vz > 0.0 { Vector3::new(0.0, 0.0, vz) } else { Vector3::zeros() };
+        s.payload_vel_world = if vz > 0.0 {
+            Vector3::new(0.0, 0.0, vz)
+        } else {
+            Vector3::zeros()
+        };
     }
     c
 }

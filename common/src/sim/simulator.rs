@@ -51,8 +51,8 @@ pub struct Simulator {
     tick: u64,
     impulse: Option<ScheduledImpulse>,
     ground_push_dir_world: Vector3<f64>,
-    /// Cable tension at the end of the last substep (0 when slack), N.
-    tension: f64,
+    /// The cable's condition in `state` (`None` without a free payload).
+    cable: Option<CableState>,
     halted: bool,
     counters: Counters,
 }
@@ -70,7 +70,12 @@ impl Simulator {
         params.validate()?;
         let model = Model::new(&params);
         let r = &params.rotors;
-        let lag = RotorLag::new(r.tau_up, r.tau_down, params.integrator.dt, r.lag_discretisation);
+        let lag = RotorLag::new(
+            r.tau_up,
+            r.tau_down,
+            params.integrator.dt,
+            r.lag_discretisation,
+        );
         let initial = Command::RotorThrusts([0.0; 4]);
         let mut sim = Self {
             delay: DelayLine::new(params.delay_substeps(), initial),
@@ -84,7 +89,7 @@ impl Simulator {
             tick: 0,
             impulse: None,
             ground_push_dir_world: Vector3::z(),
-            tension: 0.0,
+            cable: None,
             halted: false,
             counters: Counters::default(),
         };
@@ -105,11 +110,11 @@ impl Simulator {
         self.impulse = None;
         self.ground_push_dir_world = Vector3::z();
         self.halted = false;
-        self.tension = self.current_tension();
+        self.cable = self.model.cable_state(&self.state);
     }
 
-    fn current_tension(&self) -> f64 {
-        self.model.cable_state(&self.state).map_or(0.0, |c| c.tension)
+    fn tension(&self) -> f64 {
+        self.cable.map_or(0.0, |c| c.tension)
     }
 
     /// The parameters this simulator was built with.
@@ -131,7 +136,7 @@ impl Simulator {
     pub fn set_state(&mut self, state: State) {
         self.state = state;
         normalise(&self.model, &mut self.state);
-        self.tension = self.current_tension();
+        self.cable = self.model.cable_state(&self.state);
     }
 
     /// Actual (lagged) rotor thrusts before the per-rotor gains, N.
@@ -173,12 +178,16 @@ impl Simulator {
     /// environment resamples it from its own RNG.
     pub fn set_ground_push_direction(&mut self, dir_world: Vector3<f64>) {
         let n = dir_world.norm();
-        self.ground_push_dir_world = if n > 0.0 && n.is_finite() { dir_world / n } else { Vector3::z() };
+        self.ground_push_dir_world = if n > 0.0 && n.is_finite() {
+            dir_world / n
+        } else {
+            Vector3::z()
+        };
     }
 
     /// The cable's condition now (`None` without a free payload).
     pub fn cable(&self) -> Option<CableState> {
-        self.model.cable_state(&self.state)
+        self.cable
     }
 
     /// Cable stiffness and rest length in use (`None` without a free payload).
@@ -220,7 +229,12 @@ impl Simulator {
                 let (thrust, rates) = ctbr_setpoint(&self.params, a);
                 let moment = if run_pid {
                     let h = self.params.integrator.dt;
-                    self.pid.update(&self.params.rate_controller, &rates, &self.state.omega_body, h)
+                    self.pid.update(
+                        &self.params.rate_controller,
+                        &rates,
+                        &self.state.omega_body,
+                        h,
+                    )
                 } else {
                     Vector3::zeros()
                 };
@@ -232,6 +246,7 @@ impl Simulator {
 
     /// One substep; returns whether the quadrotor is on the floor afterwards, and the cable
     /// tension at the end of the substep.
+    #[inline(always)]
     fn substep(&mut self, command: Command) -> Result<(bool, f64), SimError> {
         let due = self.delay.push(command);
         let desired = self.desired_thrusts(&due, true);
@@ -252,53 +267,69 @@ impl Simulator {
             inputs.force_world += imp.impulse.force_world;
             inputs.torque_body += imp.impulse.torque_body;
         }
-        let mut next = self.integrate(&self.state, &inputs, self.params.integrator.dt, 1);
-        let mut tension = self.model.cable_state(&next).map_or(0.0, |c| c.tension);
+        let h = self.params.integrator.dt;
+        let mut next = self.integrate(&self.state, self.cable, &inputs, h, 1);
+        let mut cable = self.model.cable_state(&next);
+        let taut = |c: &Option<CableState>| c.is_some_and(|c| c.tension > 0.0);
         let refines = self.params.cable.transition_refinement > 1
             && self.params.integrator.scheme == Scheme::Rk4;
-        if refines && (tension > 0.0) != (self.tension > 0.0) {
-            next = self.refine_transition(&inputs, &next);
-            tension = self.model.cable_state(&next).map_or(0.0, |c| c.tension);
+        if refines && taut(&cable) != taut(&self.cable) {
+            // The cable went taut or slack inside this substep: redo it in micro-steps.
+            let pieces = self.params.cable.transition_refinement;
+            next = self.integrate(&self.state, self.cable, &inputs, h, pieces);
+            cable = self.model.cable_state(&next);
         }
         if let Some(quantity) = next.first_non_finite() {
             self.halted = true;
-            return Err(SimError::NonFinite { quantity, time: self.time() });
+            return Err(SimError::NonFinite {
+                quantity,
+                time: self.time(),
+            });
         }
-        let contacts =
-            if self.params.aero.floor { floor(&self.model, &mut next) } else { Default::default() };
+        let contacts = if self.params.aero.floor {
+            floor(&self.model, &mut next)
+        } else {
+            Default::default()
+        };
+        if contacts.payload_on_floor || contacts.quad_on_floor {
+            cable = self.model.cable_state(&next);
+        }
         self.state = next;
+        self.cable = cable;
         self.tick += 1;
         self.counters.substeps += 1;
         self.counters.ground_contacts += u64::from(contacts.quad_on_floor);
-        if contacts.payload_on_floor || contacts.quad_on_floor {
-            tension = self.current_tension();
-        }
-        self.tension = tension;
+        let tension = self.tension();
         self.counters.taut_substeps += u64::from(tension > 0.0);
         Ok((contacts.quad_on_floor, tension))
     }
 
-    /// Redoes a substep in which the cable went taut or slack. RK4 takes
-    /// `cable.transition_refinement` equal micro-steps. Semi-implicit Euler keeps its fixed
-    /// step: changing the step breaks the symplectic structure its bounded energy error relies
-    /// on (measured: splitting at the crossing tripled the energy error).
-    fn refine_transition(&self, inputs: &Inputs, first_try: &State) -> State {
-        match self.params.integrator.scheme {
-            Scheme::Rk4 => {
-                let pieces = self.params.cable.transition_refinement;
-                self.integrate(&self.state, inputs, self.params.integrator.dt, pieces)
-            }
-            Scheme::SemiImplicitEuler => *first_try,
-        }
-    }
-
-    /// `from` advanced by `h` under `inputs`, in `pieces` equal integrator steps.
-    fn integrate(&self, from: &State, inputs: &Inputs, h: f64, pieces: u32) -> State {
+    /// `from` (with cable condition `cable`) advanced by `h` under `inputs`, in `pieces` equal
+    /// integrator steps. Semi-implicit Euler is never refined: a changing step breaks the
+    /// symplectic structure its bounded energy error relies on (measured: splitting a substep
+    /// at the stretch's zero crossing tripled the energy error).
+    #[inline(never)]
+    fn integrate(
+        &self,
+        from: &State,
+        cable: Option<CableState>,
+        inputs: &Inputs,
+        h: f64,
+        pieces: u32,
+    ) -> State {
         let scheme = self.params.integrator.scheme;
         let h = h / f64::from(pieces);
-        let mut s = *from;
-        for _ in 0..pieces {
-            s = integrate(scheme, &self.model, &s, inputs, h);
+        let mut s = integrate(scheme, &self.model, from, cable, inputs, h);
+        normalise(&self.model, &mut s);
+        for _ in 1..pieces {
+            s = integrate(
+                scheme,
+                &self.model,
+                &s,
+                self.model.cable_state(&s),
+                inputs,
+                h,
+            );
             normalise(&self.model, &mut s);
         }
         s

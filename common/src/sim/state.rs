@@ -1,6 +1,6 @@
 //! The rigid-body state and its time derivative.
 
-use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 
 /// Mechanical state of the quadrotor and payload, f64, world frame z up.
 ///
@@ -85,10 +85,37 @@ impl State {
 }
 
 /// Rotation matrix of a quaternion that need not be exactly unit (RK4 stage states): the
-/// quaternion is normalised first.
+/// rotation of q/|q|, computed with one division and no square root.
 #[inline]
 pub(crate) fn rotation_from_quaternion(q: &Quaternion<f64>) -> Rotation3<f64> {
-    UnitQuaternion::new_normalize(*q).to_rotation_matrix()
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    let s = 2.0 / (w * w + x * x + y * y + z * z);
+    let (xx, yy, zz) = (s * x * x, s * y * y, s * z * z);
+    let (xy, xz, yz) = (s * x * y, s * x * z, s * y * z);
+    let (wx, wy, wz) = (s * w * x, s * w * y, s * w * z);
+    Rotation3::from_matrix_unchecked(Matrix3::new(
+        1.0 - (yy + zz),
+        xy - wz,
+        xz + wy,
+        xy + wz,
+        1.0 - (xx + zz),
+        yz - wx,
+        xz - wy,
+        yz + wx,
+        1.0 - (xx + yy),
+    ))
+}
+
+/// Third column of [`rotation_from_quaternion`]: the body z axis in the world frame.
+#[inline]
+pub(crate) fn body_z_from_quaternion(q: &Quaternion<f64>) -> Vector3<f64> {
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    let s = 2.0 / (w * w + x * x + y * y + z * z);
+    Vector3::new(
+        s * (x * z + w * y),
+        s * (y * z - w * x),
+        1.0 - s * (x * x + y * y),
+    )
 }
 
 /// Time derivative of [`State`].
@@ -121,8 +148,10 @@ impl StateDot {
     /// (k1 + 2 k2 + 2 k3 + k4) / 6.
     #[inline]
     pub(crate) fn rk4_average(k1: &Self, k2: &Self, k3: &Self, k4: &Self) -> Self {
+        // Multiplications, not divisions by 6: 19 divisions per substep are measurable.
+        const SIXTH: f64 = 1.0 / 6.0;
         let avg3 = |a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>, d: Vector3<f64>| {
-            (a + (b + c) * 2.0 + d) / 6.0
+            (a + (b + c) * 2.0 + d) * SIXTH
         };
         Self {
             vel_world: avg3(k1.vel_world, k2.vel_world, k3.vel_world, k4.vel_world),
@@ -131,7 +160,7 @@ impl StateDot {
                 (k1.attitude_dot.coords
                     + (k2.attitude_dot.coords + k3.attitude_dot.coords) * 2.0
                     + k4.attitude_dot.coords)
-                    / 6.0,
+                    * SIXTH,
             ),
             omega_dot_body: avg3(
                 k1.omega_dot_body,
@@ -152,5 +181,19 @@ impl StateDot {
                 k4.payload_acc_world,
             ),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_matches_nalgebra_for_non_unit_quaternions() {
+        let q = Quaternion::new(0.9, -0.3, 0.2, 0.4) * 1.7;
+        let ours = rotation_from_quaternion(&q);
+        let reference = UnitQuaternion::new_normalize(q).to_rotation_matrix();
+        assert!((ours.matrix() - reference.matrix()).norm() < 1e-15);
+        assert!((body_z_from_quaternion(&q) - reference.matrix().column(2)).norm() < 1e-15);
     }
 }

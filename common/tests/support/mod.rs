@@ -81,6 +81,10 @@ pub fn upward_crossings(samples: &[(f64, f64)]) -> Vec<f64> {
 
 /// Mean period from successive upward crossings.
 pub fn mean_period(crossings: &[f64]) -> f64 {
-    assert!(crossings.len() >= 2, "need two crossings, got {}", crossings.len());
+    assert!(
+        crossings.len() >= 2,
+        "need two crossings, got {}",
+        crossings.len()
+    );
     (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64
 }
