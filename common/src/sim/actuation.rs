@@ -132,7 +132,8 @@ impl Mixer {
 /// term and output saturation.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RatePid {
-    integral: Vector3<f64>,
+    /// The integral term k_i ∫e dt, N·m (kept as a moment so its bound needs no division).
+    integral_term: Vector3<f64>,
     prev_error: Option<Vector3<f64>>,
 }
 
@@ -142,13 +143,13 @@ impl RatePid {
         *self = Self::default();
     }
 
-    /// Integral state ∫e dt, rad.
-    pub fn integral(&self) -> &Vector3<f64> {
-        &self.integral
+    /// The integral term k_i ∫e dt, N·m.
+    pub fn integral_term(&self) -> &Vector3<f64> {
+        &self.integral_term
     }
 
     /// Moment command (N·m) for set-point and measured body rates, over a substep of `h` s.
-    #[inline]
+    #[inline(always)]
     pub fn update(
         &mut self,
         g: &RateControllerParams,
@@ -165,17 +166,15 @@ impl RatePid {
         for k in 0..3 {
             let pd = g.kp[k] * e[k] + g.kd[k] * de[k];
             let lim = g.moment_limit[k];
-            let unsat = pd + g.ki[k] * self.integral[k];
+            let unsat = pd + self.integral_term[k];
             // Stop integrating while the output saturates in the error's direction.
             let winding = unsat.abs() > lim && unsat * e[k] > 0.0;
-            if g.ki[k] > 0.0 {
-                if !winding {
-                    self.integral[k] += e[k] * h;
-                }
-                let ilim = g.integral_limit[k] / g.ki[k];
-                self.integral[k] = self.integral[k].clamp(-ilim, ilim);
+            if !winding {
+                let ilim = g.integral_limit[k];
+                self.integral_term[k] =
+                    (self.integral_term[k] + g.ki[k] * e[k] * h).clamp(-ilim, ilim);
             }
-            m[k] = (pd + g.ki[k] * self.integral[k]).clamp(-lim, lim);
+            m[k] = (pd + self.integral_term[k]).clamp(-lim, lim);
         }
         m
     }
@@ -296,6 +295,6 @@ mod tests {
             pid.update(&g, &Vector3::new(1.0, 0.0, 0.0), &Vector3::zeros(), 0.01);
         }
         // kp·e = 10 saturates the 0.5 limit from the first step: nothing may accumulate.
-        assert_eq!(pid.integral().x, 0.0);
+        assert_eq!(pid.integral_term().x, 0.0);
     }
 }

@@ -14,7 +14,7 @@ pub(crate) struct Contacts {
 }
 
 /// Renormalises the attitude and, without a free payload, places the payload point at the hook.
-#[inline]
+#[inline(always)]
 pub(crate) fn normalise(m: &Model, s: &mut State) {
     s.attitude *= 1.0 / s.attitude.norm();
     if m.payload.is_none() {

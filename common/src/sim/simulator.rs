@@ -220,7 +220,7 @@ impl Simulator {
     }
 
     /// Rotor thrust commands (N, clipped to [0, f_max]) for a command at the current state.
-    #[inline]
+    #[inline(always)]
     fn desired_thrusts(&mut self, command: &Command, run_pid: bool) -> [f64; 4] {
         let fmax = self.params.rotors.max_thrust;
         let raw = match command {

@@ -65,6 +65,16 @@ impl State {
     /// The first component that is not finite, if any.
     #[must_use]
     pub fn first_non_finite(&self) -> Option<&'static str> {
+        // Fast path: a NaN or infinity anywhere makes the sum non-finite (inf − inf is NaN).
+        let sum = self.pos_world.sum()
+            + self.vel_world.sum()
+            + self.attitude.coords.sum()
+            + self.omega_body.sum()
+            + self.payload_pos_world.sum()
+            + self.payload_vel_world.sum();
+        if sum.is_finite() {
+            return None;
+        }
         let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
         if !finite(&self.pos_world) {
             Some("quadrotor position")
