@@ -15,16 +15,35 @@ fn payload_snaps_taut_and_the_controller_recovers() {
     // while the controller carries the payload's weight it does not yet feel.
     assert!((0.3..0.45).contains(&t_snap), "snap at {t_snap}");
     assert!((3.0..4.2).contains(&v_snap), "snap speed {v_snap}");
-    assert!(r.peak_tension.0 > 10.0 * weight, "a snap is a shock: {}", r.peak_tension.0);
-    assert!(r.final_quad_error < 0.01, "hover restored: {}", r.final_quad_error);
-    assert!((r.final_tension.0 - weight).abs() < 0.01 * weight, "{:?}", r.final_tension);
+    assert!(
+        r.peak_tension.0 > 10.0 * weight,
+        "a snap is a shock: {}",
+        r.peak_tension.0
+    );
+    assert!(
+        r.final_quad_error < 0.01,
+        "hover restored: {}",
+        r.final_quad_error
+    );
+    assert!(
+        (r.final_tension.0 - weight).abs() < 0.01 * weight,
+        "{:?}",
+        r.final_tension
+    );
 }
 
 #[test]
 fn cli_prints_the_flight_and_refuses_bad_presets() {
     let exe = env!("CARGO_BIN_EXE_roverfly-actor");
-    let out = Command::new(exe).args(["demo-flight", "--seconds", "2"]).output().expect("runs");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(exe)
+        .args(["demo-flight", "--seconds", "2"])
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("cable snapped taut at t ="), "{stdout}");
 
@@ -39,6 +58,9 @@ fn cli_prints_the_flight_and_refuses_bad_presets() {
         .expect("runs");
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("payload.mass") && stderr.contains("bad.toml"), "{stderr}");
+    assert!(
+        stderr.contains("payload.mass") && stderr.contains("bad.toml"),
+        "{stderr}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

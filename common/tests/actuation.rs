@@ -448,3 +448,78 @@ fn step_is_five_substeps_at_500_hz() {
     assert_eq!(s.tick(), 5);
     assert!((s.time() - 0.01).abs() < 1e-15);
 }
+
+/// Drag: linear drag decays velocity as v₀ e^{−ct/m}; quadratic as v₀ / (1 + c v₀ t / m).
+#[test]
+fn drag_matches_closed_forms() {
+    for (lin, quad) in [(0.3, 0.0), (0.0, 0.2)] {
+        let mut p = bare_params();
+        p.gravity = 0.0;
+        p.payload.mass = 0.0;
+        p.aero.quad_drag_linear = lin;
+        p.aero.quad_drag_quadratic = quad;
+        let mut start = State::at_rest(Vector3::zeros(), 0.0);
+        start.vel_world = Vector3::new(3.0, 0.0, 0.0);
+        let mut s = sim(&p);
+        s.reset(start, equal_thrust(0.0));
+        run(&mut s, equal_thrust(0.0), 1000, |_| {});
+        let (m, t, v0) = (p.quad.mass, s.time(), 3.0);
+        let expected = if lin > 0.0 {
+            v0 * (-lin * t / m).exp()
+        } else {
+            v0 / (1.0 + quad * v0 * t / m)
+        };
+        let v = s.state().vel_world.x;
+        assert!(
+            (v - expected).abs() < 1e-9,
+            "lin {lin} quad {quad}: {v} vs {expected}"
+        );
+    }
+}
+
+/// A centre-of-mass offset is physically effective: equal rotor thrusts F then pitch the
+/// quadrotor with M_y = c_x F, exactly.
+#[test]
+fn com_offset_moves_the_rotor_arms() {
+    let mut p = bare_params();
+    p.gravity = 0.0;
+    p.payload.mass = 0.0;
+    p.quad.com_offset_body = [0.01, 0.0, 0.0];
+    let f = 8.0;
+    let mut s = sim(&p);
+    s.reset(State::at_rest(Vector3::zeros(), 0.0), equal_thrust(f));
+    s.step(equal_thrust(f)).expect("finite");
+    let expected = p.integrator.dt * 0.01 * f / p.quad.inertia_diag[1];
+    let w = s.state().omega_body;
+    assert!(
+        (w.y - expected).abs() < 1e-12 && w.x == 0.0,
+        "{w} vs {expected}"
+    );
+}
+
+/// A hook below the centre of mass gives the cable a lever arm: a payload hanging off to +x
+/// pulls the hook toward +x and pitches the body nose-down: M = r_hook × Rᵀ(−T d̂).
+#[test]
+fn hook_offset_gives_the_cable_a_lever_arm() {
+    let mut p = bare_params();
+    p.gravity = 0.0;
+    p.quad.hook_body = [0.0, 0.0, -0.05];
+    // Undamped, so the tension stays near its initial value over the one substep compared.
+    p.cable.damping_ratio = 0.0;
+    let mut s = sim(&p);
+    let mut start = State::at_rest(Vector3::zeros(), 0.0);
+    // Hook at (0, 0, −0.05); payload 1.001 m from it along +x: taut, stretch 1 mm.
+    start.payload_pos_world = Vector3::new(1.001, 0.0, -0.05);
+    s.reset(start, equal_thrust(0.0));
+    let c = s.cable().expect("payload");
+    assert!(c.tension > 0.0);
+    // Force on the quadrotor −T d̂ = +T x̂ at r = (0, 0, −0.05): M = r × F = (0, −0.05 T, 0).
+    let torque_y = -0.05 * c.tension;
+    s.step(equal_thrust(0.0)).expect("finite");
+    let w = s.state().omega_body;
+    let expected = p.integrator.dt * torque_y / p.quad.inertia_diag[1];
+    assert!(
+        w.y < 0.0 && (w.y / expected - 1.0).abs() < 0.05,
+        "{w} vs {expected}"
+    );
+}

@@ -85,7 +85,9 @@ pub struct RotorParams {
 }
 
 /// The point-mass payload. `mass == 0` or a cable shorter than `cable.rigid_below` is the
-/// no-payload quadrotor: the payload point is then carried rigidly at the hook.
+/// no-payload quadrotor: the payload point is then carried rigidly at the hook, and any payload
+/// mass is added to the quadrotor's translational mass (its inertia about the centre of mass is
+/// neglected, which is exact when the hook is at the centre of mass, the default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PayloadParams {
