@@ -1,9 +1,10 @@
 //! The quadrotor with a cable-suspended point-mass payload.
 //!
-//! * [`params`]: every physical constant, with TOML presets.
-//! * [`dynamics`]: the pure continuous-time derivative (Newton–Euler on SO(3), cable).
-//! * [`integrator`]: RK4 or semi-implicit Euler over one substep.
-//! * [`actuation`]: delay, CTBR, rate PID, mixer, rotor lag.
+//! * `params.rs` ([`Params`]): every physical constant, with TOML presets.
+//! * `dynamics.rs`: the pure continuous-time derivative (Newton–Euler on SO(3), cable).
+//! * `integrator.rs`: RK4 or semi-implicit Euler over one substep.
+//! * `actuation.rs` ([`Command`], [`DelayLine`], [`RatePid`], [`Mixer`], [`RotorLag`]): delay,
+//!   CTBR, rate PID, mixer, rotor lag.
 //! * [`Simulator`]: ties them together at 500 Hz under a 100 Hz command.
 
 mod actuation;
