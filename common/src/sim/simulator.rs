@@ -38,6 +38,24 @@ pub struct Counters {
 
 /// A quadrotor with a cable-suspended payload, stepped at `integrator.dt` under commands held
 /// for `integrator.substeps` substeps.
+///
+/// ```
+/// use nalgebra::Vector3;
+/// use roverfly_common::sim::{ctbr_thrust_action, Command, Params, Simulator, State};
+///
+/// let p = Params::default(); // 0.835 kg quadrotor, 0.1 kg payload on a 1 m cable
+/// let mut sim = Simulator::new(p.clone())?;
+/// // Hover: thrust (m_Q + m_P) g, zero body rates; payload hanging at its static stretch.
+/// let hover = Command::Ctbr([ctbr_thrust_action(&p, 0.935 * 9.81), 0.0, 0.0, 0.0]);
+/// let stretch = 0.1 * 9.81 / sim.cable_constants().expect("payload").stiffness;
+/// sim.reset(State::at_rest(Vector3::new(0.0, 0.0, 3.0), 1.0 + stretch), hover);
+/// for _ in 0..100 {
+///     sim.step(hover)?; // 10 ms: five 2 ms substeps
+/// }
+/// assert!((sim.state().pos_world.z - 3.0).abs() < 1e-9);
+/// assert!((sim.cable().expect("payload").tension - 0.981).abs() < 1e-9);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 #[derive(Debug, Clone)]
 pub struct Simulator {
     params: Params,
