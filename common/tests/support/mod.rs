@@ -1,7 +1,7 @@
 //! Shared set-ups for the physics validation suite (physics-validation.md §2).
 #![allow(dead_code, unreachable_pub)]
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use roverfly_common::sim::{Command, GroundEffect, Params, Simulator, State};
 
 /// Nominal parameters with everything that is not under test switched off: no delay, no rotor
@@ -32,11 +32,6 @@ pub fn run(sim: &mut Simulator, cmd: Command, n: usize, mut f: impl FnMut(&Simul
         sim.step(cmd).expect("finite step");
         f(sim);
     }
-}
-
-pub fn inertia_world(p: &Params, s: &State) -> Matrix3<f64> {
-    let r = s.rotation();
-    r.matrix() * p.inertia() * r.matrix().transpose()
 }
 
 /// Total linear momentum, kg·m/s.
