@@ -1,8 +1,11 @@
 //! Shared library of the RoVerFly actor–learner cluster: the quadrotor–payload simulator
-//! ([`sim`]), scripted controllers ([`control`]) and the error types ([`error`]).
+//! ([`sim`]), the learning problem on top of it ([`env`]), scripted controllers ([`control`]),
+//! layered TOML configuration ([`config`]) and the error types ([`error`]).
 
+pub mod config;
 pub mod control;
+pub mod env;
 pub mod error;
 pub mod sim;
 
-pub use error::{ParamsError, SimError};
+pub use error::{ConfigError, EnvError, ParamsError, SimError};

@@ -31,17 +31,17 @@ impl Command {
     }
 }
 
-/// A pure delay of a whole number of substeps: the command read at substep n is the one
+/// A pure delay of a whole number of substeps: the value read at substep n is the one
 /// written at substep n − d.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DelayLine {
-    buf: Vec<Command>,
+pub struct DelayLine<T = Command> {
+    buf: Vec<T>,
     head: usize,
 }
 
-impl DelayLine {
+impl<T: Copy> DelayLine<T> {
     /// A delay of `substeps`, initially full of `initial`.
-    pub fn new(substeps: usize, initial: Command) -> Self {
+    pub fn new(substeps: usize, initial: T) -> Self {
         Self {
             buf: vec![initial; substeps + 1],
             head: 0,
@@ -54,14 +54,14 @@ impl DelayLine {
     }
 
     /// Fills the line with `initial`.
-    pub fn fill(&mut self, initial: Command) {
+    pub fn fill(&mut self, initial: T) {
         self.buf.fill(initial);
         self.head = 0;
     }
 
-    /// Writes this substep's command and returns the one due now.
+    /// Writes this substep's value and returns the one due now.
     #[inline]
-    pub fn push(&mut self, command: Command) -> Command {
+    pub fn push(&mut self, command: T) -> T {
         self.buf[self.head] = command;
         self.head += 1;
         if self.head == self.buf.len() {

@@ -237,6 +237,23 @@ impl Simulator {
         Ok(report)
     }
 
+    /// One substep under `command`: for callers that change the command inside a policy step
+    /// (an outer loop of their own at the substep rate, or a delay model of their own; set
+    /// `actuation.delay = 0` then). `ground_contact` and the tensions refer to this substep.
+    pub fn substep_once(&mut self, command: Command) -> Result<StepReport, SimError> {
+        if self.halted {
+            return Err(SimError::Halted);
+        }
+        command.check_finite()?;
+        let (ground_contact, tension) = self.substep(command)?;
+        Ok(StepReport {
+            ground_contact,
+            payload_on_floor: self.model.payload.is_some() && self.state.payload_pos_world.z <= 0.0,
+            tension,
+            peak_tension: tension,
+        })
+    }
+
     /// Rotor thrust commands (N, clipped to [0, f_max]) for a command at the current state.
     #[inline(always)]
     fn desired_thrusts(&mut self, command: &Command, run_pid: bool) -> [f64; 4] {

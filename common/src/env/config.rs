@@ -1,0 +1,1107 @@
+//! Environment configuration: the task, the action and observation contracts, noise, reward,
+//! termination, randomisation ranges and the simulator parameters, as one TOML document.
+//!
+//! Two presets exist. [`EnvConfig::paper`] (the default) is the paper's problem with the
+//! project's decisions (`roverfly-reference.md`, end): 4-D CTBR, clean 10–30 ms delay, the
+//! paper's reward grouping, physically effective randomisation, correct hover references.
+//! [`EnvConfig::reference`] reproduces what the published `payload_tvec_filter_11.onnx` policy
+//! was trained on: 3-D tvec action, 5 Hz Butterworth filter, the reference delay queue, the
+//! 306-entry observation with its one-step reference lag and preview quirks.
+//!
+//! A TOML file names its preset with `profile = "paper" | "reference"` and overrides fields
+//! over it; unknown keys are refused, and [`EnvConfig::validate`] refuses values outside
+//! physical sense with the field's dotted name and the allowed range.
+
+use std::f64::consts::PI;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config;
+use crate::error::ConfigError;
+use crate::sim::{LagDiscretisation, Params};
+
+/// A closed interval `[lo, hi]` to draw uniformly from; written `[lo, hi]` in TOML. A
+/// degenerate range `[x, x]` fixes the value.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(from = "[f64; 2]", into = "[f64; 2]")]
+pub struct Range {
+    /// Lower bound.
+    pub lo: f64,
+    /// Upper bound.
+    pub hi: f64,
+}
+
+impl Range {
+    /// `[lo, hi]`.
+    pub const fn new(lo: f64, hi: f64) -> Self {
+        Self { lo, hi }
+    }
+
+    /// `[x, x]`.
+    pub const fn fixed(x: f64) -> Self {
+        Self { lo: x, hi: x }
+    }
+
+    /// `[−h, h]`.
+    pub const fn symmetric(h: f64) -> Self {
+        Self { lo: -h, hi: h }
+    }
+
+    /// The point `lo + u (hi − lo)` for `u` in [0, 1).
+    #[inline]
+    pub fn at(&self, u: f64) -> f64 {
+        self.lo + u * (self.hi - self.lo)
+    }
+
+    /// Whether `x` lies in the range.
+    pub fn contains(&self, x: f64) -> bool {
+        self.lo <= x && x <= self.hi
+    }
+
+    fn check(&self, field: &str, min: f64, max: f64) -> Result<(), ConfigError> {
+        let shown = format!("[{}, {}]", self.lo, self.hi);
+        if !(self.lo.is_finite() && self.hi.is_finite()) {
+            return Err(ConfigError::invalid(field, shown, "finite bounds"));
+        }
+        if self.lo > self.hi {
+            return Err(ConfigError::invalid(
+                field,
+                shown,
+                "a non-empty range [lo, hi] with lo <= hi",
+            ));
+        }
+        if self.lo < min || self.hi > max {
+            return Err(ConfigError::invalid(
+                field,
+                shown,
+                format!("a range inside [{min}, {max}]"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl From<[f64; 2]> for Range {
+    fn from([lo, hi]: [f64; 2]) -> Self {
+        Self { lo, hi }
+    }
+}
+
+impl From<Range> for [f64; 2] {
+    fn from(r: Range) -> Self {
+        [r.lo, r.hi]
+    }
+}
+
+/// Which preset a configuration starts from, and which contract it promises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Profile {
+    /// The paper's problem with the project's decisions.
+    Paper,
+    /// The contract of the published reference policy (306 observations, tvec action).
+    Reference,
+}
+
+/// The whole environment configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    /// The preset this configuration starts from.
+    pub profile: Profile,
+    /// Policy steps per episode before truncation (3000 = 30 s at 100 Hz).
+    pub episode_steps: u32,
+    /// Task and reference-trajectory family.
+    pub task: TaskConfig,
+    /// Action space and the chain from action to rotor command.
+    pub action: ActionConfig,
+    /// Observation layout and normalisation.
+    pub observation: ObservationConfig,
+    /// Sensor noise on the observed state.
+    pub noise: NoiseConfig,
+    /// Reward terms.
+    pub reward: RewardConfig,
+    /// Early termination.
+    pub termination: TerminationConfig,
+    /// Domain randomisation, drawn at every reset.
+    pub randomization: RandomizationConfig,
+    /// Initial-state perturbation, drawn at every reset.
+    pub initial: InitialStateConfig,
+    /// Impulse disturbances during the episode.
+    pub disturbances: DisturbanceConfig,
+    /// Nominal simulator parameters that randomisation perturbs.
+    pub sim: Params,
+}
+
+/// Tracking a random reference, or holding a point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskKind {
+    /// The paper's payload-centric sum-of-cosines family with hover windows.
+    Tracking,
+    /// Hold the (random) start point after the initial perturbation: the settling-time task.
+    Hover,
+}
+
+/// The task and its reference family (paper, "Reference Trajectory Generation").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskConfig {
+    /// Tracking or hover.
+    pub kind: TaskKind,
+    /// Per-axis amplitude A_i ranges, m.
+    pub amplitude: [Range; 3],
+    /// Per-axis frequency f_i ranges, Hz (ω_i = 2π f_i).
+    pub frequency_hz: [Range; 3],
+    /// The phases φ_i are drawn independently from this list, rad.
+    pub phases: Vec<f64>,
+    /// Hover time before the motion starts, t_s, s.
+    pub hover_start: f64,
+    /// Hover time after the motion ends, t_f − t_e, s.
+    pub hover_end: f64,
+    /// Smoothstep ramp duration Δ, s.
+    pub ramp: f64,
+    /// Cap on the nominal peak speed max_i |A_i ω_i|, m/s: larger draws are scaled down to it.
+    pub max_speed: f64,
+    /// Random offset of the whole reference (x, y, z ranges), m.
+    pub offset: [Range; 3],
+    /// Reference quirk: in the hover segments, v, a and the cable direction are reported as
+    /// zero, so the quadrotor reference equals the payload reference there. Only the
+    /// reference profile sets this (its policy saw it in training).
+    pub hover_zero_derivatives: bool,
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        Self {
+            kind: TaskKind::Tracking,
+            amplitude: [
+                Range::symmetric(2.0),
+                Range::symmetric(2.0),
+                Range::symmetric(1.0),
+            ],
+            frequency_hz: [
+                Range::symmetric(0.2),
+                Range::symmetric(0.2),
+                Range::symmetric(0.1),
+            ],
+            phases: vec![PI / 2.0, 3.0 * PI / 2.0],
+            hover_start: 5.0,
+            hover_end: 5.0,
+            ramp: 3.0,
+            max_speed: 4.0,
+            offset: [
+                Range::symmetric(3.0),
+                Range::symmetric(3.0),
+                Range::new(3.0, 6.0),
+            ],
+            hover_zero_derivatives: false,
+        }
+    }
+}
+
+/// The action space.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionKind {
+    /// The paper's 4-D CTBR: collective thrust and body rates through the simulator's rate PID.
+    Ctbr,
+    /// The reference code's 3-D world-frame thrust vector through an attitude-P / rate-PD
+    /// cascade (yaw set-point 0) and a square mixer.
+    Tvec,
+}
+
+/// How an action reaches the plant late.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DelayModel {
+    /// A pure delay drawn once per episode from `randomization.delay`, in whole substeps.
+    Clean,
+    /// The reference code's four-entry queue: a new delay from `randomization.delay` after each
+    /// pop, the head used unpopped until it is old enough (applied latency 4–30 ms).
+    ReferenceQueue,
+}
+
+/// Which state the tvec cascade's inner loops feed back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InnerLoopState {
+    /// The true state at every substep (500 Hz).
+    True,
+    /// The noisy state of the last observation, held for the whole policy step (the reference).
+    NoisyStale,
+}
+
+/// The reference code's tvec mapping and cascade (`roverfly-reference.md` §2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TvecConfig {
+    /// Lateral force F_x,y = lateral_max · tanh(a), N.
+    pub lateral_max: f64,
+    /// The dual-tanh thrust map's first level (the reference's m g), N.
+    pub thrust_low: f64,
+    /// The dual-tanh thrust map's upper level, N.
+    pub thrust_high: f64,
+    /// Attitude P gains: rate command per rad of ZYX Euler error, 1/s.
+    pub attitude_gain: [f64; 3],
+    /// Rate P gains, N·m per rad/s.
+    pub rate_kp: [f64; 3],
+    /// Rate D gains, N·m per rad/s².
+    pub rate_kd: [f64; 3],
+    /// Moment clip, N·m.
+    pub moment_limit: [f64; 3],
+    /// The mixer's square half-diagonal projection d, m (reference: 0.1524/√2).
+    pub mixer_arm: f64,
+    /// The mixer's yaw coefficient κ, m.
+    pub mixer_yaw: f64,
+}
+
+impl Default for TvecConfig {
+    fn default() -> Self {
+        Self {
+            lateral_max: 5.0,
+            thrust_low: 8.19135,
+            thrust_high: 15.0,
+            attitude_gain: [8.0, 8.0, 3.0],
+            rate_kp: [0.15, 0.15, 0.05],
+            rate_kd: [1e-4, 1e-4, 0.0],
+            moment_limit: [2.0, 2.0, 1.0],
+            mixer_arm: 0.1524 / std::f64::consts::SQRT_2,
+            mixer_yaw: 0.025,
+        }
+    }
+}
+
+/// Action space and actuation contract.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActionConfig {
+    /// CTBR (4-D) or tvec (3-D).
+    pub kind: ActionKind,
+    /// Cut-off of a 2nd-order Butterworth low-pass on the action at the policy rate, Hz; none
+    /// when absent. The filtered action drives the plant and is the observed previous action.
+    pub filter_cutoff_hz: Option<f64>,
+    /// Delay model.
+    pub delay: DelayModel,
+    /// State fed back by the tvec cascade (ignored for CTBR, whose rate PID runs on the true
+    /// state at 500 Hz).
+    pub inner_loop_state: InnerLoopState,
+    /// Per-rotor thrust at reset, N; absent: the hover thrust of the episode's total mass.
+    pub initial_rotor_thrust: Option<f64>,
+    /// The tvec mapping and cascade.
+    pub tvec: TvecConfig,
+}
+
+impl Default for ActionConfig {
+    fn default() -> Self {
+        Self {
+            kind: ActionKind::Ctbr,
+            filter_cutoff_hz: None,
+            delay: DelayModel::Clean,
+            inner_loop_state: InnerLoopState::True,
+            initial_rotor_thrust: None,
+            tvec: TvecConfig::default(),
+        }
+    }
+}
+
+impl ActionConfig {
+    /// Entries in the action vector.
+    pub fn dim(&self) -> usize {
+        match self.kind {
+            ActionKind::Ctbr => 4,
+            ActionKind::Tvec => 3,
+        }
+    }
+}
+
+/// Observation layout options and normalisation constants.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObservationConfig {
+    /// History length H: past states, references and actions.
+    pub history: usize,
+    /// Preview length F: future reference points.
+    pub preview: usize,
+    /// x_Q is divided by this, m.
+    pub quad_position_scale: f64,
+    /// x_P is divided by this, m.
+    pub payload_position_scale: f64,
+    /// v_Q is divided by this, m/s.
+    pub quad_velocity_scale: f64,
+    /// v_P is divided by this, m/s.
+    pub payload_velocity_scale: f64,
+    /// Ω is divided by this, rad/s.
+    pub body_rate_scale: f64,
+    /// Steps by which the reference used for errors, reward and termination lags the
+    /// observation time (reference profile: 1).
+    pub reference_lag: u32,
+    /// The preview starts at the current reference point (reference) instead of the next one.
+    pub preview_from_current: bool,
+    /// Reference quirk: the quadrotor preview uses x_P^d − q^d (no cable length).
+    pub preview_quad_omits_length: bool,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self {
+            history: 5,
+            preview: 10,
+            quad_position_scale: 3.0,
+            payload_position_scale: 3.0,
+            quad_velocity_scale: 5.0,
+            payload_velocity_scale: 5.0,
+            body_rate_scale: 1.0,
+            reference_lag: 0,
+            preview_from_current: false,
+            preview_quad_omits_length: false,
+        }
+    }
+}
+
+/// Largest history length accepted.
+pub const MAX_HISTORY: usize = 64;
+/// Largest preview length accepted.
+pub const MAX_PREVIEW: usize = 100;
+
+/// Zero-mean Gaussian noise with standard deviation `sigma`, clipped to ±`clip`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClippedGaussian {
+    /// Standard deviation.
+    pub sigma: f64,
+    /// Clip bound (absolute).
+    pub clip: f64,
+}
+
+/// Sensor noise (paper, "Observation"): per component, drawn at every observation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseConfig {
+    /// Noise on or off.
+    pub enabled: bool,
+    /// Positions x_Q, x_P, m.
+    pub position: ClippedGaussian,
+    /// Velocities v_Q, v_P, m/s.
+    pub velocity: ClippedGaussian,
+    /// ZYX Euler angles, before the rotation is rebuilt, rad.
+    pub attitude: ClippedGaussian,
+    /// Body rates, rad/s.
+    pub body_rate: ClippedGaussian,
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            position: ClippedGaussian {
+                sigma: 0.01,
+                clip: 0.0025,
+            },
+            velocity: ClippedGaussian {
+                sigma: 0.02,
+                clip: 0.005,
+            },
+            attitude: ClippedGaussian {
+                sigma: PI / 60.0,
+                clip: PI / 120.0,
+            },
+            body_rate: ClippedGaussian {
+                sigma: PI / 30.0,
+                clip: PI / 60.0,
+            },
+        }
+    }
+}
+
+/// How the reward terms combine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardGrouping {
+    /// r_xP (1 + r_ψ + r_Ω + r_q̇) + r_a + r_Δa.
+    Paper,
+    /// (r_xP + r_ψ)(1 + r_Ω + r_q̇) + r_a + r_Δa (the reference code).
+    Reference,
+}
+
+/// Which end of the action-change window weighs most in the Δa term.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionRateWeighting {
+    /// The newest change weighs most (weights exp(−linspace(0, 1, n)) from newest to oldest).
+    NewestFirst,
+    /// The oldest change weighs most (the reference code).
+    OldestFirst,
+}
+
+/// One value per reward term.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardTermValues {
+    /// Payload position error term.
+    pub payload_position: f64,
+    /// Yaw term.
+    pub yaw: f64,
+    /// Body-rate term.
+    pub body_rate: f64,
+    /// Cable-rate term (‖v_Q − v_P‖ / l).
+    pub cable_rate: f64,
+    /// Action magnitude term.
+    pub action: f64,
+    /// Action change term.
+    pub action_rate: f64,
+}
+
+/// Reward weights and scales (paper, "Reward structure"; defaults from the reference code).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// How the terms combine.
+    pub grouping: RewardGrouping,
+    /// Weights w_k.
+    pub weights: RewardTermValues,
+    /// Divide the weights by their sum (the reference: 2.1).
+    pub normalise_weights: bool,
+    /// Scales α_k in w_k exp(−α_k e_k).
+    pub scales: RewardTermValues,
+    /// Weighting of the action-change window.
+    pub action_rate_weighting: ActionRateWeighting,
+    /// Number of action changes in the Δa term.
+    pub action_rate_window: usize,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self {
+            grouping: RewardGrouping::Paper,
+            weights: RewardTermValues {
+                payload_position: 1.0,
+                yaw: 0.25,
+                body_rate: 0.25,
+                cable_rate: 0.1,
+                action: 0.25,
+                action_rate: 0.25,
+            },
+            normalise_weights: true,
+            scales: RewardTermValues {
+                payload_position: 10.0,
+                yaw: 4.0 / PI,
+                body_rate: 4.0,
+                cable_rate: 2.5,
+                action: 2.0,
+                action_rate: 10.0,
+            },
+            action_rate_weighting: ActionRateWeighting::NewestFirst,
+            action_rate_window: 5,
+        }
+    }
+}
+
+/// Early-termination thresholds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TerminationConfig {
+    /// Payload position error bound, m (terminates when exceeded).
+    pub max_payload_position_error: f64,
+    /// Payload velocity error bound, m/s.
+    pub max_payload_velocity_error: f64,
+    /// Bound on |roll|, |pitch| and |yaw| (ZYX), rad.
+    pub max_euler_angle: f64,
+    /// Terminate on quadrotor ground contact.
+    pub ground_contact: bool,
+    /// Only count ground contact inside this time window, s (the reference: [5, 35]).
+    pub ground_contact_window: Option<Range>,
+}
+
+impl Default for TerminationConfig {
+    fn default() -> Self {
+        Self {
+            max_payload_position_error: 0.5,
+            max_payload_velocity_error: 2.0,
+            max_euler_angle: PI / 2.0,
+            ground_contact: true,
+            ground_contact_window: None,
+        }
+    }
+}
+
+/// Domain-randomisation ranges (paper, "Domain Randomization"); every draw comes from the
+/// environment's own seeded generator. All of them act on the physics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomizationConfig {
+    /// Quadrotor mass multiplier.
+    pub quad_mass_scale: Range,
+    /// Per-axis principal-inertia multiplier.
+    pub inertia_scale: Range,
+    /// Centre-of-mass offset per body axis, m.
+    pub com_offset: Range,
+    /// Tilt of the principal inertia frame about a random axis, degrees.
+    pub inertia_tilt_deg: Range,
+    /// Per-rotor thrust-gain multiplier.
+    pub thrust_gain_scale: Range,
+    /// Per-rotor yaw-coefficient multiplier.
+    pub yaw_coeff_scale: Range,
+    /// Rotor rise time constant, s.
+    pub tau_up: Range,
+    /// Rotor fall time constant, s.
+    pub tau_down: Range,
+    /// Input delay, s.
+    pub delay: Range,
+    /// Payload mass, kg (0: no payload).
+    pub payload_mass: Range,
+    /// Cable length, m (0: no payload).
+    pub cable_length: Range,
+    /// Re-draw the near-ground push direction from the upper hemisphere every policy step
+    /// (the push itself is `sim.aero.ground_effect`).
+    pub ground_push_direction: bool,
+}
+
+impl Default for RandomizationConfig {
+    fn default() -> Self {
+        Self {
+            quad_mass_scale: Range::new(0.9, 1.1),
+            inertia_scale: Range::new(0.9, 1.1),
+            com_offset: Range::symmetric(0.025),
+            inertia_tilt_deg: Range::new(0.0, 5.0),
+            thrust_gain_scale: Range::new(0.9, 1.1),
+            yaw_coeff_scale: Range::new(0.9, 1.1),
+            tau_up: Range::new(0.2164 * 0.05, 0.2164 * 0.2),
+            tau_down: Range::new(0.1644 * 0.05, 0.1644 * 0.2),
+            delay: Range::new(0.010, 0.030),
+            payload_mass: Range::new(0.0, 0.2),
+            cable_length: Range::new(0.0, 1.0),
+            ground_push_direction: true,
+        }
+    }
+}
+
+impl RandomizationConfig {
+    /// No randomisation: every range fixed at the nominal value of `sim` (delay and payload
+    /// from `sim` too).
+    pub fn nominal(sim: &Params) -> Self {
+        Self {
+            quad_mass_scale: Range::fixed(1.0),
+            inertia_scale: Range::fixed(1.0),
+            com_offset: Range::fixed(0.0),
+            inertia_tilt_deg: Range::fixed(0.0),
+            thrust_gain_scale: Range::fixed(1.0),
+            yaw_coeff_scale: Range::fixed(1.0),
+            tau_up: Range::fixed(sim.rotors.tau_up),
+            tau_down: Range::fixed(sim.rotors.tau_down),
+            delay: Range::fixed(sim.actuation.delay),
+            payload_mass: Range::fixed(sim.payload.mass),
+            cable_length: Range::fixed(sim.payload.cable_length),
+            ground_push_direction: false,
+        }
+    }
+}
+
+/// The initial-state perturbation (paper, "Hover Stabilization"; reference §5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InitialStateConfig {
+    /// Payload position offset from the reference start, per axis U(±h), m.
+    pub position: f64,
+    /// Common velocity of quadrotor and payload, per axis U(±h), m/s.
+    pub velocity: f64,
+    /// Quadrotor ZYX Euler angles, each U(±h), rad.
+    pub attitude: f64,
+    /// Body rates, each U(±h), rad/s.
+    pub body_rate: f64,
+    /// Largest tilt of the cable from vertical, rad (the reference: π/6; the paper's hover
+    /// protocol: 0).
+    pub cable_tilt: f64,
+    /// Largest slack: the quadrotor starts l − U(0, h) from the payload, m.
+    pub cable_slack: f64,
+}
+
+impl Default for InitialStateConfig {
+    fn default() -> Self {
+        Self {
+            position: 0.1,
+            velocity: 0.1,
+            attitude: PI / 12.0,
+            body_rate: PI / 12.0,
+            cable_tilt: PI / 6.0,
+            cable_slack: 0.01,
+        }
+    }
+}
+
+/// Impulse disturbances on the quadrotor (paper ranges by default; off for training, as in the
+/// paper's domain randomisation, and on for the disturbance evaluation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DisturbanceConfig {
+    /// Impulses on or off.
+    pub enabled: bool,
+    /// World force per axis U(±h), N.
+    pub force: f64,
+    /// Body torque per axis U(±h), N·m.
+    pub torque: f64,
+    /// Duration of each impulse, s.
+    pub duration: Range,
+    /// Quiet time after each impulse, s.
+    pub rest: f64,
+}
+
+impl Default for DisturbanceConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            force: 0.5,
+            torque: 0.005,
+            duration: Range::new(0.0, 0.5),
+            rest: 1.0,
+        }
+    }
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+impl EnvConfig {
+    /// The paper's problem (the default).
+    pub fn paper() -> Self {
+        Self {
+            profile: Profile::Paper,
+            episode_steps: 3000,
+            task: TaskConfig::default(),
+            action: ActionConfig::default(),
+            observation: ObservationConfig::default(),
+            noise: NoiseConfig::default(),
+            reward: RewardConfig::default(),
+            termination: TerminationConfig::default(),
+            randomization: RandomizationConfig::default(),
+            initial: InitialStateConfig::default(),
+            disturbances: DisturbanceConfig::default(),
+            sim: Params::default(),
+        }
+    }
+
+    /// What the published reference policy was trained on (`roverfly-reference.md` §2–§6).
+    pub fn reference() -> Self {
+        let mut sim = Params::default();
+        sim.rotors.lag_discretisation = LagDiscretisation::BackwardEuler;
+        // MuJoCo's rope limit impacts like a critically damped 50 rad/s spring.
+        sim.cable.natural_frequency = 50.0;
+        let termination = TerminationConfig {
+            ground_contact_window: Some(Range::new(5.0, 35.0)),
+            ..TerminationConfig::default()
+        };
+        Self {
+            profile: Profile::Reference,
+            episode_steps: 3000,
+            task: TaskConfig {
+                hover_zero_derivatives: true,
+                ..TaskConfig::default()
+            },
+            action: ActionConfig {
+                kind: ActionKind::Tvec,
+                filter_cutoff_hz: Some(5.0),
+                delay: DelayModel::ReferenceQueue,
+                inner_loop_state: InnerLoopState::NoisyStale,
+                initial_rotor_thrust: Some(2.3),
+                tvec: TvecConfig::default(),
+            },
+            observation: ObservationConfig {
+                history: 5,
+                preview: 5,
+                reference_lag: 1,
+                preview_from_current: true,
+                preview_quad_omits_length: true,
+                ..ObservationConfig::default()
+            },
+            noise: NoiseConfig::default(),
+            reward: RewardConfig {
+                grouping: RewardGrouping::Reference,
+                action_rate_weighting: ActionRateWeighting::OldestFirst,
+                ..RewardConfig::default()
+            },
+            termination,
+            randomization: RandomizationConfig {
+                ground_push_direction: false,
+                ..RandomizationConfig::default()
+            },
+            initial: InitialStateConfig::default(),
+            disturbances: DisturbanceConfig::default(),
+            sim: Params {
+                aero: crate::sim::AeroParams {
+                    ground_effect: crate::sim::GroundEffect::Off,
+                    ..crate::sim::AeroParams::default()
+                },
+                ..sim
+            },
+        }
+    }
+
+    /// The preset named by `profile`.
+    pub fn preset(profile: Profile) -> Self {
+        match profile {
+            Profile::Paper => Self::paper(),
+            Profile::Reference => Self::reference(),
+        }
+    }
+
+    /// Loads a TOML document over the preset it names (paper when it names none), applies the
+    /// `key=value` overrides, and validates the result.
+    pub fn from_table_with_overrides(
+        mut table: toml::Table,
+        overrides: &[String],
+    ) -> Result<Self, ConfigError> {
+        for spec in overrides {
+            config::apply_override(&mut table, spec)?;
+        }
+        let profile = match table.get("profile") {
+            None => Profile::Paper,
+            Some(v) => match v.as_str() {
+                Some("paper") => Profile::Paper,
+                Some("reference") => Profile::Reference,
+                _ => {
+                    return Err(ConfigError::invalid(
+                        "profile",
+                        v,
+                        "\"paper\" or \"reference\"",
+                    ))
+                }
+            },
+        };
+        let mut base = config::to_table(&Self::preset(profile))?;
+        config::merge(&mut base, table);
+        let cfg: Self = config::from_table(base)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Parses and validates a TOML document (see [`EnvConfig::from_table_with_overrides`]).
+    pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
+        Self::from_table_with_overrides(config::parse_table(text)?, &[])
+    }
+
+    /// Reads, parses and validates a TOML file.
+    pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        Self::from_table_with_overrides(config::read_table(path.as_ref())?, &[])
+    }
+
+    /// The policy step, s.
+    pub fn policy_dt(&self) -> f64 {
+        self.sim.integrator.dt * f64::from(self.sim.integrator.substeps)
+    }
+
+    /// The episode horizon t_f, s.
+    pub fn horizon(&self) -> f64 {
+        f64::from(self.episode_steps) * self.policy_dt()
+    }
+
+    /// Refuses values outside physical sense, naming the field and the allowed range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.sim.validate()?;
+        let positive = |field: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::invalid(field, v, "a finite value > 0"))
+            }
+        };
+        let non_negative = |field: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::invalid(field, v, "a finite value >= 0"))
+            }
+        };
+        if !(1..=1_000_000).contains(&self.episode_steps) {
+            return Err(ConfigError::invalid(
+                "episode_steps",
+                self.episode_steps,
+                "1..=1000000",
+            ));
+        }
+
+        let t = &self.task;
+        for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+            t.amplitude[i].check(&format!("task.amplitude.{axis}"), -100.0, 100.0)?;
+            t.frequency_hz[i].check(&format!("task.frequency_hz.{axis}"), -10.0, 10.0)?;
+            t.offset[i].check(&format!("task.offset.{axis}"), -1e4, 1e4)?;
+        }
+        if t.phases.is_empty() || t.phases.iter().any(|p| !p.is_finite()) {
+            return Err(ConfigError::invalid(
+                "task.phases",
+                format!("{:?}", t.phases),
+                "a non-empty list of finite angles",
+            ));
+        }
+        non_negative("task.hover_start", t.hover_start)?;
+        non_negative("task.hover_end", t.hover_end)?;
+        positive("task.ramp", t.ramp)?;
+        positive("task.max_speed", t.max_speed)?;
+
+        let a = &self.action;
+        if let Some(fc) = a.filter_cutoff_hz {
+            let nyquist = 0.5 / self.policy_dt();
+            if !(fc.is_finite() && fc > 0.0 && fc < nyquist) {
+                return Err(ConfigError::invalid(
+                    "action.filter_cutoff_hz",
+                    fc,
+                    format!("0 < f < {nyquist} Hz (the policy rate's Nyquist frequency)"),
+                ));
+            }
+        }
+        if let Some(f) = a.initial_rotor_thrust {
+            if !(f.is_finite() && (0.0..=self.sim.rotors.max_thrust).contains(&f)) {
+                return Err(ConfigError::invalid(
+                    "action.initial_rotor_thrust",
+                    f,
+                    format!("0..={} N (rotors.max_thrust)", self.sim.rotors.max_thrust),
+                ));
+            }
+        }
+        let tv = &a.tvec;
+        positive("action.tvec.lateral_max", tv.lateral_max)?;
+        positive("action.tvec.thrust_low", tv.thrust_low)?;
+        positive("action.tvec.thrust_high", tv.thrust_high)?;
+        positive("action.tvec.mixer_arm", tv.mixer_arm)?;
+        positive("action.tvec.mixer_yaw", tv.mixer_yaw)?;
+        for (name, v) in [
+            ("attitude_gain", tv.attitude_gain),
+            ("rate_kp", tv.rate_kp),
+            ("rate_kd", tv.rate_kd),
+            ("moment_limit", tv.moment_limit),
+        ] {
+            for x in v {
+                non_negative(&format!("action.tvec.{name}"), x)?;
+            }
+        }
+
+        let o = &self.observation;
+        if o.history > MAX_HISTORY {
+            return Err(ConfigError::invalid(
+                "observation.history",
+                o.history,
+                format!("0..={MAX_HISTORY}"),
+            ));
+        }
+        if !(1..=MAX_PREVIEW).contains(&o.preview) {
+            return Err(ConfigError::invalid(
+                "observation.preview",
+                o.preview,
+                format!("1..={MAX_PREVIEW}"),
+            ));
+        }
+        positive("observation.quad_position_scale", o.quad_position_scale)?;
+        positive(
+            "observation.payload_position_scale",
+            o.payload_position_scale,
+        )?;
+        positive("observation.quad_velocity_scale", o.quad_velocity_scale)?;
+        positive(
+            "observation.payload_velocity_scale",
+            o.payload_velocity_scale,
+        )?;
+        positive("observation.body_rate_scale", o.body_rate_scale)?;
+        if o.reference_lag > 10 {
+            return Err(ConfigError::invalid(
+                "observation.reference_lag",
+                o.reference_lag,
+                "0..=10",
+            ));
+        }
+
+        let n = &self.noise;
+        for (name, g) in [
+            ("position", n.position),
+            ("velocity", n.velocity),
+            ("attitude", n.attitude),
+            ("body_rate", n.body_rate),
+        ] {
+            non_negative(&format!("noise.{name}.sigma"), g.sigma)?;
+            non_negative(&format!("noise.{name}.clip"), g.clip)?;
+        }
+
+        let r = &self.reward;
+        for (name, w, s) in reward_term_pairs(&r.weights, &r.scales) {
+            non_negative(&format!("reward.weights.{name}"), w)?;
+            non_negative(&format!("reward.scales.{name}"), s)?;
+        }
+        if r.normalise_weights && reward_weight_sum(&r.weights) <= 0.0 {
+            return Err(ConfigError::invalid(
+                "reward.weights",
+                "all zero",
+                "at least one positive weight when normalise_weights is on",
+            ));
+        }
+        if !(1..=MAX_HISTORY).contains(&r.action_rate_window) {
+            return Err(ConfigError::invalid(
+                "reward.action_rate_window",
+                r.action_rate_window,
+                format!("1..={MAX_HISTORY}"),
+            ));
+        }
+
+        let tm = &self.termination;
+        positive(
+            "termination.max_payload_position_error",
+            tm.max_payload_position_error,
+        )?;
+        positive(
+            "termination.max_payload_velocity_error",
+            tm.max_payload_velocity_error,
+        )?;
+        positive("termination.max_euler_angle", tm.max_euler_angle)?;
+        if let Some(w) = tm.ground_contact_window {
+            w.check("termination.ground_contact_window", 0.0, f64::MAX)?;
+        }
+
+        let d = &self.randomization;
+        d.quad_mass_scale
+            .check("randomization.quad_mass_scale", 0.1, 10.0)?;
+        d.inertia_scale
+            .check("randomization.inertia_scale", 0.1, 10.0)?;
+        d.com_offset.check("randomization.com_offset", -0.2, 0.2)?;
+        d.inertia_tilt_deg
+            .check("randomization.inertia_tilt_deg", 0.0, 180.0)?;
+        d.thrust_gain_scale
+            .check("randomization.thrust_gain_scale", 0.1, 10.0)?;
+        d.yaw_coeff_scale
+            .check("randomization.yaw_coeff_scale", 0.0, 10.0)?;
+        d.tau_up.check("randomization.tau_up", 0.0, 1.0)?;
+        d.tau_down.check("randomization.tau_down", 0.0, 1.0)?;
+        d.delay.check("randomization.delay", 0.0, 1.0)?;
+        d.payload_mass
+            .check("randomization.payload_mass", 0.0, 10.0)?;
+        d.cable_length
+            .check("randomization.cable_length", 0.0, 10.0)?;
+
+        let i = &self.initial;
+        non_negative("initial.position", i.position)?;
+        non_negative("initial.velocity", i.velocity)?;
+        non_negative("initial.attitude", i.attitude)?;
+        non_negative("initial.body_rate", i.body_rate)?;
+        if !(i.cable_tilt.is_finite() && (0.0..=PI).contains(&i.cable_tilt)) {
+            return Err(ConfigError::invalid(
+                "initial.cable_tilt",
+                i.cable_tilt,
+                "0..=π rad",
+            ));
+        }
+        non_negative("initial.cable_slack", i.cable_slack)?;
+
+        let ds = &self.disturbances;
+        non_negative("disturbances.force", ds.force)?;
+        non_negative("disturbances.torque", ds.torque)?;
+        ds.duration.check("disturbances.duration", 0.0, 1e3)?;
+        non_negative("disturbances.rest", ds.rest)?;
+
+        if self.profile == Profile::Reference {
+            self.check_reference_contract()?;
+        }
+        Ok(())
+    }
+
+    /// The reference profile promises the published policy's contract; a configuration that
+    /// names it must keep the fields that contract fixes.
+    fn check_reference_contract(&self) -> Result<(), ConfigError> {
+        let want = Self::reference();
+        let mismatch = |field: &str, got: String, expected: String| {
+            Err(ConfigError::invalid(
+                field,
+                got,
+                format!(
+                    "{expected} under profile = \"reference\" (the published policy's 306-entry \
+                     contract); use profile = \"paper\" to change it"
+                ),
+            ))
+        };
+        let o = &self.observation;
+        let w = &want.observation;
+        if o.history != w.history {
+            return mismatch("observation.history", o.history.to_string(), "5".into());
+        }
+        if o.preview != w.preview {
+            return mismatch("observation.preview", o.preview.to_string(), "5".into());
+        }
+        if self.action.kind != ActionKind::Tvec {
+            return mismatch(
+                "action.kind",
+                format!("{:?}", self.action.kind),
+                "tvec".into(),
+            );
+        }
+        for (field, got, exp) in [
+            (
+                "observation.quad_position_scale",
+                o.quad_position_scale,
+                w.quad_position_scale,
+            ),
+            (
+                "observation.payload_position_scale",
+                o.payload_position_scale,
+                w.payload_position_scale,
+            ),
+            (
+                "observation.quad_velocity_scale",
+                o.quad_velocity_scale,
+                w.quad_velocity_scale,
+            ),
+            (
+                "observation.payload_velocity_scale",
+                o.payload_velocity_scale,
+                w.payload_velocity_scale,
+            ),
+            (
+                "observation.body_rate_scale",
+                o.body_rate_scale,
+                w.body_rate_scale,
+            ),
+        ] {
+            if got != exp {
+                return mismatch(field, got.to_string(), exp.to_string());
+            }
+        }
+        if o.reference_lag != w.reference_lag {
+            return mismatch(
+                "observation.reference_lag",
+                o.reference_lag.to_string(),
+                "1".into(),
+            );
+        }
+        if o.preview_from_current != w.preview_from_current
+            || o.preview_quad_omits_length != w.preview_quad_omits_length
+        {
+            return mismatch(
+                "observation.preview_from_current / preview_quad_omits_length",
+                format!(
+                    "{} / {}",
+                    o.preview_from_current, o.preview_quad_omits_length
+                ),
+                "true / true".into(),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// (name, weight, scale) for every reward term, in a fixed order.
+pub(crate) fn reward_term_pairs(
+    w: &RewardTermValues,
+    s: &RewardTermValues,
+) -> [(&'static str, f64, f64); 6] {
+    [
+        ("payload_position", w.payload_position, s.payload_position),
+        ("yaw", w.yaw, s.yaw),
+        ("body_rate", w.body_rate, s.body_rate),
+        ("cable_rate", w.cable_rate, s.cable_rate),
+        ("action", w.action, s.action),
+        ("action_rate", w.action_rate, s.action_rate),
+    ]
+}
+
+/// The sum of the weights (the reference's normaliser, 2.1).
+pub(crate) fn reward_weight_sum(w: &RewardTermValues) -> f64 {
+    w.payload_position + w.yaw + w.body_rate + w.cable_rate + w.action + w.action_rate
+}

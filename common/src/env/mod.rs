@@ -1,0 +1,933 @@
+//! The RoVerFly learning problem on top of [`crate::sim`]: tasks and reference trajectories,
+//! the observation, sensor noise, reward, termination and truncation, domain randomisation,
+//! and a vectorised batch of environments.
+//!
+//! * `config.rs` ([`EnvConfig`]): every constant, the paper and reference presets, validation.
+//! * `reference.rs` ([`Trajectory`]): the payload-centric reference family, exact derivatives.
+//! * `observation.rs` ([`ObsLayout`]): the observation's named blocks and offsets.
+//! * `action.rs`: clip, Butterworth filter, delay models, the reference tvec cascade.
+//! * `randomization.rs` ([`Episode`]): per-reset draws.
+//! * [`Env`] (this file): one environment; [`VecEnv`]: a batch with auto-reset.
+//!
+//! Timing. Observation `n` is taken after `n` policy steps, at t_n = n·Δt. The reference used
+//! for its errors, for the reward of the step that led to it, and for termination is the point
+//! at index `c = n − observation.reference_lag` (the reference profile lags by one step, like the
+//! code its policy was trained in); the preview covers `c + 1 … c + F` (or `c … c + F − 1` with
+//! `preview_from_current`). Reward and termination use the true state; the observation the
+//! noisy one.
+
+mod action;
+mod config;
+mod observation;
+mod randomization;
+mod reference;
+mod vec_env;
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use nalgebra::{Rotation3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+pub use action::{
+    dual_tanh, euler_zyx, tvec_force, ActionVec, Butterworth, ReferenceQueue, TvecController,
+    MAX_ACTION_DIM,
+};
+pub use config::{
+    ActionConfig, ActionKind, ActionRateWeighting, ClippedGaussian, DelayModel, DisturbanceConfig,
+    EnvConfig, InitialStateConfig, InnerLoopState, NoiseConfig, ObservationConfig, Profile,
+    RandomizationConfig, Range, RewardConfig, RewardGrouping, RewardTermValues, TaskConfig,
+    TaskKind, TerminationConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
+};
+pub use observation::{ObsBlock, ObsLayout, ERROR_DIM, REFERENCE_ROW_DIM, STATE_DIM};
+pub use randomization::{sample_episode, Episode, EpisodeOverrides};
+pub use reference::{cable_direction, held_out_set, PayloadReference, ReferencePoint, Trajectory};
+pub use vec_env::{FinishedEpisode, VecEnv};
+
+use crate::error::{ConfigError, EnvError};
+use crate::sim::{ctbr_thrust_action, Command, Impulse, Mixer, Simulator};
+use action::ActionDelay;
+
+/// Why an episode ended early.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TerminationCause {
+    /// The quadrotor touched the floor.
+    GroundContact,
+    /// ‖x_P − x_P^d‖ exceeded its bound.
+    PayloadPositionError,
+    /// ‖v_P − v_P^d‖ exceeded its bound.
+    PayloadVelocityError,
+    /// A ZYX Euler angle exceeded its bound.
+    Attitude,
+    /// The simulator produced a non-finite state (the message is in [`EpisodeStats::fault`]).
+    NumericalFault,
+}
+
+impl TerminationCause {
+    /// Every cause, in a fixed order (for counters).
+    pub const ALL: [Self; 5] = [
+        Self::GroundContact,
+        Self::PayloadPositionError,
+        Self::PayloadVelocityError,
+        Self::Attitude,
+        Self::NumericalFault,
+    ];
+
+    /// A stable snake_case name, for metrics.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::GroundContact => "ground_contact",
+            Self::PayloadPositionError => "payload_position_error",
+            Self::PayloadVelocityError => "payload_velocity_error",
+            Self::Attitude => "attitude",
+            Self::NumericalFault => "numerical_fault",
+        }
+    }
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeEnd {
+    /// A failure; no bootstrap.
+    Terminated(TerminationCause),
+    /// The time limit; the learner bootstraps from the final observation.
+    Truncated,
+}
+
+/// Summary of a finished episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStats {
+    /// Sum of rewards.
+    pub episode_return: f64,
+    /// Policy steps.
+    pub length: u32,
+    /// Payload RMSE sqrt(mean ‖x_P − x_P^d‖²) over the episode's steps, m.
+    pub payload_rmse: f64,
+    /// Per-axis payload RMSE, m.
+    pub payload_rmse_axes: [f64; 3],
+    /// How it ended.
+    pub end: EpisodeEnd,
+    /// Mean of each reward term over the episode.
+    pub reward_terms: RewardTermValues,
+    /// Effective payload mass of the episode, kg.
+    pub payload_mass: f64,
+    /// Effective cable length of the episode, m.
+    pub cable_length: f64,
+    /// The simulator's message when the episode ended on a numerical fault.
+    pub fault: Option<String>,
+}
+
+/// The result of one step of one environment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutcome {
+    /// Reward of the step.
+    pub reward: f64,
+    /// Each weighted reward term of the step.
+    pub terms: RewardTermValues,
+    /// Set when the episode failed.
+    pub terminated: Option<TerminationCause>,
+    /// The time limit was reached (never together with `terminated`).
+    pub truncated: bool,
+    /// The episode's summary, when it ended with this step.
+    pub finished: Option<EpisodeStats>,
+}
+
+/// The state as the sensors report it (noise applied).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Measured {
+    x_q: Vector3<f64>,
+    rot: Rotation3<f64>,
+    x_p: Vector3<f64>,
+    v_q: Vector3<f64>,
+    omega: Vector3<f64>,
+    v_p: Vector3<f64>,
+}
+
+/// A window of reference points by step index, filled on demand.
+#[derive(Debug, Clone, Default)]
+struct ReferenceWindow {
+    first: i64,
+    points: VecDeque<ReferencePoint>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Accumulator {
+    ret: f64,
+    sq: [f64; 3],
+    terms: [f64; 6],
+}
+
+/// One environment: a randomised quadrotor–payload episode at a time, stepped by the policy.
+///
+/// ```
+/// use std::sync::Arc;
+/// use roverfly_common::env::{Env, EnvConfig};
+///
+/// let cfg = Arc::new(EnvConfig::paper());
+/// let mut env = Env::new(cfg, 42, 0)?;
+/// let mut obs = vec![0.0f32; env.obs_dim()];
+/// env.reset(&mut obs)?;
+/// let hover = env.hover_action();
+/// let out = env.step(&hover, &mut obs)?;
+/// assert!(out.reward > 0.0 && out.terminated.is_none());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Env {
+    cfg: Arc<EnvConfig>,
+    layout: ObsLayout,
+    rng: ChaCha8Rng,
+    nominal_mixer: Mixer,
+    sim: Simulator,
+    episode: Episode,
+    tvec: TvecController,
+    filter: Option<Butterworth>,
+    delay: ActionDelay,
+    refs: ReferenceWindow,
+    step: u32,
+    history: Vec<f32>,
+    history_head: usize,
+    raw_actions: VecDeque<ActionVec>,
+    applied: ActionVec,
+    initial_action: ActionVec,
+    measured: Measured,
+    next_impulse_tick: u64,
+    contact: bool,
+    acc: Accumulator,
+    weights: RewardTermValues,
+    action_rate_weights: Vec<f64>,
+    row_dim: usize,
+}
+
+impl Env {
+    /// An environment for `cfg` whose generator is stream `stream` of `seed`: environment `i`
+    /// of a batch uses stream `i`, so its episodes do not depend on the batch size or on how
+    /// the batch is split over threads. Draws the first episode.
+    pub fn new(cfg: Arc<EnvConfig>, seed: u64, stream: u64) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        let a = cfg.action.dim();
+        let layout = ObsLayout::new(cfg.observation.history, cfg.observation.preview, a);
+        let nominal_mixer = Mixer::from_params(&cfg.sim)?;
+        let episode = sample_episode(&cfg, &EpisodeOverrides::default(), &mut rng);
+        let sim = Simulator::with_mixer(episode.params.clone(), nominal_mixer.clone())
+            .map_err(ConfigError::Sim)?;
+        let tvec = TvecController::new(
+            &cfg.action.tvec,
+            cfg.sim.rotors.max_thrust,
+            cfg.sim.integrator.dt,
+        )?;
+        let filter = cfg
+            .action
+            .filter_cutoff_hz
+            .map(|fc| Butterworth::new(fc, 1.0 / cfg.policy_dt()));
+        let delay = ActionDelay::new(
+            cfg.action.delay,
+            cfg.randomization.delay,
+            cfg.sim.integrator.dt,
+        );
+        let r = &cfg.reward;
+        let norm = if r.normalise_weights {
+            config::reward_weight_sum(&r.weights)
+        } else {
+            1.0
+        };
+        let w = &r.weights;
+        let weights = RewardTermValues {
+            payload_position: w.payload_position / norm,
+            yaw: w.yaw / norm,
+            body_rate: w.body_rate / norm,
+            cable_rate: w.cable_rate / norm,
+            action: w.action / norm,
+            action_rate: w.action_rate / norm,
+        };
+        let n = r.action_rate_window;
+        // exp(−linspace(0, 1, n)), oldest change first in the window.
+        let mut action_rate_weights: Vec<f64> = (0..n)
+            .map(|i| {
+                let x = if n > 1 {
+                    i as f64 / (n - 1) as f64
+                } else {
+                    0.0
+                };
+                (-x).exp()
+            })
+            .collect();
+        if r.action_rate_weighting == ActionRateWeighting::NewestFirst {
+            action_rate_weights.reverse();
+        }
+        let row_dim = STATE_DIM + REFERENCE_ROW_DIM + a;
+        let h = cfg.observation.history;
+        let mut env = Self {
+            layout,
+            rng,
+            nominal_mixer,
+            sim,
+            episode,
+            tvec,
+            filter,
+            delay,
+            refs: ReferenceWindow::default(),
+            step: 0,
+            history: vec![0.0; h * row_dim],
+            history_head: 0,
+            raw_actions: VecDeque::with_capacity(n + 1),
+            applied: [0.0; MAX_ACTION_DIM],
+            initial_action: [0.0; MAX_ACTION_DIM],
+            measured: Measured {
+                x_q: Vector3::zeros(),
+                rot: Rotation3::identity(),
+                x_p: Vector3::zeros(),
+                v_q: Vector3::zeros(),
+                omega: Vector3::zeros(),
+                v_p: Vector3::zeros(),
+            },
+            next_impulse_tick: 0,
+            contact: false,
+            acc: Accumulator::default(),
+            weights,
+            action_rate_weights,
+            row_dim,
+            cfg,
+        };
+        env.begin_episode_state();
+        Ok(env)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    /// The observation layout.
+    pub fn layout(&self) -> &ObsLayout {
+        &self.layout
+    }
+
+    /// Observation entries.
+    pub fn obs_dim(&self) -> usize {
+        self.layout.dim
+    }
+
+    /// Action entries.
+    pub fn action_dim(&self) -> usize {
+        self.layout.action_dim
+    }
+
+    /// The current episode's draws.
+    pub fn episode(&self) -> &Episode {
+        &self.episode
+    }
+
+    /// The simulator (read-only: the true state, rotor thrusts, cable).
+    pub fn sim(&self) -> &Simulator {
+        &self.sim
+    }
+
+    /// Policy steps taken in this episode.
+    pub fn steps(&self) -> u32 {
+        self.step
+    }
+
+    /// Reference point at step index `i` (clamped at 0) for this episode's cable.
+    pub fn reference_point(&self, i: i64) -> ReferencePoint {
+        self.point_at(i)
+    }
+
+    /// An action that holds hover for this episode's total mass at zero rates (CTBR), or the
+    /// thrust vector of that weight (tvec): a neutral action for tests and baselines.
+    pub fn hover_action(&self) -> Vec<f32> {
+        let a = self.hover_action_vec();
+        a[..self.action_dim()].iter().map(|&x| x as f32).collect()
+    }
+
+    /// Starts a new randomised episode and writes its first observation into `obs`.
+    pub fn reset(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
+        self.reset_with(&EpisodeOverrides::default(), obs)
+    }
+
+    /// Starts a new episode with some draws pinned (evaluation grids, held-out trajectories).
+    pub fn reset_with(
+        &mut self,
+        overrides: &EpisodeOverrides,
+        obs: &mut [f32],
+    ) -> Result<(), EnvError> {
+        self.check_obs(obs)?;
+        let episode = sample_episode(&self.cfg, overrides, &mut self.rng);
+        self.sim = Simulator::with_mixer(episode.params.clone(), self.nominal_mixer.clone())
+            .map_err(|e| EnvError::Params(e.to_string()))?;
+        self.episode = episode;
+        self.begin_episode_state();
+        self.first_observation(obs);
+        Ok(())
+    }
+
+    fn check_obs(&self, obs: &[f32]) -> Result<(), EnvError> {
+        if obs.len() == self.obs_dim() {
+            Ok(())
+        } else {
+            Err(EnvError::BufferLength {
+                what: "observation buffer",
+                expected: self.obs_dim(),
+                got: obs.len(),
+            })
+        }
+    }
+
+    fn hover_action_vec(&self) -> ActionVec {
+        let p = &self.episode.params;
+        let weight = (p.quad.mass + self.episode.payload_mass) * p.gravity;
+        match self.cfg.action.kind {
+            ActionKind::Ctbr => [
+                ctbr_thrust_action(&self.cfg.sim, weight).clamp(-1.0, 1.0),
+                0.0,
+                0.0,
+                0.0,
+            ],
+            ActionKind::Tvec => {
+                let tv = &self.cfg.action.tvec;
+                // Invert the monotone dual tanh by bisection on [−1, 1].
+                let (mut lo, mut hi) = (-1.0f64, 1.0f64);
+                for _ in 0..60 {
+                    let mid = 0.5 * (lo + hi);
+                    if dual_tanh(mid, tv.thrust_low, tv.thrust_high) < weight {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                [0.0, 0.0, 0.5 * (lo + hi), 0.0]
+            }
+        }
+    }
+
+    /// Resets everything but the simulator and the draws, from `self.episode`.
+    fn begin_episode_state(&mut self) {
+        let cfg = Arc::clone(&self.cfg);
+        let initial = if cfg.action.initial_rotor_thrust.is_some() {
+            [0.0; MAX_ACTION_DIM]
+        } else {
+            self.hover_action_vec()
+        };
+        let weight = (self.episode.params.quad.mass + self.episode.payload_mass)
+            * self.episode.params.gravity;
+        let start = match cfg.action.kind {
+            ActionKind::Ctbr => Command::Ctbr(initial),
+            ActionKind::Tvec => Command::RotorThrusts([weight / 4.0; 4]),
+        };
+        self.sim.reset(self.episode.initial, start);
+        if let Some(f) = cfg.action.initial_rotor_thrust {
+            self.sim.set_rotor_thrusts([f; 4]);
+        }
+        self.initial_action = initial;
+        self.applied = initial;
+        if let Some(f) = &mut self.filter {
+            f.reset(&initial);
+        }
+        match &mut self.delay {
+            ActionDelay::Clean(line) => {
+                let h = cfg.sim.integrator.dt;
+                let n = (self.episode.delay / h + 0.5 + 1e-9).floor().max(0.0) as usize;
+                *line = crate::sim::DelayLine::new(n, initial);
+            }
+            ActionDelay::Queue(q) => q.reset(0, &initial, &mut self.rng),
+        }
+        self.tvec.reset();
+        self.raw_actions.clear();
+        for _ in 0..cfg.reward.action_rate_window {
+            self.raw_actions.push_back(initial);
+        }
+        self.refs = ReferenceWindow::default();
+        self.step = 0;
+        self.history_head = 0;
+        self.acc = Accumulator::default();
+        self.next_impulse_tick = 0;
+    }
+
+    fn point_at(&self, i: i64) -> ReferencePoint {
+        let t = i.max(0) as f64 * self.cfg.policy_dt();
+        self.episode
+            .trajectory
+            .point(t, self.episode.params.gravity, self.episode.cable_length)
+    }
+
+    /// Makes the window hold indices `lo..=hi`.
+    fn ensure_refs(&mut self, lo: i64, hi: i64) {
+        let lo = lo.max(0);
+        let hi = hi.max(lo);
+        let w = &mut self.refs;
+        let cached_end = w.first + w.points.len() as i64;
+        if w.points.is_empty() || lo < w.first || lo > cached_end {
+            w.points.clear();
+            w.first = lo;
+        }
+        while self.refs.first < lo {
+            self.refs.points.pop_front();
+            self.refs.first += 1;
+        }
+        let mut next = self.refs.first + self.refs.points.len() as i64;
+        while next <= hi {
+            let p = self.point_at(next);
+            self.refs.points.push_back(p);
+            next += 1;
+        }
+    }
+
+    #[inline]
+    fn cached(&self, i: i64) -> &ReferencePoint {
+        let k = (i.max(0) - self.refs.first) as usize;
+        &self.refs.points[k]
+    }
+
+    fn current_index(&self) -> i64 {
+        i64::from(self.step) - i64::from(self.cfg.observation.reference_lag)
+    }
+
+    fn preview_start(&self) -> i64 {
+        self.current_index() + i64::from(!self.cfg.observation.preview_from_current)
+    }
+
+    fn refresh_refs(&mut self) {
+        let c = self.current_index();
+        let hi = self.preview_start() + self.cfg.observation.preview as i64 - 1;
+        self.ensure_refs(c, hi);
+    }
+
+    #[inline]
+    fn clipped_gauss(&mut self, g: ClippedGaussian) -> f64 {
+        let n: f64 = self.rng.sample(StandardNormal);
+        (g.sigma * n).clamp(-g.clip, g.clip)
+    }
+
+    fn noise3(&mut self, g: ClippedGaussian) -> Vector3<f64> {
+        let x = self.clipped_gauss(g);
+        let y = self.clipped_gauss(g);
+        let z = self.clipped_gauss(g);
+        Vector3::new(x, y, z)
+    }
+
+    /// Reads the sensors: the true state plus clipped Gaussian noise (positions, velocities,
+    /// ZYX Euler angles before rebuilding R, body rates).
+    fn measure(&mut self) -> Measured {
+        let s = *self.sim.state();
+        let rot = s.rotation();
+        let n = &self.cfg.noise;
+        if !n.enabled {
+            return Measured {
+                x_q: s.pos_world,
+                rot,
+                x_p: s.payload_pos_world,
+                v_q: s.vel_world,
+                omega: s.omega_body,
+                v_p: s.payload_vel_world,
+            };
+        }
+        let (gp, gv, ga, gr) = (n.position, n.velocity, n.attitude, n.body_rate);
+        let x_q = s.pos_world + self.noise3(gp);
+        let x_p = s.payload_pos_world + self.noise3(gp);
+        let v_q = s.vel_world + self.noise3(gv);
+        let v_p = s.payload_vel_world + self.noise3(gv);
+        let e = euler_zyx(rot.matrix()) + self.noise3(ga);
+        let omega = s.omega_body + self.noise3(gr);
+        Measured {
+            x_q,
+            rot: Rotation3::from_euler_angles(e.x, e.y, e.z),
+            x_p,
+            v_q,
+            omega,
+            v_p,
+        }
+    }
+
+    /// Writes the 26 state entries of `m`.
+    fn write_state(&self, m: &Measured, out: &mut [f32]) {
+        let o = &self.cfg.observation;
+        let r = m.rot.matrix();
+        let mut k = 0;
+        let mut put = |v: f64| {
+            out[k] = v as f32;
+            k += 1;
+        };
+        for i in 0..3 {
+            put(m.x_q[i] / o.quad_position_scale);
+        }
+        for i in 0..3 {
+            for j in 0..3 {
+                put(r[(i, j)]);
+            }
+        }
+        for i in 0..3 {
+            put(m.x_p[i] / o.payload_position_scale);
+        }
+        for i in 0..3 {
+            put(m.v_q[i] / o.quad_velocity_scale);
+        }
+        for i in 0..3 {
+            put(m.omega[i] / o.body_rate_scale);
+        }
+        for i in 0..3 {
+            put(m.v_p[i] / o.payload_velocity_scale);
+        }
+        put(self.episode.payload_mass);
+        put(self.episode.cable_length);
+    }
+
+    fn write_reference_row(&self, p: &ReferencePoint, out: &mut [f32]) {
+        let o = &self.cfg.observation;
+        for i in 0..3 {
+            out[i] = (p.x_q[i] / o.quad_position_scale) as f32;
+            out[3 + i] = (p.x_p[i] / o.payload_position_scale) as f32;
+            out[6 + i] = (p.v_q[i] / o.quad_velocity_scale) as f32;
+            out[9 + i] = (p.v_p[i] / o.payload_velocity_scale) as f32;
+        }
+    }
+
+    /// Builds observation `self.step` from fresh measurements into `obs`, then records its
+    /// history row (with `raw`, the raw action that led to it).
+    fn observe(&mut self, raw: &ActionVec, obs: &mut [f32]) {
+        self.refresh_refs();
+        let m = self.measure();
+        self.measured = m;
+        let a = self.action_dim();
+        let h = self.cfg.observation.history;
+        let f = self.cfg.observation.preview;
+        let rt = m.rot.transpose();
+        let body = |v: Vector3<f64>, out: &mut [f32]| {
+            let b = rt * v;
+            out[0] = b.x as f32;
+            out[1] = b.y as f32;
+            out[2] = b.z as f32;
+        };
+
+        self.write_state(&m, &mut obs[..STATE_DIM]);
+        let c = self.current_index();
+        let cur = *self.cached(c);
+        let e = &mut obs[STATE_DIM..STATE_DIM + ERROR_DIM];
+        body(m.x_p - cur.x_p, &mut e[0..3]);
+        body(m.v_p - cur.v_p, &mut e[3..6]);
+        body(m.x_q - cur.x_q, &mut e[6..9]);
+        body(m.v_q - cur.v_q, &mut e[9..12]);
+        let mut k = STATE_DIM + ERROR_DIM;
+        for i in 0..a {
+            obs[k + i] = self.applied[i] as f32;
+        }
+        k += a;
+
+        // History: rows oldest first, split into the state, reference and action blocks.
+        let rd = self.row_dim;
+        for r in 0..h {
+            let row = &self.history[((self.history_head + r) % h) * rd..][..rd];
+            obs[k + r * STATE_DIM..k + (r + 1) * STATE_DIM].copy_from_slice(&row[..STATE_DIM]);
+            let kr = k + h * STATE_DIM + r * REFERENCE_ROW_DIM;
+            obs[kr..kr + REFERENCE_ROW_DIM]
+                .copy_from_slice(&row[STATE_DIM..STATE_DIM + REFERENCE_ROW_DIM]);
+            let ka = k + h * (STATE_DIM + REFERENCE_ROW_DIM) + r * a;
+            obs[ka..ka + a].copy_from_slice(&row[STATE_DIM + REFERENCE_ROW_DIM..]);
+        }
+        k += h * rd;
+
+        // Preview: four blocks of F × 3.
+        let j0 = self.preview_start();
+        let omit_l = self.cfg.observation.preview_quad_omits_length;
+        for i in 0..f {
+            let p = self.cached(j0 + i as i64);
+            let (xq, vq) = if omit_l {
+                (p.x_p - p.q, p.v_p - p.q_dot)
+            } else {
+                (p.x_q, p.v_q)
+            };
+            let (xp, vp) = (p.x_p, p.v_p);
+            body(m.x_p - xp, &mut obs[k + 3 * i..]);
+            body(m.v_p - vp, &mut obs[k + 3 * (f + i)..]);
+            body(m.x_q - xq, &mut obs[k + 3 * (2 * f + i)..]);
+            body(m.v_q - vq, &mut obs[k + 3 * (3 * f + i)..]);
+        }
+        debug_assert_eq!(k + 12 * f, self.obs_dim());
+
+        // Record this observation's history row.
+        if h > 0 {
+            let head = self.history_head;
+            let mut row_ref = [0.0f32; REFERENCE_ROW_DIM];
+            self.write_reference_row(&cur, &mut row_ref);
+            let (state, rest) = self.history[head * rd..(head + 1) * rd].split_at_mut(STATE_DIM);
+            state.copy_from_slice(&obs[..STATE_DIM]);
+            let (refs, acts) = rest.split_at_mut(REFERENCE_ROW_DIM);
+            refs.copy_from_slice(&row_ref);
+            for i in 0..a {
+                acts[i] = raw[i] as f32;
+            }
+            self.history_head = (head + 1) % h;
+        }
+    }
+
+    fn first_observation(&mut self, obs: &mut [f32]) {
+        // The history starts as H copies of a first measurement with its own noise draw, the
+        // reference start and the initial action.
+        let h = self.cfg.observation.history;
+        if h > 0 {
+            self.refresh_refs();
+            let m = self.measure();
+            let mut row = vec![0.0f32; self.row_dim];
+            self.write_state(&m, &mut row[..STATE_DIM]);
+            let start = self.point_at(0);
+            self.write_reference_row(&start, &mut row[STATE_DIM..STATE_DIM + REFERENCE_ROW_DIM]);
+            for i in 0..self.action_dim() {
+                row[STATE_DIM + REFERENCE_ROW_DIM + i] = self.initial_action[i] as f32;
+            }
+            for r in 0..h {
+                self.history[r * self.row_dim..(r + 1) * self.row_dim].copy_from_slice(&row);
+            }
+        }
+        let initial = self.initial_action;
+        self.observe(&initial, obs);
+    }
+
+    /// Takes one policy step with `action` (clipped to [−1, 1]; NaN is refused) and writes the
+    /// next observation into `obs`. After `terminated` or `truncated`, call [`Env::reset`].
+    pub fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
+        self.step_indexed(0, action, obs)
+    }
+
+    pub(crate) fn step_indexed(
+        &mut self,
+        env_index: usize,
+        action: &[f32],
+        obs: &mut [f32],
+    ) -> Result<StepOutcome, EnvError> {
+        let a = self.action_dim();
+        if action.len() != a {
+            return Err(EnvError::ActionLength {
+                expected: a,
+                got: action.len(),
+            });
+        }
+        self.check_obs(obs)?;
+        let mut raw = [0.0; MAX_ACTION_DIM];
+        for (i, &x) in action.iter().enumerate() {
+            if !x.is_finite() {
+                return Err(EnvError::NonFiniteAction {
+                    env: env_index,
+                    index: i,
+                    value: x,
+                });
+            }
+            raw[i] = f64::from(x).clamp(-1.0, 1.0);
+        }
+        self.applied = match &mut self.filter {
+            Some(f) => f.apply(&raw),
+            None => raw,
+        };
+        let fault = self.advance_plant();
+        self.step += 1;
+        let time = f64::from(self.step) * self.cfg.policy_dt();
+
+        // Reward and termination on the true state against reference point c.
+        self.refresh_refs();
+        let cur = *self.cached(self.current_index());
+        let s = *self.sim.state();
+        let err_p = s.payload_pos_world - cur.x_p;
+        let err_v = s.payload_vel_world - cur.v_p;
+        let euler = euler_zyx(s.rotation().matrix());
+        let (reward, terms) = self.reward(&raw, &s, &err_p, &euler);
+
+        let tm = &self.cfg.termination;
+        let mut terminated = None;
+        if fault.is_some() {
+            terminated = Some(TerminationCause::NumericalFault);
+        } else if tm.ground_contact
+            && (self.contact || s.pos_world.z < 0.0)
+            && tm.ground_contact_window.is_none_or(|w| w.contains(time))
+        {
+            terminated = Some(TerminationCause::GroundContact);
+        } else if err_p.norm() > tm.max_payload_position_error {
+            terminated = Some(TerminationCause::PayloadPositionError);
+        } else if err_v.norm() > tm.max_payload_velocity_error {
+            terminated = Some(TerminationCause::PayloadVelocityError);
+        } else if euler.iter().any(|x| x.abs() > tm.max_euler_angle) {
+            terminated = Some(TerminationCause::Attitude);
+        }
+        let truncated = terminated.is_none() && self.step >= self.cfg.episode_steps;
+
+        self.acc.ret += reward;
+        for i in 0..3 {
+            self.acc.sq[i] += err_p[i] * err_p[i];
+        }
+        let t = [
+            terms.payload_position,
+            terms.yaw,
+            terms.body_rate,
+            terms.cable_rate,
+            terms.action,
+            terms.action_rate,
+        ];
+        for (acc, x) in self.acc.terms.iter_mut().zip(t) {
+            *acc += x;
+        }
+
+        self.raw_actions.pop_front();
+        self.raw_actions.push_back(raw);
+        self.observe(&raw, obs);
+
+        let finished = (terminated.is_some() || truncated).then(|| {
+            let n = f64::from(self.step);
+            let axes = self.acc.sq.map(|x| (x / n).sqrt());
+            let m = self.acc.terms.map(|x| x / n);
+            EpisodeStats {
+                episode_return: self.acc.ret,
+                length: self.step,
+                payload_rmse: (self.acc.sq.iter().sum::<f64>() / n).sqrt(),
+                payload_rmse_axes: axes,
+                end: match terminated {
+                    Some(c) => EpisodeEnd::Terminated(c),
+                    None => EpisodeEnd::Truncated,
+                },
+                reward_terms: RewardTermValues {
+                    payload_position: m[0],
+                    yaw: m[1],
+                    body_rate: m[2],
+                    cable_rate: m[3],
+                    action: m[4],
+                    action_rate: m[5],
+                },
+                payload_mass: self.episode.payload_mass,
+                cable_length: self.episode.cable_length,
+                fault: fault.clone(),
+            }
+        });
+        Ok(StepOutcome {
+            reward,
+            terms,
+            terminated,
+            truncated,
+            finished,
+        })
+    }
+}
+
+impl Env {
+    /// Runs the substeps of one policy step under `self.applied`; returns the simulator's
+    /// message if it failed (the state before the failing substep is kept).
+    fn advance_plant(&mut self) -> Option<String> {
+        let cfg = Arc::clone(&self.cfg);
+        let dt = cfg.sim.integrator.dt;
+        let tick0 = self.sim.tick();
+        if let ActionDelay::Queue(q) = &mut self.delay {
+            q.push(tick0, &self.applied);
+        }
+        if cfg.randomization.ground_push_direction {
+            let theta = std::f64::consts::TAU * self.rng.random::<f64>();
+            let phi = std::f64::consts::FRAC_PI_2 * self.rng.random::<f64>();
+            self.sim.set_ground_push_direction(Vector3::new(
+                phi.sin() * theta.cos(),
+                phi.sin() * theta.sin(),
+                phi.cos(),
+            ));
+        }
+        let ds = &cfg.disturbances;
+        if ds.enabled && tick0 >= self.next_impulse_tick {
+            let force = Vector3::from_fn(|_, _| ds.force * (2.0 * self.rng.random::<f64>() - 1.0));
+            let torque =
+                Vector3::from_fn(|_, _| ds.torque * (2.0 * self.rng.random::<f64>() - 1.0));
+            let duration = ds.duration.at(self.rng.random());
+            self.sim.schedule_impulse(Impulse {
+                force_world: force,
+                torque_body: torque,
+                start: self.sim.time(),
+                duration,
+            });
+            self.next_impulse_tick = tick0 + ((duration + ds.rest) / dt).round().max(1.0) as u64;
+        }
+        self.contact = false;
+        for s in 0..u64::from(cfg.sim.integrator.substeps) {
+            let due = match &mut self.delay {
+                ActionDelay::Clean(line) => line.push(self.applied),
+                ActionDelay::Queue(q) => q.due(tick0 + s, &mut self.rng).0,
+            };
+            let command = match cfg.action.kind {
+                ActionKind::Ctbr => Command::Ctbr(due),
+                ActionKind::Tvec => {
+                    let (rot, omega) = match cfg.action.inner_loop_state {
+                        InnerLoopState::True => {
+                            let st = self.sim.state();
+                            (st.rotation(), st.omega_body)
+                        }
+                        InnerLoopState::NoisyStale => (self.measured.rot, self.measured.omega),
+                    };
+                    Command::RotorThrusts(self.tvec.rotor_commands(&due, &rot, &omega))
+                }
+            };
+            match self.sim.substep_once(command) {
+                Ok(r) => self.contact |= r.ground_contact,
+                Err(e) => return Some(e.to_string()),
+            }
+        }
+        None
+    }
+
+    fn reward(
+        &self,
+        raw: &ActionVec,
+        s: &crate::sim::State,
+        err_p: &Vector3<f64>,
+        euler: &Vector3<f64>,
+    ) -> (f64, RewardTermValues) {
+        let r = &self.cfg.reward;
+        let a = self.action_dim();
+        let w = &self.weights;
+        let sc = &r.scales;
+        let norm = |v: &ActionVec| v[..a].iter().map(|x| x * x).sum::<f64>().sqrt();
+        // Δa: consecutive changes over the raw window, the newest being (applied − last raw).
+        let n = self.raw_actions.len();
+        let mut num = 0.0;
+        let mut den = 0.0;
+        for (j, wj) in self.action_rate_weights.iter().enumerate() {
+            let prev = &self.raw_actions[j];
+            let next = if j + 1 < n {
+                &self.raw_actions[j + 1]
+            } else {
+                &self.applied
+            };
+            let mut d = [0.0; MAX_ACTION_DIM];
+            for i in 0..a {
+                d[i] = next[i] - prev[i];
+            }
+            num += wj * norm(&d);
+            den += wj;
+        }
+        let e_da = if den > 0.0 { num / den } else { 0.0 };
+        let l = self.episode.cable_length;
+        let e_dq = if l > 0.0 {
+            (s.vel_world - s.payload_vel_world).norm() / l
+        } else {
+            0.0
+        };
+        let terms = RewardTermValues {
+            payload_position: w.payload_position * (-sc.payload_position * err_p.norm()).exp(),
+            yaw: w.yaw * (-sc.yaw * euler.z.abs()).exp(),
+            body_rate: w.body_rate * (-sc.body_rate * s.omega_body.norm()).exp(),
+            cable_rate: w.cable_rate * (-sc.cable_rate * e_dq).exp(),
+            action: w.action * (-sc.action * norm(raw)).exp(),
+            action_rate: w.action_rate * (-sc.action_rate * e_da).exp(),
+        };
+        let t = &terms;
+        let total = match r.grouping {
+            RewardGrouping::Paper => {
+                t.payload_position * (1.0 + t.yaw + t.body_rate + t.cable_rate)
+                    + t.action
+                    + t.action_rate
+            }
+            RewardGrouping::Reference => {
+                (t.payload_position + t.yaw) * (1.0 + t.body_rate + t.cable_rate)
+                    + t.action
+                    + t.action_rate
+            }
+        };
+        (total, terms)
+    }
+}
