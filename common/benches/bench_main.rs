@@ -1,7 +1,13 @@
-//! Simulator throughput: one policy step (5 substeps, full actuation chain).
+//! Simulator throughput (one policy step: 5 substeps, full actuation chain) and batched
+//! environment throughput (sim + observation + reward, resets included).
+
+use std::sync::Arc;
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::{EnvConfig, VecEnv};
 use roverfly_common::sim::{Command, Params, Scheme, Simulator, State};
 
 fn hover_command(p: &Params) -> Command {
@@ -50,5 +56,37 @@ fn bench_sim(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench_sim);
+/// A batch of 64 environments under the hover action plus ±0.1 uniform action noise (an
+/// untrained policy's actions): episodes end within seconds, so resets are part of the figure.
+fn bench_env(c: &mut Criterion) {
+    for (name, cfg) in [("paper", EnvConfig::paper()), ("reference", EnvConfig::reference())] {
+        let n = 64;
+        let cfg = Arc::new(cfg);
+        let mut group = c.benchmark_group(format!("env_step/{name}"));
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function("batch64", |b| {
+            let mut v = VecEnv::new(Arc::clone(&cfg), n, 1, 1).expect("env");
+            let a = v.action_dim();
+            let hover: Vec<f32> = v.envs().iter().flat_map(|e| e.hover_action()).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let noise: Vec<f32> = (0..1024 * n * a)
+                .map(|_| 0.1 * (2.0 * rng.random::<f32>() - 1.0))
+                .collect();
+            let mut actions = hover.clone();
+            let mut k = 0usize;
+            b.iter(|| {
+                let off = (k % 1024) * n * a;
+                for (i, x) in actions.iter_mut().enumerate() {
+                    *x = hover[i] + noise[off + i];
+                }
+                k += 1;
+                v.step(black_box(&actions)).expect("step");
+                black_box(v.observations()[0])
+            })
+        });
+        group.finish();
+    }
+}
+
+criterion_group!(benches, bench_sim, bench_env);
 criterion_main!(benches);

@@ -186,6 +186,9 @@ pub struct TvecController {
     max_thrust: f64,
     dt: f64,
     prev_rate_error: Vector3<f64>,
+    /// (action, measurement key, thrust, rate error) of the last evaluation: with a held
+    /// measurement and an unchanged action the set-point side is the same.
+    memo: Option<(ActionVec, u64, f64, Vector3<f64>)>,
 }
 
 impl TvecController {
@@ -205,28 +208,18 @@ impl TvecController {
             max_thrust,
             dt,
             prev_rate_error: Vector3::zeros(),
+            memo: None,
         })
     }
 
-    /// Clears the D-term memory (at episode start).
-    pub fn reset(&mut self) {
-        self.prev_rate_error = Vector3::zeros();
-    }
-
-    /// The mixer (square reference geometry).
-    pub fn mixer(&self) -> &Mixer {
-        &self.mixer
-    }
-
-    /// Rotor thrust commands (N, clipped) for action `a` given the measured attitude and body
-    /// rate.
+    /// Collective thrust and rate error for action `a` at the measured state.
     #[inline]
-    pub fn rotor_commands(
-        &mut self,
+    fn rate_error(
+        &self,
         a: &ActionVec,
         rot: &Rotation3<f64>,
         omega: &Vector3<f64>,
-    ) -> [f64; 4] {
+    ) -> (f64, Vector3<f64>) {
         let force = tvec_force(&self.cfg, a);
         let norm = force.norm();
         let z = if norm < 1e-4 {
@@ -241,7 +234,39 @@ impl TvecController {
         let r_des = Matrix3::from_columns(&[x, y, z]);
         let e_att = euler_zyx(&r_des) - euler_zyx(rot.matrix());
         let rate_cmd = e_att.component_mul(&Vector3::from(self.cfg.attitude_gain));
-        let e = rate_cmd - omega;
+        (norm, rate_cmd - omega)
+    }
+
+    /// Clears the D-term memory (at episode start).
+    pub fn reset(&mut self) {
+        self.prev_rate_error = Vector3::zeros();
+        self.memo = None;
+    }
+
+    /// The mixer (square reference geometry).
+    pub fn mixer(&self) -> &Mixer {
+        &self.mixer
+    }
+
+    /// Rotor thrust commands (N, clipped) for action `a` given the measured attitude and body
+    /// rate. `held`: a key that is the same for as long as the measurement is held (the
+    /// reference's stale inner loop), which lets an unchanged action skip the set-point maths.
+    #[inline]
+    pub fn rotor_commands(
+        &mut self,
+        a: &ActionVec,
+        rot: &Rotation3<f64>,
+        omega: &Vector3<f64>,
+        held: Option<u64>,
+    ) -> [f64; 4] {
+        let (norm, e) = match (self.memo, held) {
+            (Some((ma, mk, n, e)), Some(k)) if mk == k && ma == *a => (n, e),
+            _ => {
+                let (n, e) = self.rate_error(a, rot, omega);
+                self.memo = held.map(|k| (*a, k, n, e));
+                (n, e)
+            }
+        };
         let de = (e - self.prev_rate_error) / self.dt;
         self.prev_rate_error = e;
         let lim = Vector3::from(self.cfg.moment_limit);

@@ -514,7 +514,7 @@ impl Env {
 
     /// Reads the sensors: the true state plus clipped Gaussian noise (positions, velocities,
     /// ZYX Euler angles before rebuilding R, body rates).
-    fn measure(&mut self) -> Measured {
+    fn measure(&mut self, euler: Option<Vector3<f64>>) -> Measured {
         let s = *self.sim.state();
         let rot = s.rotation();
         let n = &self.cfg.noise;
@@ -533,7 +533,7 @@ impl Env {
         let x_p = s.payload_pos_world + self.noise3(gp);
         let v_q = s.vel_world + self.noise3(gv);
         let v_p = s.payload_vel_world + self.noise3(gv);
-        let e = euler_zyx(rot.matrix()) + self.noise3(ga);
+        let e = euler.unwrap_or_else(|| euler_zyx(rot.matrix())) + self.noise3(ga);
         let omega = s.omega_body + self.noise3(gr);
         Measured {
             x_q,
@@ -590,9 +590,10 @@ impl Env {
 
     /// Builds observation `self.step` from fresh measurements into `obs`, then records its
     /// history row (with `raw`, the raw action that led to it).
-    fn observe(&mut self, raw: &ActionVec, obs: &mut [f32]) {
+    /// `euler`: the true state's ZYX angles when the caller has them.
+    fn observe(&mut self, raw: &ActionVec, euler: Option<Vector3<f64>>, obs: &mut [f32]) {
         self.refresh_refs();
-        let m = self.measure();
+        let m = self.measure(euler);
         self.measured = m;
         let a = self.action_dim();
         let h = self.cfg.observation.history;
@@ -672,7 +673,7 @@ impl Env {
         let h = self.cfg.observation.history;
         if h > 0 {
             self.refresh_refs();
-            let m = self.measure();
+            let m = self.measure(None);
             let mut row = vec![0.0f32; self.row_dim];
             self.write_state(&m, &mut row[..STATE_DIM]);
             let start = self.point_at(0);
@@ -685,7 +686,7 @@ impl Env {
             }
         }
         let initial = self.initial_action;
-        self.observe(&initial, obs);
+        self.observe(&initial, None, obs);
     }
 
     /// Takes one policy step with `action` (clipped to [−1, 1]; NaN is refused) and writes the
@@ -772,7 +773,7 @@ impl Env {
 
         self.raw_actions.pop_front();
         self.raw_actions.push_back(raw);
-        self.observe(&raw, obs);
+        self.observe(&raw, Some(euler), obs);
 
         let finished = (terminated.is_some() || truncated).then(|| {
             let n = f64::from(self.step);
@@ -820,7 +821,13 @@ impl Env {
         if let ActionDelay::Queue(q) = &mut self.delay {
             q.push(tick0, &self.applied);
         }
-        if cfg.randomization.ground_push_direction {
+        let push_height = match cfg.sim.aero.ground_effect {
+            crate::sim::GroundEffect::Push { height, .. } => height,
+            _ => f64::NEG_INFINITY,
+        };
+        // The direction only matters below the push height; drawing it only there saves the
+        // draws and trigonometry of every other step (still a pure function of the seed).
+        if cfg.randomization.ground_push_direction && self.sim.state().pos_world.z < push_height {
             let theta = std::f64::consts::TAU * self.rng.random::<f64>();
             let phi = std::f64::consts::FRAC_PI_2 * self.rng.random::<f64>();
             self.sim.set_ground_push_direction(Vector3::new(
@@ -852,14 +859,16 @@ impl Env {
             let command = match cfg.action.kind {
                 ActionKind::Ctbr => Command::Ctbr(due),
                 ActionKind::Tvec => {
-                    let (rot, omega) = match cfg.action.inner_loop_state {
+                    let (rot, omega, held) = match cfg.action.inner_loop_state {
                         InnerLoopState::True => {
                             let st = self.sim.state();
-                            (st.rotation(), st.omega_body)
+                            (st.rotation(), st.omega_body, None)
                         }
-                        InnerLoopState::NoisyStale => (self.measured.rot, self.measured.omega),
+                        InnerLoopState::NoisyStale => {
+                            (self.measured.rot, self.measured.omega, Some(u64::from(self.step)))
+                        }
                     };
-                    Command::RotorThrusts(self.tvec.rotor_commands(&due, &rot, &omega))
+                    Command::RotorThrusts(self.tvec.rotor_commands(&due, &rot, &omega, held))
                 }
             };
             match self.sim.substep_once(command) {

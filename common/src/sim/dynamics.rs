@@ -134,7 +134,17 @@ fn drag(v: &Vector3<f64>, (lin, quad): (f64, f64)) -> Vector3<f64> {
 /// ẋ = f(x, u): Newton–Euler for the quadrotor, the payload and the cable between them.
 #[inline(always)]
 pub(crate) fn derivative(m: &Model, s: &State, u: &Inputs) -> StateDot {
-    derivative_with_cable(m, s, u, m.cable_state(s))
+    if m.hook_offset {
+        // One rotation serves the hook kinematics, the cable torque and the thrust direction.
+        let rot = rotation_from_quaternion(&s.attitude);
+        let cable = m.payload.as_ref().map(|(_, c)| {
+            let (hp, hv) = m.hook(s, rot.matrix());
+            c.evaluate(&hp, &hv, &s.payload_pos_world, &s.payload_vel_world)
+        });
+        derivative_full(m, s, u, cable, Some(rot.matrix()))
+    } else {
+        derivative_full(m, s, u, m.cable_state(s), None)
+    }
 }
 
 /// [`derivative`] with the cable's condition in `s` already known (`None` without payload).
@@ -145,8 +155,29 @@ pub(crate) fn derivative_with_cable(
     u: &Inputs,
     cable: Option<CableState>,
 ) -> StateDot {
+    if m.hook_offset {
+        let rot = rotation_from_quaternion(&s.attitude);
+        derivative_full(m, s, u, cable, Some(rot.matrix()))
+    } else {
+        derivative_full(m, s, u, cable, None)
+    }
+}
+
+/// The derivative given the cable's condition and, when the hook is offset, the rotation.
+#[inline(always)]
+fn derivative_full(
+    m: &Model,
+    s: &State,
+    u: &Inputs,
+    cable: Option<CableState>,
+    rot: Option<&Matrix3<f64>>,
+) -> StateDot {
     let e3 = Vector3::z();
-    let mut force = body_z_from_quaternion(&s.attitude) * u.thrust - e3 * (m.mass_quad * m.gravity)
+    let body_z = match rot {
+        Some(r) => r.column(2).into_owned(),
+        None => body_z_from_quaternion(&s.attitude),
+    };
+    let mut force = body_z * u.thrust - e3 * (m.mass_quad * m.gravity)
         + u.force_world
         + drag(&s.vel_world, m.quad_drag);
     let mut moment = u.moment_body + u.torque_body;
@@ -154,9 +185,8 @@ pub(crate) fn derivative_with_cable(
         (Some((inv_mass_p, _)), Some(c)) => {
             let pull = c.direction_world * c.tension;
             force -= pull;
-            if m.hook_offset {
-                let rot = rotation_from_quaternion(&s.attitude);
-                moment -= m.hook_body.cross(&(rot.matrix().transpose() * pull));
+            if let Some(r) = rot {
+                moment -= m.hook_body.cross(&(r.transpose() * pull));
             }
             let acc =
                 (pull + drag(&s.payload_vel_world, m.payload_drag)) * *inv_mass_p - e3 * m.gravity;
