@@ -59,7 +59,10 @@ fn bench_sim(c: &mut Criterion) {
 /// A batch of 64 environments under the hover action plus ±0.1 uniform action noise (an
 /// untrained policy's actions): episodes end within seconds, so resets are part of the figure.
 fn bench_env(c: &mut Criterion) {
-    for (name, cfg) in [("paper", EnvConfig::paper()), ("reference", EnvConfig::reference())] {
+    for (name, cfg) in [
+        ("paper", EnvConfig::paper()),
+        ("reference", EnvConfig::reference()),
+    ] {
         let n = 64;
         let cfg = Arc::new(cfg);
         let mut group = c.benchmark_group(format!("env_step/{name}"));

@@ -137,6 +137,93 @@ pub struct StepOutcome {
     pub finished: Option<EpisodeStats>,
 }
 
+/// The early-termination checks, in the reference code's order: ground contact (inside its
+/// time window, if any), payload position error, payload velocity error, attitude. `euler` is
+/// the true ZYX attitude, `contact` whether the quadrotor touched the floor during the step.
+/// Each bound terminates when strictly exceeded.
+pub fn check_termination(
+    tm: &TerminationConfig,
+    s: &crate::sim::State,
+    reference: &ReferencePoint,
+    euler: &Vector3<f64>,
+    contact: bool,
+    time: f64,
+) -> Option<TerminationCause> {
+    if tm.ground_contact
+        && (contact || s.pos_world.z < 0.0)
+        && tm.ground_contact_window.is_none_or(|w| w.contains(time))
+    {
+        Some(TerminationCause::GroundContact)
+    } else if (s.payload_pos_world - reference.x_p).norm() > tm.max_payload_position_error {
+        Some(TerminationCause::PayloadPositionError)
+    } else if (s.payload_vel_world - reference.v_p).norm() > tm.max_payload_velocity_error {
+        Some(TerminationCause::PayloadVelocityError)
+    } else if euler.iter().any(|x| x.abs() > tm.max_euler_angle) {
+        Some(TerminationCause::Attitude)
+    } else {
+        None
+    }
+}
+
+/// sin and cos of `x`; a Taylor polynomial (exact to double precision) for the small noise
+/// angles, which saves the library calls.
+#[inline]
+fn small_sin_cos(x: f64) -> (f64, f64) {
+    if x.abs() >= 0.1 {
+        return x.sin_cos();
+    }
+    let x2 = x * x;
+    let sin = x
+        * (1.0
+            - x2 / 6.0
+                * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0 * (1.0 - x2 / 110.0)))));
+    let cos = 1.0
+        - x2 / 2.0
+            * (1.0
+                - x2 / 12.0
+                    * (1.0
+                        - x2 / 30.0 * (1.0 - x2 / 56.0 * (1.0 - x2 / 90.0 * (1.0 - x2 / 132.0)))));
+    (sin, cos)
+}
+
+/// R(θ + η) for the ZYX Euler angles θ of `rot` and a perturbation η (roll, pitch, yaw): the
+/// paper's attitude noise. The sines and cosines of θ are read off R (no inverse
+/// trigonometry) except near gimbal lock.
+#[inline]
+fn perturb_euler(
+    rot: &Rotation3<f64>,
+    euler: Option<Vector3<f64>>,
+    eta: &Vector3<f64>,
+) -> Rotation3<f64> {
+    let r = rot.matrix();
+    let cth = r[(2, 1)].hypot(r[(2, 2)]);
+    if cth < 1e-6 {
+        let e = euler.unwrap_or_else(|| euler_zyx(r)) + eta;
+        return Rotation3::from_euler_angles(e.x, e.y, e.z);
+    }
+    let (sr0, cr0) = (r[(2, 1)] / cth, r[(2, 2)] / cth);
+    let (sp0, cp0) = (-r[(2, 0)], cth);
+    let (sy0, cy0) = (r[(1, 0)] / cth, r[(0, 0)] / cth);
+    let add = |s0: f64, c0: f64, d: f64| {
+        let (sd, cd) = small_sin_cos(d);
+        (s0 * cd + c0 * sd, c0 * cd - s0 * sd)
+    };
+    let (sr, cr) = add(sr0, cr0, eta.x);
+    let (sp, cp) = add(sp0, cp0, eta.y);
+    let (sy, cy) = add(sy0, cy0, eta.z);
+    Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+        cy * cp,
+        cy * sp * sr - sy * cr,
+        cy * sp * cr + sy * sr,
+        sy * cp,
+        sy * sp * sr + cy * cr,
+        sy * sp * cr - cy * sr,
+        -sp,
+        cp * sr,
+        cp * cr,
+    ))
+}
+
 /// The state as the sensors report it (noise applied).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Measured {
@@ -533,11 +620,11 @@ impl Env {
         let x_p = s.payload_pos_world + self.noise3(gp);
         let v_q = s.vel_world + self.noise3(gv);
         let v_p = s.payload_vel_world + self.noise3(gv);
-        let e = euler.unwrap_or_else(|| euler_zyx(rot.matrix())) + self.noise3(ga);
+        let eta = self.noise3(ga);
         let omega = s.omega_body + self.noise3(gr);
         Measured {
             x_q,
-            rot: Rotation3::from_euler_angles(e.x, e.y, e.z),
+            rot: perturb_euler(&rot, euler, &eta),
             x_p,
             v_q,
             omega,
@@ -733,26 +820,14 @@ impl Env {
         let cur = *self.cached(self.current_index());
         let s = *self.sim.state();
         let err_p = s.payload_pos_world - cur.x_p;
-        let err_v = s.payload_vel_world - cur.v_p;
         let euler = euler_zyx(s.rotation().matrix());
         let (reward, terms) = self.reward(&raw, &s, &err_p, &euler);
 
-        let tm = &self.cfg.termination;
-        let mut terminated = None;
-        if fault.is_some() {
-            terminated = Some(TerminationCause::NumericalFault);
-        } else if tm.ground_contact
-            && (self.contact || s.pos_world.z < 0.0)
-            && tm.ground_contact_window.is_none_or(|w| w.contains(time))
-        {
-            terminated = Some(TerminationCause::GroundContact);
-        } else if err_p.norm() > tm.max_payload_position_error {
-            terminated = Some(TerminationCause::PayloadPositionError);
-        } else if err_v.norm() > tm.max_payload_velocity_error {
-            terminated = Some(TerminationCause::PayloadVelocityError);
-        } else if euler.iter().any(|x| x.abs() > tm.max_euler_angle) {
-            terminated = Some(TerminationCause::Attitude);
-        }
+        let terminated = if fault.is_some() {
+            Some(TerminationCause::NumericalFault)
+        } else {
+            check_termination(&self.cfg.termination, &s, &cur, &euler, self.contact, time)
+        };
         let truncated = terminated.is_none() && self.step >= self.cfg.episode_steps;
 
         self.acc.ret += reward;
@@ -851,6 +926,16 @@ impl Env {
             self.next_impulse_tick = tick0 + ((duration + ds.rest) / dt).round().max(1.0) as u64;
         }
         self.contact = false;
+        if cfg.action.kind == ActionKind::Ctbr && cfg.action.delay == DelayModel::Clean {
+            // The simulator's own delay line and substep loop.
+            return match self.sim.step(Command::Ctbr(self.applied)) {
+                Ok(r) => {
+                    self.contact = r.ground_contact;
+                    None
+                }
+                Err(e) => Some(e.to_string()),
+            };
+        }
         for s in 0..u64::from(cfg.sim.integrator.substeps) {
             let due = match &mut self.delay {
                 ActionDelay::Clean(line) => line.push(self.applied),
@@ -864,9 +949,11 @@ impl Env {
                             let st = self.sim.state();
                             (st.rotation(), st.omega_body, None)
                         }
-                        InnerLoopState::NoisyStale => {
-                            (self.measured.rot, self.measured.omega, Some(u64::from(self.step)))
-                        }
+                        InnerLoopState::NoisyStale => (
+                            self.measured.rot,
+                            self.measured.omega,
+                            Some(u64::from(self.step)),
+                        ),
                     };
                     Command::RotorThrusts(self.tvec.rotor_commands(&due, &rot, &omega, held))
                 }
@@ -938,5 +1025,45 @@ impl Env {
             }
         };
         (total, terms)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_sin_cos_is_exact_to_round_off() {
+        for i in -1000..=1000 {
+            let x = f64::from(i) * 1e-4;
+            let (s, c) = small_sin_cos(x);
+            assert!(
+                (s - x.sin()).abs() < 1e-16 && (c - x.cos()).abs() < 2e-16,
+                "x = {x}"
+            );
+        }
+    }
+
+    #[test]
+    fn perturbed_rotation_equals_rebuilt_euler_angles() {
+        let eta = Vector3::new(0.02, -0.013, 0.026);
+        for (r, p, y) in [
+            (0.3, -0.2, 1.1),
+            (-2.9, 1.2, -3.0),
+            (0.0, 0.0, 0.0),
+            (1.0, -1.5, 2.0),
+        ] {
+            let rot = Rotation3::from_euler_angles(r, p, y);
+            let got = perturb_euler(&rot, None, &eta);
+            let want = Rotation3::from_euler_angles(r + eta.x, p + eta.y, y + eta.z);
+            assert!(
+                (got.matrix() - want.matrix()).norm() < 1e-12,
+                "({r}, {p}, {y})"
+            );
+        }
+        // Gimbal lock takes the fallback.
+        let rot = Rotation3::from_euler_angles(0.1, std::f64::consts::FRAC_PI_2, 0.2);
+        let got = perturb_euler(&rot, None, &eta);
+        assert!((got.matrix().determinant() - 1.0).abs() < 1e-12);
     }
 }

@@ -5,7 +5,7 @@ use nalgebra::{Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::config::{EnvConfig, TaskConfig};
+use super::config::{ActionKind, DelayModel, EnvConfig, TaskConfig};
 use super::reference::Trajectory;
 use crate::sim::{Params, State};
 
@@ -25,8 +25,8 @@ pub struct EpisodeOverrides {
 /// One episode's draws.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Episode {
-    /// Randomised plant parameters (`actuation.delay` is 0: the environment applies the
-    /// delay itself).
+    /// Randomised plant parameters (`actuation.delay` is the episode's delay for CTBR under
+    /// the clean delay model, and 0 otherwise: the environment then delays the action itself).
     pub params: Params,
     /// Input delay, s (for the clean delay model; the reference queue redraws per action).
     pub delay: f64,
@@ -92,7 +92,14 @@ pub fn sample_episode<R: Rng + ?Sized>(
     p.rotors.tau_up = d.tau_up.at(rng.random());
     p.rotors.tau_down = d.tau_down.at(rng.random());
     let delay = d.delay.at(rng.random());
-    p.actuation.delay = 0.0;
+    // CTBR under a clean delay uses the simulator's own delay line; every other combination
+    // delays the action in the environment and runs the simulator undelayed.
+    p.actuation.delay =
+        if cfg.action.kind == ActionKind::Ctbr && cfg.action.delay == DelayModel::Clean {
+            delay
+        } else {
+            0.0
+        };
     let mass = d.payload_mass.at(rng.random());
     let length = d.cable_length.at(rng.random());
     p.payload.mass = overrides.payload_mass.unwrap_or(mass);

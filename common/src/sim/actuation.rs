@@ -214,12 +214,10 @@ impl RotorLag {
     /// Moves `actual` toward `command`, rotor by rotor.
     #[inline]
     pub fn apply(&self, actual: &mut [f64; 4], command: &[f64; 4]) {
+        let alphas = [self.alpha_down, self.alpha_up];
         for (a, &c) in actual.iter_mut().zip(command) {
-            let alpha = if c > *a {
-                self.alpha_up
-            } else {
-                self.alpha_down
-            };
+            // An index, not a branch: rising and falling rotors alternate unpredictably.
+            let alpha = alphas[usize::from(c > *a)];
             *a += alpha * (c - *a);
         }
     }

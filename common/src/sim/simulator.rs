@@ -283,7 +283,11 @@ impl Simulator {
     /// tension at the end of the substep.
     #[inline(always)]
     fn substep(&mut self, command: Command) -> Result<(bool, f64), SimError> {
-        let due = self.delay.push(command);
+        let due = if self.delay.substeps() == 0 {
+            command
+        } else {
+            self.delay.push(command)
+        };
         let desired = self.desired_thrusts(&due, true);
         self.lag.apply(&mut self.rotor_thrusts, &desired);
         let (force_ge, thrust_gain) = ground_effect(

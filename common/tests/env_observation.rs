@@ -1,0 +1,288 @@
+//! The observation contract: lengths for every (H, F), the reference profile's 306 entries
+//! index by index, the paper layout, and clipped sensor noise.
+
+use std::sync::Arc;
+
+use nalgebra::{Matrix3, Vector3};
+use roverfly_common::env::{euler_zyx, ActionKind, Butterworth, Env, EnvConfig, ObsLayout};
+
+#[test]
+fn length_matches_the_formula_for_every_h_and_f() {
+    for kind in [ActionKind::Ctbr, ActionKind::Tvec] {
+        for h in [0, 1, 5, 10] {
+            for f in [1, 5, 10, 20] {
+                let mut cfg = EnvConfig::paper();
+                cfg.action.kind = kind;
+                cfg.observation.history = h;
+                cfg.observation.preview = f;
+                let a = cfg.action.dim();
+                let mut env = Env::new(Arc::new(cfg), 1, 0).expect("env");
+                assert_eq!(env.obs_dim(), ObsLayout::formula(h, f, a));
+                assert_eq!(env.obs_dim(), 26 + 12 + a + h * (38 + a) + 12 * f);
+                let mut obs = vec![f32::NAN; env.obs_dim()];
+                env.reset(&mut obs).expect("reset");
+                let hover = env.hover_action();
+                env.step(&hover, &mut obs).expect("step");
+                assert!(
+                    obs.iter().all(|x| x.is_finite()),
+                    "every entry written (H {h}, F {f})"
+                );
+                // Blocks tile the vector.
+                let layout = env.layout();
+                let mut next = 0;
+                for b in &layout.blocks {
+                    assert_eq!(b.offset, next, "{}", b.name);
+                    next += b.len();
+                }
+                assert_eq!(next, layout.dim);
+            }
+        }
+    }
+}
+
+#[test]
+fn reference_profile_has_the_306_entry_layout() {
+    let env = Env::new(Arc::new(EnvConfig::reference()), 1, 0).expect("env");
+    let l = env.layout();
+    assert_eq!(l.dim, 306);
+    let want: [(&str, usize, usize); 20] = [
+        ("x_q", 0, 3),
+        ("rotation", 3, 9),
+        ("x_p", 12, 3),
+        ("v_q", 15, 3),
+        ("body_rate", 18, 3),
+        ("v_p", 21, 3),
+        ("payload_mass", 24, 1),
+        ("cable_length", 25, 1),
+        ("error_x_p", 26, 3),
+        ("error_v_p", 29, 3),
+        ("error_x_q", 32, 3),
+        ("error_v_q", 35, 3),
+        ("previous_action", 38, 3),
+        ("history_state", 41, 130),
+        ("history_reference", 171, 60),
+        ("history_action", 231, 15),
+        ("preview_x_p", 246, 15),
+        ("preview_v_p", 261, 15),
+        ("preview_x_q", 276, 15),
+        ("preview_v_q", 291, 15),
+    ];
+    for (name, offset, len) in want {
+        let b = l.block(name).expect(name);
+        assert_eq!((b.offset, b.len()), (offset, len), "{name}");
+    }
+    assert_eq!(l.entry_name(0).as_deref(), Some("x_q[0]"));
+    assert_eq!(l.entry_name(42).as_deref(), Some("history_state[0][1]"));
+    assert_eq!(l.entry_name(305).as_deref(), Some("preview_v_q[4][2]"));
+}
+
+fn v(x: Vector3<f64>) -> [f64; 3] {
+    [x.x, x.y, x.z]
+}
+
+/// Rebuilds the expected observation from the true state (noise off), the reference points and
+/// the recorded past, entry by entry, and compares.
+fn check_layout(cfg: EnvConfig, steps: usize) {
+    let cfg = Arc::new(cfg);
+    let mut env = Env::new(Arc::clone(&cfg), 11, 0).expect("env");
+    let d = env.obs_dim();
+    let a_dim = env.action_dim();
+    let (h, f) = (cfg.observation.history, cfg.observation.preview);
+    let o = cfg.observation.clone();
+    let lag = i64::from(o.reference_lag);
+    let mut obs = vec![0.0f32; d];
+    env.reset(&mut obs).expect("reset");
+    let mut filter = cfg.action.filter_cutoff_hz.map(|fc| {
+        let mut b = Butterworth::new(fc, 100.0);
+        b.reset(&[0.0; 4]);
+        b
+    });
+    // Past rows: (state entries, reference index, raw action before the observation).
+    let initial: Vec<f64> = if cfg.action.initial_rotor_thrust.is_some() {
+        vec![0.0; a_dim]
+    } else {
+        env.hover_action().iter().map(|&x| f64::from(x)).collect()
+    };
+    let first_state: Vec<f32> = obs[..26].to_vec();
+    let mut rows: Vec<(Vec<f32>, i64, Vec<f64>)> = vec![(first_state, 0, initial.clone()); h];
+    rows.push((obs[..26].to_vec(), 0, initial.clone()));
+    let mut prev_applied = initial.clone();
+    for n in 1..=steps {
+        let raw: Vec<f64> = (0..a_dim)
+            .map(|i| 0.3 * ((n as f64) * 0.7 + i as f64).sin())
+            .collect();
+        let base: Vec<f32> = env.hover_action();
+        let act: Vec<f32> = base
+            .iter()
+            .zip(&raw)
+            .map(|(b, r)| (f64::from(*b) + *r) as f32)
+            .collect();
+        let raw_used: Vec<f64> = act.iter().map(|&x| f64::from(x).clamp(-1.0, 1.0)).collect();
+        let applied: Vec<f64> = match &mut filter {
+            Some(b) => {
+                let mut x = [0.0; 4];
+                x[..a_dim].copy_from_slice(&raw_used);
+                b.apply(&x)[..a_dim].to_vec()
+            }
+            None => raw_used.clone(),
+        };
+        let out = env.step(&act, &mut obs).expect("step");
+        assert!(out.terminated.is_none(), "{:?} at {n}", out.terminated);
+
+        let s = *env.sim().state();
+        let rot = s.rotation();
+        let r: Matrix3<f64> = *rot.matrix();
+        let rt = r.transpose();
+        let ep = env.episode();
+        let c = n as i64 - lag;
+        let cur = env.reference_point(c);
+        let mut want: Vec<f64> = Vec::with_capacity(d);
+        let state = |w: &mut Vec<f64>| {
+            w.extend(v(s.pos_world / o.quad_position_scale));
+            for i in 0..3 {
+                for j in 0..3 {
+                    w.push(r[(i, j)]);
+                }
+            }
+            w.extend(v(s.payload_pos_world / o.payload_position_scale));
+            w.extend(v(s.vel_world / o.quad_velocity_scale));
+            w.extend(v(s.omega_body / o.body_rate_scale));
+            w.extend(v(s.payload_vel_world / o.payload_velocity_scale));
+            w.push(ep.payload_mass);
+            w.push(ep.cable_length);
+        };
+        state(&mut want);
+        want.extend(v(rt * (s.payload_pos_world - cur.x_p)));
+        want.extend(v(rt * (s.payload_vel_world - cur.v_p)));
+        want.extend(v(rt * (s.pos_world - cur.x_q)));
+        want.extend(v(rt * (s.vel_world - cur.v_q)));
+        want.extend(&applied);
+        let past = &rows[rows.len() - h..];
+        for (st, _, _) in past {
+            want.extend(st.iter().map(|&x| f64::from(x)));
+        }
+        for (_, k, _) in past {
+            let p = env.reference_point(*k);
+            want.extend(v(p.x_q / o.quad_position_scale));
+            want.extend(v(p.x_p / o.payload_position_scale));
+            want.extend(v(p.v_q / o.quad_velocity_scale));
+            want.extend(v(p.v_p / o.payload_velocity_scale));
+        }
+        for (_, _, act) in past {
+            want.extend(act);
+        }
+        let j0 = c + i64::from(!o.preview_from_current);
+        let pts: Vec<_> = (0..f as i64).map(|i| env.reference_point(j0 + i)).collect();
+        for p in &pts {
+            want.extend(v(rt * (s.payload_pos_world - p.x_p)));
+        }
+        for p in &pts {
+            want.extend(v(rt * (s.payload_vel_world - p.v_p)));
+        }
+        for p in &pts {
+            let xq = if o.preview_quad_omits_length {
+                p.x_p - p.q
+            } else {
+                p.x_q
+            };
+            want.extend(v(rt * (s.pos_world - xq)));
+        }
+        for p in &pts {
+            let vq = if o.preview_quad_omits_length {
+                p.v_p - p.q_dot
+            } else {
+                p.v_q
+            };
+            want.extend(v(rt * (s.vel_world - vq)));
+        }
+        assert_eq!(want.len(), d);
+        for (i, (&got, &w)) in obs.iter().zip(&want).enumerate() {
+            let tol = 1e-6 * w.abs().max(1.0);
+            assert!(
+                (f64::from(got) - w).abs() <= tol,
+                "step {n}: entry {i} ({}) is {got}, expected {w}",
+                env.layout().entry_name(i).unwrap_or_default()
+            );
+        }
+        rows.push((obs[..26].to_vec(), c.max(0), raw_used.clone()));
+        prev_applied = applied;
+    }
+    let _ = prev_applied;
+}
+
+#[test]
+fn reference_profile_obs_index_by_index() {
+    let mut cfg = EnvConfig::reference();
+    cfg.noise.enabled = false;
+    check_layout(cfg, 40);
+}
+
+#[test]
+fn paper_profile_obs_index_by_index() {
+    let mut cfg = EnvConfig::paper();
+    cfg.noise.enabled = false;
+    check_layout(cfg.clone(), 40);
+    cfg.observation.history = 0;
+    cfg.observation.preview = 3;
+    check_layout(cfg, 10);
+}
+
+#[test]
+fn noise_is_clipped_at_the_stated_bounds() {
+    let cfg = Arc::new(EnvConfig::paper());
+    let n = &cfg.noise;
+    let mut env = Env::new(Arc::clone(&cfg), 5, 0).expect("env");
+    let l = env.layout().clone();
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    env.reset(&mut obs).expect("reset");
+    let hover = env.hover_action();
+    let mut worst = [0.0f64; 4];
+    let mut samples = 0;
+    for _ in 0..3000 {
+        let out = env.step(&hover, &mut obs).expect("step");
+        if out.terminated.is_some() || out.truncated {
+            env.reset(&mut obs).expect("reset");
+            continue;
+        }
+        let s = env.sim().state();
+        let get = |name: &str, scale: f64| {
+            let b = l.block(name).expect(name);
+            Vector3::from_fn(|i, _| f64::from(obs[b.offset + i]) * scale)
+        };
+        let o = &cfg.observation;
+        let dp = (get("x_q", o.quad_position_scale) - s.pos_world)
+            .amax()
+            .max((get("x_p", o.payload_position_scale) - s.payload_pos_world).amax());
+        let dv = (get("v_q", o.quad_velocity_scale) - s.vel_world)
+            .amax()
+            .max((get("v_p", o.payload_velocity_scale) - s.payload_vel_world).amax());
+        let rb = l.block("rotation").expect("rotation");
+        let r = Matrix3::from_fn(|i, j| f64::from(obs[rb.offset + 3 * i + j]));
+        let da = (euler_zyx(&r) - euler_zyx(s.rotation().matrix())).amax();
+        let dw = (get("body_rate", o.body_rate_scale) - s.omega_body).amax();
+        for (w, x) in worst.iter_mut().zip([dp, dv, da, dw]) {
+            *w = w.max(x);
+        }
+        samples += 1;
+    }
+    assert!(samples > 1000);
+    let clips = [
+        n.position.clip,
+        n.velocity.clip,
+        n.attitude.clip,
+        n.body_rate.clip,
+    ];
+    for (name, (w, c)) in ["position", "velocity", "attitude", "body rate"]
+        .iter()
+        .zip(worst.iter().zip(clips))
+    {
+        // Never beyond the clip (f32 rounding of the stored value aside), and the clip is
+        // reached: σ is four (or two) times the clip, so most draws saturate.
+        let f32_slack = 1e-6 * 20.0;
+        assert!(*w <= c + f32_slack, "{name}: {w} > clip {c}");
+        assert!(
+            *w >= 0.98 * c,
+            "{name}: largest deviation {w} never reaches the clip {c}"
+        );
+    }
+}
