@@ -82,7 +82,10 @@ fn v(x: Vector3<f64>) -> [f64; 3] {
 
 /// Rebuilds the expected observation from the true state (noise off), the reference points and
 /// the recorded past, entry by entry, and compares.
-fn check_layout(cfg: EnvConfig, steps: usize) {
+fn check_layout(mut cfg: EnvConfig, steps: usize) {
+    // Start the motion at once, so the checked steps see moving references (and, in the
+    // reference profile, the cable-direction terms the hover quirk would zero).
+    cfg.task.hover_start = 0.0;
     let cfg = Arc::new(cfg);
     let mut env = Env::new(Arc::clone(&cfg), 11, 0).expect("env");
     let d = env.obs_dim();

@@ -145,9 +145,11 @@ fn ranges_phases_offset_and_speed_cap() {
         assert_eq!(tr.payload(0.0).pos, Vector3::from(tr.offset));
     }
     // A fast family is scaled down to the cap (dividing, unlike the reference code).
-    let mut fast = TaskConfig::default();
-    fast.frequency_hz = [roverfly_common::env::Range::new(1.0, 1.0); 3];
-    fast.amplitude = [roverfly_common::env::Range::new(2.0, 2.0); 3];
+    let fast = TaskConfig {
+        frequency_hz: [roverfly_common::env::Range::new(1.0, 1.0); 3],
+        amplitude: [roverfly_common::env::Range::new(2.0, 2.0); 3],
+        ..TaskConfig::default()
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let tr = Trajectory::sample(&fast, 30.0, &mut rng);
     let peak = (0..3)

@@ -152,7 +152,8 @@ impl VecEnv {
     }
 
     /// Steps every environment with its row of `actions` (`[n, action_dim]`), resetting those
-    /// whose episode ends.
+    /// whose episode ends. A batch of the wrong length or with a NaN or infinite entry is
+    /// refused before any environment moves.
     pub fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
         let n = self.envs.len();
         if actions.len() != n * self.action_dim {
@@ -160,6 +161,14 @@ impl VecEnv {
                 what: "action batch",
                 expected: n * self.action_dim,
                 got: actions.len(),
+            });
+        }
+        // Refuse a bad batch before any environment moves, so an error leaves the batch as it was.
+        if let Some(k) = actions.iter().position(|x| !x.is_finite()) {
+            return Err(EnvError::NonFiniteAction {
+                env: k / self.action_dim,
+                index: k % self.action_dim,
+                value: actions[k],
             });
         }
         self.finished.clear();

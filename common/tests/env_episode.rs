@@ -1,0 +1,501 @@
+//! Episodes: termination at each threshold, truncation, reward by hand, randomisation ranges
+//! and their effect on the dynamics, determinism, and refused input.
+
+use std::f64::consts::FRAC_PI_2;
+use std::sync::Arc;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::{
+    check_termination, sample_episode, Env, EnvConfig, EpisodeEnd, EpisodeOverrides,
+    RandomizationConfig, Range, TaskKind, TerminationCause, TerminationConfig, VecEnv,
+};
+use roverfly_common::sim::State;
+use roverfly_common::EnvError;
+
+fn reference_at(x_p: Vector3<f64>) -> roverfly_common::env::ReferencePoint {
+    let tr = roverfly_common::env::Trajectory::hover([x_p.x, x_p.y, x_p.z], 30.0);
+    tr.point(1.0, 9.81, 1.0)
+}
+
+#[test]
+fn each_termination_fires_exactly_at_its_threshold() {
+    let tm = TerminationConfig::default();
+    let origin = Vector3::new(0.0, 0.0, 3.0);
+    let r = reference_at(origin);
+    let base = State::at_rest(origin + Vector3::z(), 1.0);
+    let level = Vector3::zeros();
+    let eps = 1e-9;
+    assert_eq!(check_termination(&tm, &base, &r, &level, false, 1.0), None);
+
+    // Payload position error.
+    for (d, want) in [
+        (0.5 - eps, None),
+        (0.5 + eps, Some(TerminationCause::PayloadPositionError)),
+    ] {
+        let mut s = base;
+        s.payload_pos_world += Vector3::new(d, 0.0, 0.0);
+        assert_eq!(
+            check_termination(&tm, &s, &r, &level, false, 1.0),
+            want,
+            "{d}"
+        );
+    }
+    // Payload velocity error.
+    for (d, want) in [
+        (2.0 - eps, None),
+        (2.0 + eps, Some(TerminationCause::PayloadVelocityError)),
+    ] {
+        let mut s = base;
+        s.payload_vel_world = Vector3::new(0.0, d, 0.0);
+        assert_eq!(
+            check_termination(&tm, &s, &r, &level, false, 1.0),
+            want,
+            "{d}"
+        );
+    }
+    // Euler angles: roll, pitch and yaw each.
+    for axis in 0..3 {
+        for (a, want) in [
+            (FRAC_PI_2 - eps, None),
+            (FRAC_PI_2 + eps, Some(TerminationCause::Attitude)),
+            (-FRAC_PI_2 - eps, Some(TerminationCause::Attitude)),
+        ] {
+            let mut e = Vector3::zeros();
+            e[axis] = a;
+            assert_eq!(check_termination(&tm, &base, &r, &e, false, 1.0), want);
+        }
+    }
+    // Ground contact, and the reference's time window for it.
+    assert_eq!(
+        check_termination(&tm, &base, &r, &level, true, 1.0),
+        Some(TerminationCause::GroundContact)
+    );
+    let mut below = base;
+    below.pos_world.z = -1e-12;
+    below.payload_pos_world = origin;
+    assert_eq!(
+        check_termination(&tm, &below, &r, &level, false, 1.0),
+        Some(TerminationCause::GroundContact)
+    );
+    let windowed = EnvConfig::reference().termination;
+    assert_eq!(
+        check_termination(&windowed, &base, &r, &level, true, 4.99),
+        None
+    );
+    assert_eq!(
+        check_termination(&windowed, &base, &r, &level, true, 5.0),
+        Some(TerminationCause::GroundContact)
+    );
+}
+
+#[test]
+fn a_crash_terminates_and_the_time_limit_truncates() {
+    // Zero thrust: in free fall the velocity error reaches 2 m/s (t ≈ 0.2 s) before the
+    // position error reaches 0.5 m (t ≈ 0.32 s).
+    let mut cfg = EnvConfig::paper();
+    cfg.episode_steps = 50;
+    let cfg = Arc::new(cfg);
+    let mut env = Env::new(Arc::clone(&cfg), 2, 0).expect("env");
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    env.reset(&mut obs).expect("reset");
+    let mut end = None;
+    for _ in 0..50 {
+        let out = env.step(&[-1.0, 0.0, 0.0, 0.0], &mut obs).expect("step");
+        if let Some(stats) = out.finished {
+            assert!(!out.truncated);
+            end = Some((stats, out.terminated));
+            break;
+        }
+    }
+    let (stats, cause) = end.expect("the fall ends the episode");
+    assert_eq!(cause, Some(TerminationCause::PayloadVelocityError));
+    assert_eq!(
+        stats.end,
+        EpisodeEnd::Terminated(TerminationCause::PayloadVelocityError)
+    );
+    assert!((18..=26).contains(&stats.length), "{}", stats.length);
+
+    // Scripted hover to the limit: truncated, not terminated, after exactly 50 steps.
+    let mut calm = (*cfg).clone();
+    calm.randomization = RandomizationConfig::nominal(&calm.sim);
+    calm.initial.position = 0.0;
+    calm.initial.velocity = 0.0;
+    calm.initial.attitude = 0.0;
+    calm.initial.body_rate = 0.0;
+    calm.initial.cable_tilt = 0.0;
+    calm.initial.cable_slack = 0.0;
+    calm.task.kind = TaskKind::Hover;
+    calm.noise.enabled = false;
+    let mut env = Env::new(Arc::new(calm), 2, 0).expect("env");
+    env.reset(&mut obs).expect("reset");
+    let hover = env.hover_action();
+    for k in 1..=50 {
+        let out = env.step(&hover, &mut obs).expect("step");
+        assert!(out.terminated.is_none());
+        assert_eq!(out.truncated, k == 50, "step {k}");
+        if k == 50 {
+            let stats = out.finished.expect("finished");
+            assert_eq!(stats.end, EpisodeEnd::Truncated);
+            assert_eq!(stats.length, 50);
+            assert!(stats.payload_rmse < 0.01, "{}", stats.payload_rmse);
+        }
+    }
+}
+
+#[test]
+fn reward_matches_a_hand_computation() {
+    let mut cfg = EnvConfig::paper();
+    cfg.noise.enabled = false;
+    let cfg = Arc::new(cfg);
+    let mut env = Env::new(Arc::clone(&cfg), 8, 0).expect("env");
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    env.reset(&mut obs).expect("reset");
+    let initial: Vec<f64> = env.hover_action().iter().map(|&x| f64::from(x)).collect();
+    let action = [0.1f32, 0.2, -0.3, 0.05];
+    let out = env.step(&action, &mut obs).expect("step");
+    let s = *env.sim().state();
+    let r = env.reference_point(1);
+    let w_sum = 1.0 + 0.25 + 0.25 + 0.1 + 0.25 + 0.25;
+    let a: Vec<f64> = action.iter().map(|&x| f64::from(x)).collect();
+    let e_x = (s.payload_pos_world - r.x_p).norm();
+    let yaw = s.rotation().euler_angles().2;
+    let e_w = s.omega_body.norm();
+    let l = env.episode().cable_length;
+    let e_dq = if l > 0.0 {
+        (s.vel_world - s.payload_vel_world).norm() / l
+    } else {
+        0.0
+    };
+    let e_a = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+    // The window holds five copies of the initial action: only the newest change is non-zero,
+    // and under newest-first weighting it carries weight exp(0) = 1 of Σ exp(−i/4).
+    let w: Vec<f64> = (0..5).map(|i| (-f64::from(i) / 4.0).exp()).collect();
+    let newest = a
+        .iter()
+        .zip(&initial)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f64>()
+        .sqrt();
+    let e_da = w[0] * newest / w.iter().sum::<f64>();
+    let t = |wk: f64, ak: f64, ek: f64| wk / w_sum * (-ak * ek).exp();
+    let rx = t(1.0, 10.0, e_x);
+    let ry = t(0.25, 4.0 / std::f64::consts::PI, yaw.abs());
+    let rw = t(0.25, 4.0, e_w);
+    let rq = t(0.1, 2.5, e_dq);
+    let ra = t(0.25, 2.0, e_a);
+    let rda = t(0.25, 10.0, e_da);
+    let want = rx * (1.0 + ry + rw + rq) + ra + rda;
+    // The env's initial action is f64; the copy read back here went through f32.
+    assert!((out.reward - want).abs() < 1e-8, "{} vs {want}", out.reward);
+    assert!((out.terms.action_rate - rda).abs() < 1e-8);
+    assert!((out.terms.payload_position - rx).abs() < 1e-12);
+}
+
+#[test]
+fn randomised_parameters_stay_in_their_ranges() {
+    let cfg = EnvConfig::paper();
+    let d = &cfg.randomization;
+    let nominal = &cfg.sim;
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let mut masses = Vec::new();
+    for _ in 0..500 {
+        let ep = sample_episode(&cfg, &EpisodeOverrides::default(), &mut rng);
+        let p = &ep.params;
+        assert!(d.quad_mass_scale.contains(p.quad.mass / nominal.quad.mass));
+        // The trace is invariant under the tilt: each principal moment was scaled in range.
+        let tr: f64 = p.quad.inertia_diag.iter().sum();
+        let tr0: f64 = nominal.quad.inertia_diag.iter().sum();
+        assert!(tr >= 0.9 * tr0 - 1e-12 && tr <= 1.1 * tr0 + 1e-12);
+        let tilted = p.quad.inertia_offdiag.iter().any(|x| *x != 0.0);
+        assert!(tilted, "inertia frame tilted");
+        for c in p.quad.com_offset_body {
+            assert!(d.com_offset.contains(c));
+        }
+        for (g, k) in p
+            .rotors
+            .thrust_gains
+            .iter()
+            .zip(&p.rotors.yaw_moment_coeffs)
+        {
+            assert!(d.thrust_gain_scale.contains(*g));
+            assert!(d.yaw_coeff_scale.contains(k.abs() / 0.025));
+        }
+        assert!(d.tau_up.contains(p.rotors.tau_up));
+        assert!(d.tau_down.contains(p.rotors.tau_down));
+        assert!(d.delay.contains(ep.delay));
+        assert!(d.payload_mass.contains(p.payload.mass));
+        assert!(d.cable_length.contains(p.payload.cable_length));
+        p.validate().expect("every draw is a valid plant");
+        masses.push(p.quad.mass);
+    }
+    let spread = masses.iter().cloned().fold(f64::MIN, f64::max)
+        - masses.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 0.15, "the mass is actually drawn: spread {spread}");
+}
+
+/// Mean total rotor thrust while a calm episode hovers under the env's hover action for the
+/// given quadrotor mass scale.
+fn hover_thrust(mass_scale: f64, payload: f64) -> f64 {
+    let mut cfg = EnvConfig::paper();
+    cfg.randomization = RandomizationConfig {
+        quad_mass_scale: Range::fixed(mass_scale),
+        payload_mass: Range::fixed(payload),
+        cable_length: Range::fixed(1.0),
+        ..RandomizationConfig::nominal(&cfg.sim)
+    };
+    cfg.task.kind = TaskKind::Hover;
+    cfg.noise.enabled = false;
+    cfg.initial.cable_tilt = 0.0;
+    cfg.initial.cable_slack = 0.0;
+    cfg.initial.attitude = 0.0;
+    cfg.initial.body_rate = 0.0;
+    cfg.initial.velocity = 0.0;
+    let mut env = Env::new(Arc::new(cfg), 4, 0).expect("env");
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    env.reset(&mut obs).expect("reset");
+    let a = env.hover_action();
+    let mut sum = 0.0;
+    for _ in 0..50 {
+        env.step(&a, &mut obs).expect("step");
+        let t = env.sim().rotor_thrusts();
+        sum += t.iter().sum::<f64>();
+    }
+    let z_drift = (env.sim().state().vel_world.z).abs();
+    assert!(
+        z_drift < 0.05,
+        "hover action holds altitude ({z_drift} m/s)"
+    );
+    sum / 50.0
+}
+
+#[test]
+fn a_heavier_randomised_quadrotor_needs_more_hover_thrust() {
+    let light = hover_thrust(0.9, 0.1);
+    let heavy = hover_thrust(1.1, 0.1);
+    let m = 0.835;
+    assert!((light - (0.9 * m + 0.1) * 9.81).abs() < 0.05, "{light}");
+    assert!((heavy - (1.1 * m + 0.1) * 9.81).abs() < 0.05, "{heavy}");
+    assert!(heavy - light > 1.5);
+}
+
+#[test]
+fn randomised_com_and_inertia_change_the_response() {
+    // The same seed and action with and without CoM/inertia randomisation: the attitude
+    // trajectories differ, so both act on the physics.
+    let run = |rand_com: bool| {
+        let mut cfg = EnvConfig::paper();
+        let nominal = RandomizationConfig::nominal(&cfg.sim);
+        cfg.randomization = RandomizationConfig {
+            com_offset: if rand_com {
+                Range::new(0.02, 0.02)
+            } else {
+                Range::fixed(0.0)
+            },
+            inertia_tilt_deg: if rand_com {
+                Range::fixed(5.0)
+            } else {
+                Range::fixed(0.0)
+            },
+            ..nominal
+        };
+        cfg.noise.enabled = false;
+        let mut env = Env::new(Arc::new(cfg), 4, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let a = env.hover_action();
+        for _ in 0..20 {
+            env.step(&a, &mut obs).expect("step");
+        }
+        env.sim().state().omega_body
+    };
+    let d = (run(true) - run(false)).norm();
+    assert!(d > 1e-2, "CoM offset changes the body rates: {d}");
+}
+
+fn rollout(n: usize, threads: usize, steps: usize) -> (Vec<f32>, Vec<f32>, usize) {
+    let cfg = Arc::new(EnvConfig::paper());
+    let mut v = VecEnv::new(cfg, n, 123, threads).expect("vec env");
+    let a = v.action_dim();
+    let mut obs_log = Vec::new();
+    let mut rew_log = Vec::new();
+    let mut finished = 0;
+    for k in 0..steps {
+        let acts: Vec<f32> = (0..n * a)
+            .map(|i| (0.3 * ((k * 7 + i) as f32).sin()) - if i % a == 0 { 0.4 } else { 0.0 })
+            .collect();
+        v.step(&acts).expect("step");
+        // Env 0 and 1 are in every batch; log them.
+        obs_log.extend_from_slice(&v.observations()[..2 * v.obs_dim()]);
+        rew_log.extend_from_slice(&v.rewards()[..2]);
+        finished += v.finished().iter().filter(|f| f.env < 2).count();
+    }
+    (obs_log, rew_log, finished)
+}
+
+#[test]
+fn same_seed_is_bitwise_identical_whatever_the_batch_size_or_threads() {
+    let (o1, r1, f1) = rollout(2, 1, 300);
+    let (o2, r2, f2) = rollout(7, 1, 300);
+    let (o3, r3, f3) = rollout(7, 3, 300);
+    assert!(f1 > 0, "episodes ended and reset during the rollout");
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&o1), bits(&o2));
+    assert_eq!(bits(&o1), bits(&o3));
+    assert_eq!(bits(&r1), bits(&r2));
+    assert_eq!(bits(&r1), bits(&r3));
+    assert_eq!((f1, f1), (f2, f3));
+    // A different seed differs.
+    let cfg = Arc::new(EnvConfig::paper());
+    let v = VecEnv::new(Arc::clone(&cfg), 2, 124, 1).expect("vec env");
+    let w = VecEnv::new(cfg, 2, 123, 1).expect("vec env");
+    assert_ne!(v.observations(), w.observations());
+}
+
+#[test]
+fn vec_env_reports_final_observations_and_episode_stats() {
+    let mut cfg = EnvConfig::paper();
+    cfg.episode_steps = 20;
+    let mut v = VecEnv::new(Arc::new(cfg), 3, 9, 1).expect("vec env");
+    let a = v.action_dim();
+    let hover: Vec<f32> = v.envs().iter().flat_map(|e| e.hover_action()).collect();
+    for k in 1..=20 {
+        v.step(&hover).expect("step");
+        if k < 20 {
+            assert!(v
+                .finished()
+                .iter()
+                .all(|f| f.stats.end != EpisodeEnd::Truncated));
+        }
+    }
+    let truncated: Vec<_> = v
+        .finished()
+        .iter()
+        .filter(|f| f.stats.end == EpisodeEnd::Truncated)
+        .collect();
+    assert!(!truncated.is_empty(), "hover survives 20 steps in some env");
+    for f in truncated {
+        assert!(v.truncated()[f.env]);
+        assert_eq!(f.stats.length, 20);
+        let d = v.obs_dim();
+        let final_row = &v.final_observations()[f.env * d..(f.env + 1) * d];
+        let new_row = &v.observations()[f.env * d..(f.env + 1) * d];
+        assert_ne!(final_row, new_row, "reset wrote a fresh first observation");
+        assert!(f.stats.payload_rmse.is_finite() && f.stats.episode_return > 0.0);
+    }
+    // Wrong batch shapes and NaN actions are refused with their names.
+    let err = v.step(&hover[..a]).expect_err("short batch");
+    assert!(matches!(err, EnvError::BufferLength { .. }), "{err}");
+    let mut bad = hover.clone();
+    bad[a + 1] = f32::NAN;
+    let err = v.step(&bad).expect_err("NaN");
+    assert!(
+        matches!(err, EnvError::NonFiniteAction { env: 1, index: 1, value } if value.is_nan()),
+        "{err}"
+    );
+    assert!(err.to_string().contains("environment 1"), "{err}");
+    // The refused batch moved nothing.
+    let steps: Vec<u32> = v.envs().iter().map(|e| e.steps()).collect();
+    assert!(v.step(&bad).is_err());
+    assert_eq!(
+        steps,
+        v.envs().iter().map(|e| e.steps()).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn overrides_pin_payload_and_trajectory() {
+    let cfg = Arc::new(EnvConfig::paper());
+    let mut env = Env::new(cfg, 1, 0).expect("env");
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    let tr = roverfly_common::env::Trajectory::hover([1.0, 2.0, 4.0], 30.0);
+    let o = EpisodeOverrides {
+        payload_mass: Some(0.2),
+        cable_length: Some(1.0),
+        trajectory: Some(tr),
+    };
+    env.reset_with(&o, &mut obs).expect("reset");
+    assert_eq!(env.episode().payload_mass, 0.2);
+    assert_eq!(env.episode().cable_length, 1.0);
+    assert_eq!(env.episode().trajectory, tr);
+    let b = env.layout().block("payload_mass").expect("block").offset;
+    assert_eq!((obs[b], obs[b + 1]), (0.2, 1.0));
+    // No payload: m_P = 0 or l = 0 both mean the quadrotor alone, reported as (0, 0).
+    for (m, l) in [(0.0, 0.7), (0.15, 0.0)] {
+        let o = EpisodeOverrides {
+            payload_mass: Some(m),
+            cable_length: Some(l),
+            trajectory: None,
+        };
+        env.reset_with(&o, &mut obs).expect("reset");
+        assert_eq!((obs[b], obs[b + 1]), (0.0, 0.0), "({m}, {l})");
+        let s = env.sim().state();
+        let q = UnitQuaternion::from_quaternion(s.attitude);
+        let hook = s.pos_world + q * env.sim().params().hook_from_com_body();
+        assert!((s.payload_pos_world - hook).norm() < 1e-12);
+    }
+}
+
+#[test]
+fn bad_configurations_are_refused_with_the_field_and_range() {
+    let cases: [(&str, &str); 9] = [
+        (
+            "[randomization]\npayload_mass = [0.3, 0.2]\n",
+            "randomization.payload_mass",
+        ),
+        (
+            "[randomization]\ncable_length = [-1.0, 1.0]\n",
+            "randomization.cable_length",
+        ),
+        ("[observation]\nhistory = 100\n", "observation.history"),
+        ("[observation]\npreview = 0\n", "observation.preview"),
+        ("[sim.quad]\nmass = -0.5\n", "quad.mass"),
+        (
+            "profile = \"reference\"\n[observation]\nhistory = 10\n",
+            "observation.history",
+        ),
+        (
+            "profile = \"reference\"\n[action]\nkind = \"ctbr\"\n",
+            "action.kind",
+        ),
+        ("[task]\nramp = 0.0\n", "task.ramp"),
+        ("profile = \"nonsense\"\n", "profile"),
+    ];
+    for (text, field) in cases {
+        let err = EnvConfig::from_toml_str(text).expect_err(text);
+        let msg = err.to_string();
+        assert!(msg.contains(field), "{text:?}: {msg}");
+    }
+    let err = EnvConfig::from_toml_str("[observation]\nhistroy = 5\n").expect_err("typo");
+    assert!(err.to_string().contains("histroy"), "{err}");
+    let err = EnvConfig::from_toml_str("[randomization]\npayload_mass = [0.3, 0.2]\n")
+        .expect_err("empty range");
+    assert!(err.to_string().contains("lo <= hi"), "{err}");
+}
+
+#[test]
+fn profiles_load_from_toml_and_from_the_shipped_files() {
+    let paper = EnvConfig::from_toml_str("").expect("empty is the paper preset");
+    assert_eq!(paper, EnvConfig::paper());
+    let reference = EnvConfig::from_toml_str("profile = \"reference\"\n").expect("reference");
+    assert_eq!(reference, EnvConfig::reference());
+    let tweaked =
+        EnvConfig::from_toml_str("[observation]\nhistory = 10\npreview = 3\n").expect("tweaked");
+    assert_eq!(
+        (tweaked.observation.history, tweaked.observation.preview),
+        (10, 3)
+    );
+    assert_eq!(tweaked.reward, EnvConfig::paper().reward);
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/env");
+    for name in ["paper.toml", "reference.toml", "hover.toml"] {
+        let cfg = EnvConfig::from_toml_file(format!("{root}/{name}")).expect(name);
+        Env::new(Arc::new(cfg), 0, 0).expect(name);
+    }
+    assert_eq!(
+        EnvConfig::from_toml_file(format!("{root}/reference.toml")).expect("file"),
+        EnvConfig::reference()
+    );
+    let err = EnvConfig::from_toml_file(format!("{root}/missing.toml")).expect_err("missing");
+    assert!(err.to_string().contains("missing.toml"), "{err}");
+}
