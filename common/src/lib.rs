@@ -1,5 +1,5 @@
 //! Shared library of the RoVerFly actor–learner cluster: the quadrotor–payload simulator
-//! ([`sim`]), the learning problem on top of it ([`env`]), scripted controllers ([`control`]),
+//! ([`sim`]), the learning problem on top of it ([`env`](mod@env)), scripted controllers ([`control`]),
 //! layered TOML configuration ([`config`]) and the error types ([`error`]).
 
 pub mod config;

@@ -499,3 +499,39 @@ fn profiles_load_from_toml_and_from_the_shipped_files() {
     let err = EnvConfig::from_toml_file(format!("{root}/missing.toml")).expect_err("missing");
     assert!(err.to_string().contains("missing.toml"), "{err}");
 }
+
+#[test]
+fn impulse_disturbances_push_the_quadrotor() {
+    let run = |enabled: bool| {
+        let mut cfg = EnvConfig::paper();
+        cfg.randomization = RandomizationConfig::nominal(&cfg.sim);
+        cfg.noise.enabled = false;
+        cfg.initial = roverfly_common::env::InitialStateConfig {
+            position: 0.0,
+            velocity: 0.0,
+            attitude: 0.0,
+            body_rate: 0.0,
+            cable_tilt: 0.0,
+            cable_slack: 0.0,
+        };
+        cfg.task.kind = TaskKind::Hover;
+        cfg.disturbances.enabled = enabled;
+        cfg.disturbances.duration = Range::fixed(0.3);
+        let mut env = Env::new(Arc::new(cfg), 6, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let a = env.hover_action();
+        for _ in 0..30 {
+            env.step(&a, &mut obs).expect("step");
+        }
+        (env.sim().state().vel_world, env.episode().params.quad.mass)
+    };
+    let (calm, _) = run(false);
+    let (pushed, m) = run(true);
+    assert!(calm.norm() < 1e-3, "{calm}");
+    // |F| ≤ 0.5 N per axis for 0.3 s on ~0.94 kg: at most ~0.16 m/s per axis, and clearly
+    // non-zero.
+    let dv = pushed - calm;
+    assert!(dv.norm() > 1e-3, "{dv}");
+    assert!(dv.amax() < 0.5 * 0.3 / m + 0.02, "{dv}");
+}
