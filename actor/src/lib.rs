@@ -1,4 +1,5 @@
-//! RoVerFly actors: rollout workers and the evaluator run episodes of the simulator. Until the
-//! learner lands, this crate carries the demo flight that the README's first command runs.
+//! RoVerFly actors: rollout workers (batched environments under one batched policy, cut into
+//! trajectory chunks) and the demo flight.
 
 pub mod demo;
+pub mod rollout;

@@ -6,6 +6,9 @@ pub mod config;
 pub mod control;
 pub mod env;
 pub mod error;
+pub mod policy;
 pub mod sim;
+pub mod transport;
+pub mod wire;
 
 pub use error::{ConfigError, EnvError, ParamsError, SimError};

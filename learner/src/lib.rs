@@ -1,4 +1,8 @@
-//! The RoVerFly PPO learner. Training lands with the learner issue; the crate already depends
-//! on the shared library so the workspace layout is final.
+//! The RoVerFly PPO learner: GAE, PPO with a checkpointable Adam, and (next) local mode,
+//! metrics and checkpoints.
+
+pub mod gae;
+pub mod optim;
+pub mod ppo;
 
 pub use roverfly_common as common;

@@ -1,0 +1,187 @@
+//! Rollout workers: a batch of environments stepped by one batched policy, cut into
+//! trajectory chunks for the learner.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::VecEnv;
+use roverfly_common::policy::{ActingPolicy, PolicySnapshot};
+use roverfly_common::transport::{ChunkSink, WeightSource};
+use roverfly_common::wire::TrajectoryChunk;
+
+/// A rollout that could not continue.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    /// The environment refused a step (a policy bug: NaN actions, wrong shapes).
+    #[error("environment: {0}")]
+    Env(#[from] roverfly_common::EnvError),
+    /// The network failed.
+    #[error("policy forward pass: {0}")]
+    Policy(String),
+    /// A snapshot does not fit the environment.
+    #[error("snapshot {version} does not fit this environment: {message}")]
+    Mismatch {
+        /// Its version.
+        version: u64,
+        /// What differs.
+        message: String,
+    },
+    /// The transport closed.
+    #[error(transparent)]
+    Closed(#[from] roverfly_common::transport::TransportClosed),
+}
+
+/// One actor's environments and policy.
+#[derive(Debug)]
+pub struct RolloutWorker {
+    id: u32,
+    incarnation: u64,
+    envs: VecEnv,
+    policy: Option<ActingPolicy>,
+    rng: ChaCha8Rng,
+}
+
+impl RolloutWorker {
+    /// A worker over `envs`; `seed` drives action sampling.
+    pub fn new(id: u32, incarnation: u64, envs: VecEnv, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(u64::from(id));
+        Self {
+            id,
+            incarnation,
+            envs,
+            policy: None,
+            rng,
+        }
+    }
+
+    /// The environments.
+    pub fn envs(&self) -> &VecEnv {
+        &self.envs
+    }
+
+    /// Version of the policy in use.
+    pub fn policy_version(&self) -> Option<u64> {
+        self.policy.as_ref().map(ActingPolicy::version)
+    }
+
+    /// Switches to `snapshot` after checking it reads this environment's observations.
+    pub fn set_policy(&mut self, snapshot: &PolicySnapshot) -> Result<(), RolloutError> {
+        let env = &self.envs.envs()[0];
+        if snapshot.layout != *env.layout() {
+            return Err(RolloutError::Mismatch {
+                version: snapshot.version,
+                message: format!(
+                    "observation layout (H {}, F {}, A {}) vs the environment's (H {}, F {}, A {})",
+                    snapshot.layout.history,
+                    snapshot.layout.preview,
+                    snapshot.layout.action_dim,
+                    env.layout().history,
+                    env.layout().preview,
+                    env.layout().action_dim
+                ),
+            });
+        }
+        let p = ActingPolicy::from_snapshot(snapshot).map_err(|e| RolloutError::Mismatch {
+            version: snapshot.version,
+            message: e.to_string(),
+        })?;
+        self.policy = Some(p);
+        Ok(())
+    }
+
+    /// Collects `steps` steps of every environment with the current policy.
+    pub fn collect(&mut self, steps: usize) -> Result<TrajectoryChunk, RolloutError> {
+        let policy = self
+            .policy
+            .as_mut()
+            .ok_or_else(|| RolloutError::Policy("no policy yet".to_owned()))?;
+        let n = self.envs.len();
+        let d = self.envs.obs_dim();
+        let a = self.envs.action_dim();
+        let mut c = TrajectoryChunk {
+            actor: self.id,
+            incarnation: self.incarnation,
+            policy_version: policy.version(),
+            num_envs: n,
+            steps,
+            obs_dim: d,
+            action_dim: a,
+            obs: Vec::with_capacity(steps * n * d),
+            actions: Vec::with_capacity(steps * n * a),
+            log_probs: Vec::with_capacity(steps * n),
+            values: Vec::with_capacity(steps * n),
+            rewards: Vec::with_capacity(steps * n),
+            terminated: Vec::with_capacity(steps * n),
+            truncated: Vec::with_capacity(steps * n),
+            truncation_values: Vec::with_capacity(steps * n),
+            last_values: Vec::new(),
+            episodes: Vec::new(),
+        };
+        let pe = |e: candle_core::Error| RolloutError::Policy(e.to_string());
+        for _ in 0..steps {
+            let out = policy
+                .act(self.envs.observations(), n, false, &mut self.rng)
+                .map_err(pe)?;
+            c.obs.extend_from_slice(self.envs.observations());
+            self.envs.step(&out.actions)?;
+            c.actions.extend_from_slice(&out.actions);
+            c.log_probs.extend_from_slice(&out.log_probs);
+            c.values.extend_from_slice(&out.values);
+            c.rewards.extend_from_slice(self.envs.rewards());
+            c.terminated.extend_from_slice(self.envs.terminated());
+            c.truncated.extend_from_slice(self.envs.truncated());
+            let mut tv = vec![0.0f32; n];
+            let trunc: Vec<usize> = (0..n).filter(|&i| self.envs.truncated()[i]).collect();
+            if !trunc.is_empty() {
+                let fin = self.envs.final_observations();
+                let rows: Vec<f32> = trunc
+                    .iter()
+                    .flat_map(|&i| fin[i * d..(i + 1) * d].iter().copied())
+                    .collect();
+                let v = policy.values(&rows, trunc.len()).map_err(pe)?;
+                for (k, &i) in trunc.iter().enumerate() {
+                    tv[i] = v[k];
+                }
+            }
+            c.truncation_values.extend_from_slice(&tv);
+            c.episodes
+                .extend(self.envs.finished().iter().map(|f| f.stats.clone()));
+        }
+        c.last_values = policy.values(self.envs.observations(), n).map_err(pe)?;
+        Ok(c)
+    }
+
+    /// The worker loop: waits for weights, then collects and sends chunks until `stop`. With
+    /// `synchronous`, after each chunk it waits for a policy newer than the one it used (the
+    /// on-policy schedule of local mode); otherwise it keeps acting with the newest it has.
+    pub fn run(
+        &mut self,
+        steps: usize,
+        synchronous: bool,
+        sink: &mut dyn ChunkSink,
+        weights: &mut dyn WeightSource,
+        stop: &Arc<AtomicBool>,
+    ) -> Result<(), RolloutError> {
+        let tick = Duration::from_millis(50);
+        while !stop.load(Ordering::Relaxed) {
+            let current = self.policy_version();
+            let newer = if synchronous || current.is_none() {
+                weights.wait_newer(current, tick)
+            } else {
+                weights.latest().filter(|s| Some(s.version) > current)
+            };
+            if let Some(s) = newer {
+                self.set_policy(&s)?;
+            } else if synchronous || current.is_none() {
+                continue;
+            }
+            let chunk = self.collect(steps)?;
+            sink.send(chunk)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,139 @@
+//! Adam(W) over host-side f32 buffers, with its whole state (moments, step) exposed so a
+//! checkpoint can carry it (candle-nn's AdamW keeps its state private).
+
+use serde::{Deserialize, Serialize};
+
+/// Adam hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamConfig {
+    /// β₁.
+    pub beta1: f64,
+    /// β₂.
+    pub beta2: f64,
+    /// ε (the reference code: 1e-5).
+    pub eps: f64,
+    /// Decoupled weight decay (AdamW); 0 is plain Adam.
+    pub weight_decay: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-5,
+            weight_decay: 0.0,
+        }
+    }
+}
+
+/// Moments of every parameter, and the step count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Adam {
+    /// Hyper-parameters.
+    pub config: AdamConfig,
+    /// Steps taken.
+    pub step: u64,
+    /// First moments, one buffer per parameter.
+    pub m: Vec<Vec<f32>>,
+    /// Second moments.
+    pub v: Vec<Vec<f32>>,
+}
+
+impl Adam {
+    /// Zero moments for parameters of the given sizes.
+    pub fn new(config: AdamConfig, sizes: &[usize]) -> Self {
+        Self {
+            config,
+            step: 0,
+            m: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+            v: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+        }
+    }
+
+    /// One step: `params[i] -= lr · m̂ / (√v̂ + ε)` (+ decoupled decay) for gradients `grads`.
+    pub fn update(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], lr: f64) {
+        self.step += 1;
+        let c = self.config;
+        let t = self.step as i32;
+        let bc1 = 1.0 - c.beta1.powi(t);
+        let bc2 = 1.0 - c.beta2.powi(t);
+        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
+        let step = (lr / bc1) as f32;
+        let sq = bc2.sqrt() as f32;
+        let eps = c.eps as f32;
+        let decay = (lr * c.weight_decay) as f32;
+        for (((p, g), m), v) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(&mut self.m)
+            .zip(&mut self.v)
+        {
+            for i in 0..p.len() {
+                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                p[i] -= step * m[i] / (v[i].sqrt() / sq + eps) + decay * p[i];
+            }
+        }
+    }
+}
+
+/// Scales `grads` so their global L2 norm is at most `max_norm`; returns the norm before.
+pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
+    let norm = grads
+        .iter()
+        .flat_map(|g| g.iter())
+        .map(|&x| f64::from(x) * f64::from(x))
+        .sum::<f64>()
+        .sqrt();
+    if max_norm > 0.0 && norm > max_norm {
+        let k = (max_norm / (norm + 1e-6)) as f32;
+        grads
+            .iter_mut()
+            .flat_map(|g| g.iter_mut())
+            .for_each(|x| *x *= k);
+    }
+    norm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_adam_step_is_lr_times_sign() {
+        let mut opt = Adam::new(
+            AdamConfig {
+                eps: 1e-12,
+                ..AdamConfig::default()
+            },
+            &[3],
+        );
+        let mut p = vec![vec![1.0f32, 2.0, 3.0]];
+        opt.update(&mut p, &[vec![0.5, -2.0, 0.0]], 0.1);
+        // After one step m̂ = g and v̂ = g², so each entry moves by lr·sign(g).
+        assert!((p[0][0] - 0.9).abs() < 1e-6 && (p[0][1] - 2.1).abs() < 1e-6);
+        assert_eq!(p[0][2], 3.0);
+    }
+
+    #[test]
+    fn adam_minimises_a_quadratic() {
+        let mut opt = Adam::new(AdamConfig::default(), &[2]);
+        let mut p = vec![vec![3.0f32, -2.0]];
+        for _ in 0..2000 {
+            let g = vec![p[0].iter().map(|x| 2.0 * x).collect::<Vec<f32>>()];
+            opt.update(&mut p, &g, 0.01);
+        }
+        assert!(p[0].iter().all(|x| x.abs() < 1e-2), "{:?}", p[0]);
+    }
+
+    #[test]
+    fn clipping_bounds_the_global_norm() {
+        let mut g = vec![vec![3.0f32], vec![4.0]];
+        let n = clip_grad_norm(&mut g, 0.5);
+        assert!((n - 5.0).abs() < 1e-9);
+        let after = (g[0][0].powi(2) + g[1][0].powi(2)).sqrt();
+        assert!((after - 0.5).abs() < 1e-5, "{after}");
+    }
+}

@@ -1,0 +1,499 @@
+//! PPO: clipped surrogate with the behaviour log-probs recorded at acting time, value loss,
+//! entropy bonus, per-minibatch advantage normalisation, global gradient-norm clipping, Adam
+//! with checkpointable state, learning-rate and clip schedules, optional target-KL stop.
+
+use candle_core::{Device, Tensor, Var};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::ObsLayout;
+use roverfly_common::policy::{ActorCritic, Normalizer, PolicyConfig, PolicySnapshot};
+use roverfly_common::wire::TrajectoryChunk;
+use serde::{Deserialize, Serialize};
+
+use crate::gae::gae;
+use crate::optim::{clip_grad_norm, Adam, AdamConfig};
+
+/// How a coefficient changes over training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// Constant.
+    Constant,
+    /// Linear from the initial value to 0 at the end of training (SB3's `progress_remaining`).
+    Linear,
+}
+
+impl Schedule {
+    /// The value at `progress` ∈ [0, 1] of training.
+    pub fn at(self, initial: f64, progress: f64) -> f64 {
+        match self {
+            Self::Constant => initial,
+            Self::Linear => initial * (1.0 - progress.clamp(0.0, 1.0)),
+        }
+    }
+}
+
+/// PPO hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// Learning-rate schedule.
+    pub lr_schedule: Schedule,
+    /// Discount γ.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Surrogate clip ε.
+    pub clip: f64,
+    /// Clip schedule.
+    pub clip_schedule: Schedule,
+    /// Passes over each batch.
+    pub epochs: usize,
+    /// Minibatch size (samples).
+    pub minibatch_size: usize,
+    /// Entropy bonus coefficient.
+    pub ent_coef: f64,
+    /// Value-loss coefficient.
+    pub vf_coef: f64,
+    /// Global gradient-norm bound.
+    pub max_grad_norm: f64,
+    /// Stop the epochs of an update once the approximate KL passes 1.5 × this.
+    pub target_kl: Option<f64>,
+    /// Normalise advantages per minibatch.
+    pub normalize_advantages: bool,
+    /// Clip the value prediction to ±this around the behaviour value (none: unclipped).
+    pub value_clip: Option<f64>,
+    /// Adam settings.
+    pub adam: AdamConfig,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        // The reference code's settings (roverfly-reference.md §7).
+        Self {
+            lr: 1e-4,
+            lr_schedule: Schedule::Constant,
+            gamma: 0.99,
+            gae_lambda: 0.98,
+            clip: 0.05,
+            clip_schedule: Schedule::Linear,
+            epochs: 10,
+            minibatch_size: 1024,
+            ent_coef: 0.001,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            target_kl: None,
+            normalize_advantages: true,
+            value_clip: None,
+            adam: AdamConfig::default(),
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Refuses nonsense with the field named.
+    pub fn validate(&self) -> Result<(), roverfly_common::ConfigError> {
+        use roverfly_common::ConfigError as E;
+        let pos = |f: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(E::invalid(f, v, "a finite value > 0"))
+            }
+        };
+        let unit = |f: &str, v: f64| {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(E::invalid(f, v, "0..=1"))
+            }
+        };
+        pos("ppo.lr", self.lr)?;
+        unit("ppo.gamma", self.gamma)?;
+        unit("ppo.gae_lambda", self.gae_lambda)?;
+        pos("ppo.clip", self.clip)?;
+        if !(1..=1000).contains(&self.epochs) {
+            return Err(E::invalid("ppo.epochs", self.epochs, "1..=1000"));
+        }
+        if self.minibatch_size == 0 {
+            return Err(E::invalid("ppo.minibatch_size", 0, ">= 1"));
+        }
+        for (f, v) in [
+            ("ppo.ent_coef", self.ent_coef),
+            ("ppo.vf_coef", self.vf_coef),
+            ("ppo.max_grad_norm", self.max_grad_norm),
+            ("ppo.adam.weight_decay", self.adam.weight_decay),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(E::invalid(f, v, "a finite value >= 0"));
+            }
+        }
+        if let Some(k) = self.target_kl {
+            pos("ppo.target_kl", k)?;
+        }
+        if let Some(c) = self.value_clip {
+            pos("ppo.value_clip", c)?;
+        }
+        unit("ppo.adam.beta1", self.adam.beta1)?;
+        unit("ppo.adam.beta2", self.adam.beta2)?;
+        pos("ppo.adam.eps", self.adam.eps)?;
+        Ok(())
+    }
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Mean clipped-surrogate loss.
+    pub policy_loss: f64,
+    /// Mean value loss.
+    pub value_loss: f64,
+    /// Entropy of the Gaussian.
+    pub entropy: f64,
+    /// Mean approximate KL (the (r − 1) − log r estimator) of the last epoch.
+    pub approx_kl: f64,
+    /// Fraction of samples whose ratio was clipped.
+    pub clipfrac: f64,
+    /// 1 − Var(R − V)/Var(R) of the behaviour values.
+    pub explained_variance: f64,
+    /// Mean global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Clip used.
+    pub clip: f64,
+    /// Epochs completed (fewer than configured after a target-KL stop).
+    pub epochs: usize,
+    /// Samples in the batch.
+    pub samples: usize,
+    /// Mean behaviour-policy standard deviation.
+    pub std: f64,
+}
+
+/// One minibatch's losses, as tensors (for backward) and numbers.
+#[derive(Debug)]
+pub struct Losses {
+    /// pg + vf·v − ent·H.
+    pub total: Tensor,
+    /// Clipped surrogate.
+    pub policy: f64,
+    /// Value loss.
+    pub value: f64,
+    /// Entropy.
+    pub entropy: f64,
+    /// Approximate KL.
+    pub approx_kl: f64,
+    /// Clipped fraction.
+    pub clipfrac: f64,
+}
+
+/// The PPO losses of a minibatch of normalised observations `x` `[B, D]`.
+#[allow(clippy::too_many_arguments)]
+pub fn losses(
+    net: &ActorCritic,
+    x: &Tensor,
+    actions: &Tensor,
+    old_log_probs: &Tensor,
+    advantages: &Tensor,
+    returns: &Tensor,
+    old_values: &Tensor,
+    clip: f64,
+    cfg: &PpoConfig,
+) -> candle_core::Result<Losses> {
+    let mean = net.actor_mean(x)?;
+    let logp = net.log_prob(&mean, actions)?;
+    let log_ratio = logp.sub(old_log_probs)?;
+    let ratio = log_ratio.exp()?;
+    let pg1 = advantages.mul(&ratio)?.neg()?;
+    let pg2 = advantages
+        .mul(&ratio.clamp(1.0 - clip, 1.0 + clip)?)?
+        .neg()?;
+    let pg = pg1.maximum(&pg2)?.mean_all()?;
+    let v = net.value(x)?;
+    let vloss = match cfg.value_clip {
+        None => v.sub(returns)?.sqr()?.mean_all()?,
+        Some(c) => {
+            let vc = old_values.add(&v.sub(old_values)?.clamp(-c, c)?)?;
+            let a = v.sub(returns)?.sqr()?;
+            let b = vc.sub(returns)?.sqr()?;
+            a.maximum(&b)?.mean_all()?
+        }
+    };
+    let ent = net.entropy()?;
+    let total = pg
+        .add(&vloss.affine(cfg.vf_coef, 0.0)?)?
+        .sub(&ent.affine(cfg.ent_coef, 0.0)?)?;
+    let r = ratio.detach().to_vec1::<f32>()?;
+    let lr = log_ratio.detach().to_vec1::<f32>()?;
+    let n = r.len().max(1) as f64;
+    let approx_kl = r
+        .iter()
+        .zip(&lr)
+        .map(|(&r, &l)| f64::from(r - 1.0 - l))
+        .sum::<f64>()
+        / n;
+    let clipfrac = r
+        .iter()
+        .filter(|&&r| (f64::from(r) - 1.0).abs() > clip)
+        .count() as f64
+        / n;
+    Ok(Losses {
+        policy: f64::from(pg.to_scalar::<f32>()?),
+        value: f64::from(vloss.to_scalar::<f32>()?),
+        entropy: f64::from(ent.to_scalar::<f32>()?),
+        approx_kl,
+        clipfrac,
+        total,
+    })
+}
+
+/// The learner's trainable state: network, optimiser, normaliser, version.
+#[derive(Debug)]
+pub struct Ppo {
+    /// Hyper-parameters.
+    pub cfg: PpoConfig,
+    layout: ObsLayout,
+    net: ActorCritic,
+    vars: Vec<(String, Var)>,
+    /// Optimiser state.
+    pub opt: Adam,
+    /// Observation normaliser.
+    pub normalizer: Normalizer,
+    /// Updates done (the policy version).
+    pub version: u64,
+    rng: ChaCha8Rng,
+    config_hash: String,
+}
+
+fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
+impl Ppo {
+    /// A fresh learner.
+    pub fn new(
+        cfg: PpoConfig,
+        policy: &PolicyConfig,
+        layout: &ObsLayout,
+        seed: u64,
+        config_hash: &str,
+    ) -> candle_core::Result<Self> {
+        let (net, vars) = ActorCritic::init(policy, layout, seed)?;
+        let sizes: Vec<usize> = vars.iter().map(|(_, v)| v.elem_count()).collect();
+        let opt = Adam::new(cfg.adam, &sizes);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(1 << 32);
+        Ok(Self {
+            opt,
+            normalizer: Normalizer::new(layout.dim, policy.obs_clip),
+            cfg,
+            layout: layout.clone(),
+            net,
+            vars,
+            version: 0,
+            rng,
+            config_hash: config_hash.to_owned(),
+        })
+    }
+
+    /// The network.
+    pub fn net(&self) -> &ActorCritic {
+        &self.net
+    }
+
+    /// Named trainable variables, in parameter order.
+    pub fn vars(&self) -> &[(String, Var)] {
+        &self.vars
+    }
+
+    /// The minibatch-shuffling generator (part of a checkpoint).
+    pub fn rng(&self) -> &ChaCha8Rng {
+        &self.rng
+    }
+
+    /// Replaces the shuffling generator (resume).
+    pub fn set_rng(&mut self, rng: ChaCha8Rng) {
+        self.rng = rng;
+    }
+
+    /// The current weights and normaliser as a snapshot.
+    pub fn snapshot(&self) -> candle_core::Result<PolicySnapshot> {
+        PolicySnapshot::capture(
+            &self.net,
+            &self.layout,
+            &self.normalizer,
+            self.version,
+            &self.config_hash,
+        )
+    }
+
+    /// Loads weights, normaliser and version from a snapshot (resume).
+    pub fn load_snapshot(&mut self, s: &PolicySnapshot) -> candle_core::Result<()> {
+        for ((name, var), (sname, shape, data)) in self.vars.iter().zip(&s.params) {
+            if name != sname || var.dims() != shape.as_slice() {
+                return Err(candle_core::Error::Msg(format!(
+                    "snapshot parameter `{sname}` {shape:?} does not match `{name}` {:?}",
+                    var.dims()
+                )));
+            }
+            var.set(&Tensor::from_slice(data, shape.as_slice(), &Device::Cpu)?)?;
+        }
+        self.normalizer = s.normalizer.clone();
+        self.version = s.version;
+        Ok(())
+    }
+
+    /// One PPO update on `chunks` at training progress `progress` ∈ [0, 1]; then folds the
+    /// batch's observations into the normaliser and advances the version.
+    pub fn update(
+        &mut self,
+        chunks: &[TrajectoryChunk],
+        progress: f64,
+    ) -> candle_core::Result<UpdateStats> {
+        let d = self.layout.dim;
+        let a = self.layout.action_dim;
+        let cfg = self.cfg.clone();
+        let mut obs = Vec::new();
+        let mut acts = Vec::new();
+        let mut logp = Vec::new();
+        let mut vals = Vec::new();
+        let mut adv = Vec::new();
+        let mut rets = Vec::new();
+        for c in chunks {
+            let (ad, re) = gae(
+                &c.rewards,
+                &c.values,
+                &c.terminated,
+                &c.truncated,
+                &c.truncation_values,
+                &c.last_values,
+                c.num_envs,
+                cfg.gamma,
+                cfg.gae_lambda,
+            );
+            obs.extend_from_slice(&c.obs);
+            acts.extend_from_slice(&c.actions);
+            logp.extend_from_slice(&c.log_probs);
+            vals.extend_from_slice(&c.values);
+            adv.extend(ad);
+            rets.extend(re);
+        }
+        let n = logp.len();
+        let mut obs_n = vec![0.0f32; obs.len()];
+        self.normalizer.normalize_into(&obs, &mut obs_n);
+        let lr = cfg.lr_schedule.at(cfg.lr, progress);
+        let clip = cfg.clip_schedule.at(cfg.clip, progress).max(1e-8);
+        let mb = cfg.minibatch_size.min(n).max(1);
+        let mut idx: Vec<usize> = (0..n).collect();
+        let mut st = UpdateStats {
+            lr,
+            clip,
+            samples: n,
+            ..UpdateStats::default()
+        };
+        let mut steps = 0usize;
+        let dev = Device::Cpu;
+        'epochs: for epoch in 0..cfg.epochs {
+            idx.shuffle(&mut self.rng);
+            let mut kl_sum = 0.0;
+            let mut kl_n = 0usize;
+            for batch in idx.chunks(mb) {
+                let b = batch.len();
+                let mut x = Vec::with_capacity(b * d);
+                let mut ac = Vec::with_capacity(b * a);
+                let mut lp = Vec::with_capacity(b);
+                let mut ad = Vec::with_capacity(b);
+                let mut re = Vec::with_capacity(b);
+                let mut ov = Vec::with_capacity(b);
+                for &i in batch {
+                    x.extend_from_slice(&obs_n[i * d..(i + 1) * d]);
+                    ac.extend_from_slice(&acts[i * a..(i + 1) * a]);
+                    lp.push(logp[i]);
+                    ad.push(adv[i]);
+                    re.push(rets[i]);
+                    ov.push(vals[i]);
+                }
+                if cfg.normalize_advantages && b > 1 {
+                    let m = ad.iter().map(|&v| f64::from(v)).sum::<f64>() / b as f64;
+                    let var = ad.iter().map(|&v| (f64::from(v) - m).powi(2)).sum::<f64>()
+                        / (b - 1) as f64;
+                    let s = var.sqrt() + 1e-8;
+                    ad.iter_mut()
+                        .for_each(|v| *v = ((f64::from(*v) - m) / s) as f32);
+                }
+                let l = losses(
+                    &self.net,
+                    &Tensor::from_vec(x, (b, d), &dev)?,
+                    &Tensor::from_vec(ac, (b, a), &dev)?,
+                    &Tensor::from_vec(lp, b, &dev)?,
+                    &Tensor::from_vec(ad, b, &dev)?,
+                    &Tensor::from_vec(re, b, &dev)?,
+                    &Tensor::from_vec(ov, b, &dev)?,
+                    clip,
+                    &cfg,
+                )?;
+                let grads = l.total.backward()?;
+                let mut g = Vec::with_capacity(self.vars.len());
+                let mut p = Vec::with_capacity(self.vars.len());
+                for (_, v) in &self.vars {
+                    g.push(match grads.get(v.as_tensor()) {
+                        Some(t) => host(t)?,
+                        None => vec![0.0; v.elem_count()],
+                    });
+                    p.push(host(v.as_tensor())?);
+                }
+                st.grad_norm += clip_grad_norm(&mut g, cfg.max_grad_norm);
+                self.opt.update(&mut p, &g, lr);
+                for ((_, v), data) in self.vars.iter().zip(p) {
+                    v.set(&Tensor::from_vec(data, v.dims(), &dev)?)?;
+                }
+                st.policy_loss += l.policy;
+                st.value_loss += l.value;
+                st.entropy = l.entropy;
+                st.clipfrac += l.clipfrac;
+                kl_sum += l.approx_kl;
+                kl_n += 1;
+                steps += 1;
+            }
+            st.approx_kl = kl_sum / kl_n.max(1) as f64;
+            st.epochs = epoch + 1;
+            if cfg.target_kl.is_some_and(|k| st.approx_kl > 1.5 * k) {
+                break 'epochs;
+            }
+        }
+        let k = steps.max(1) as f64;
+        st.policy_loss /= k;
+        st.value_loss /= k;
+        st.clipfrac /= k;
+        st.grad_norm /= k;
+        let mean_r = rets.iter().map(|&r| f64::from(r)).sum::<f64>() / n.max(1) as f64;
+        let var_r = rets
+            .iter()
+            .map(|&r| (f64::from(r) - mean_r).powi(2))
+            .sum::<f64>();
+        let mean_e = rets
+            .iter()
+            .zip(&vals)
+            .map(|(r, v)| f64::from(r - v))
+            .sum::<f64>()
+            / n.max(1) as f64;
+        let var_e = rets
+            .iter()
+            .zip(&vals)
+            .map(|(r, v)| (f64::from(r - v) - mean_e).powi(2))
+            .sum::<f64>();
+        st.explained_variance = if var_r > 0.0 {
+            1.0 - var_e / var_r
+        } else {
+            f64::NAN
+        };
+        let ls = host(self.net.log_std())?;
+        st.std = ls.iter().map(|&x| f64::from(x).exp()).sum::<f64>() / ls.len().max(1) as f64;
+        self.normalizer.update(&obs);
+        self.version += 1;
+        Ok(st)
+    }
+}
