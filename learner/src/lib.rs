@@ -1,8 +1,13 @@
-//! The RoVerFly PPO learner: GAE, PPO with a checkpointable Adam, and (next) local mode,
-//! metrics and checkpoints.
+//! The RoVerFly PPO learner: GAE, PPO with a checkpointable Adam, checkpoints, metrics
+//! (CSV and TensorBoard), the learning-curve plot, and local mode.
 
+pub mod checkpoint;
+pub mod config;
 pub mod gae;
+pub mod local;
+pub mod metrics;
 pub mod optim;
+pub mod plot;
 pub mod ppo;
 
 pub use roverfly_common as common;

@@ -1,0 +1,263 @@
+//! The training configuration: one TOML document, layered like the environment's (defaults,
+//! then the file, then `--set key=value`), with the environment under `[env]`.
+
+use std::path::Path;
+
+use roverfly_common::config;
+use roverfly_common::env::EnvConfig;
+use roverfly_common::policy::PolicyConfig;
+use roverfly_common::ConfigError;
+use serde::{Deserialize, Serialize};
+
+use crate::ppo::PpoConfig;
+
+/// The default configuration the README's first command trains (`configs/default.toml`).
+pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
+
+/// How experience is collected.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RolloutConfig {
+    /// Environments per actor.
+    pub num_envs: usize,
+    /// Actor workers (threads in local mode).
+    pub actors: usize,
+    /// Steps per environment per chunk (a batch is one chunk from every actor).
+    pub steps_per_env: usize,
+    /// Chunks whose policy is more than this many versions old are dropped.
+    pub max_policy_lag: u64,
+    /// Actors wait for the new policy after each chunk (strictly on-policy). Off: actors keep
+    /// acting with the newest weights they hold, and the learner takes lagged chunks.
+    pub synchronous: bool,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        Self {
+            num_envs: 32,
+            actors: 1,
+            steps_per_env: 64,
+            max_policy_lag: 1,
+            synchronous: true,
+        }
+    }
+}
+
+/// Checkpointing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CheckpointConfig {
+    /// Write a checkpoint every this many updates (and always at exit).
+    pub every_updates: u64,
+    /// Checkpoints kept (oldest deleted first).
+    pub keep: usize,
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        Self {
+            every_updates: 50,
+            keep: 3,
+        }
+    }
+}
+
+/// Logging.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Write update metrics every this many updates.
+    pub every_updates: u64,
+    /// Show a progress bar (off when stderr is not a terminal, regardless).
+    pub progress_bar: bool,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            every_updates: 1,
+            progress_bar: true,
+        }
+    }
+}
+
+/// Everything but the environment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct Settings {
+    run_name: String,
+    seed: u64,
+    total_env_steps: u64,
+    rollout: RolloutConfig,
+    ppo: PpoConfig,
+    policy: PolicyConfig,
+    checkpoint: CheckpointConfig,
+    log: LogConfig,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            run_name: "default".to_owned(),
+            seed: 1,
+            total_env_steps: 10_000_000,
+            rollout: RolloutConfig::default(),
+            ppo: PpoConfig::default(),
+            policy: PolicyConfig::default(),
+            checkpoint: CheckpointConfig::default(),
+            log: LogConfig::default(),
+        }
+    }
+}
+
+/// The resolved training configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Run name: the folder under the runs directory.
+    pub run_name: String,
+    /// Seed of everything (network init, environments, action sampling, shuffling).
+    pub seed: u64,
+    /// Train until this many environment steps.
+    pub total_env_steps: u64,
+    /// Experience collection.
+    pub rollout: RolloutConfig,
+    /// PPO.
+    pub ppo: PpoConfig,
+    /// Network.
+    pub policy: PolicyConfig,
+    /// Checkpoints.
+    pub checkpoint: CheckpointConfig,
+    /// Logging.
+    pub log: LogConfig,
+    /// The environment.
+    pub env: EnvConfig,
+}
+
+impl TrainConfig {
+    /// Parses TOML `text` (empty: all defaults) with `overrides` on top, and validates.
+    pub fn from_toml_str(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        let mut table = config::parse_table(text)?;
+        for spec in overrides {
+            config::apply_override(&mut table, spec)?;
+        }
+        let env_table = match table.remove("env") {
+            None => toml::Table::new(),
+            Some(toml::Value::Table(t)) => t,
+            Some(other) => {
+                return Err(ConfigError::invalid("env", other, "a table ([env])"));
+            }
+        };
+        let env = EnvConfig::from_table_with_overrides(env_table, &[]).map_err(|e| match e {
+            ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            } => ConfigError::Invalid {
+                field: format!("env.{field}"),
+                value,
+                allowed,
+            },
+            other => other,
+        })?;
+        let mut base = config::to_table(&Settings::default())?;
+        config::merge(&mut base, table);
+        let s: Settings = config::from_table(base)?;
+        let cfg = Self {
+            run_name: s.run_name,
+            seed: s.seed,
+            total_env_steps: s.total_env_steps,
+            rollout: s.rollout,
+            ppo: s.ppo,
+            policy: s.policy,
+            checkpoint: s.checkpoint,
+            log: s.log,
+            env,
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a file (see [`Self::from_toml_str`]).
+    pub fn from_file(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, overrides).map_err(|e| match e {
+            ConfigError::Parse { message } => ConfigError::Parse {
+                message: format!("{}: {message}", path.display()),
+            },
+            other => other,
+        })
+    }
+
+    /// Refuses nonsense with the field named.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let name_ok = !self.run_name.is_empty()
+            && self
+                .run_name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+            && !self.run_name.starts_with('.');
+        if !name_ok {
+            return Err(ConfigError::invalid(
+                "run_name",
+                &self.run_name,
+                "letters, digits, '-', '_' and '.', not starting with '.'",
+            ));
+        }
+        let r = &self.rollout;
+        if !(1..=65_536).contains(&r.num_envs) {
+            return Err(ConfigError::invalid(
+                "rollout.num_envs",
+                r.num_envs,
+                "1..=65536",
+            ));
+        }
+        if !(1..=256).contains(&r.actors) {
+            return Err(ConfigError::invalid("rollout.actors", r.actors, "1..=256"));
+        }
+        if !(1..=100_000).contains(&r.steps_per_env) {
+            return Err(ConfigError::invalid(
+                "rollout.steps_per_env",
+                r.steps_per_env,
+                "1..=100000",
+            ));
+        }
+        if self.total_env_steps == 0 {
+            return Err(ConfigError::invalid("total_env_steps", 0, ">= 1"));
+        }
+        if self.checkpoint.every_updates == 0 || self.log.every_updates == 0 {
+            return Err(ConfigError::invalid(
+                "checkpoint.every_updates / log.every_updates",
+                0,
+                ">= 1",
+            ));
+        }
+        self.ppo.validate()?;
+        self.policy.validate()?;
+        self.env.validate()
+    }
+
+    /// Env steps in one batch (one chunk from every actor).
+    pub fn batch_steps(&self) -> usize {
+        self.rollout.actors * self.rollout.num_envs * self.rollout.steps_per_env
+    }
+
+    /// The resolved configuration as TOML (written next to the run's metrics).
+    pub fn to_toml(&self) -> Result<String, ConfigError> {
+        toml::to_string(self).map_err(|e| ConfigError::Parse {
+            message: e.to_string(),
+        })
+    }
+
+    /// A stable hash of the resolved configuration (FNV-1a over its TOML), hex.
+    pub fn hash(&self) -> String {
+        let text = self.to_toml().unwrap_or_default();
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in text.bytes() {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        format!("{h:016x}")
+    }
+}

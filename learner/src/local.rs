@@ -1,0 +1,383 @@
+//! Local mode: actor workers on threads feed the learner through the in-process transport
+//! (the same traits the Zenoh transport implements), in one process.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use roverfly_actor::rollout::{RolloutError, RolloutWorker};
+use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats, TerminationCause, VecEnv};
+use roverfly_common::transport::{self, ChunkSource, TransportClosed, WeightSink};
+use roverfly_common::wire::TrajectoryChunk;
+
+use crate::checkpoint::{self, Checkpoint, RngState, TrainState, CHECKPOINT_FORMAT_VERSION};
+use crate::config::TrainConfig;
+use crate::metrics::Metrics;
+use crate::plot;
+use crate::ppo::{Ppo, UpdateStats};
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct RunSummary {
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// Updates done in total (the policy version).
+    pub updates: u64,
+    /// Environment steps trained on in total.
+    pub env_steps: u64,
+    /// Wall-clock seconds of this session.
+    pub session_seconds: f64,
+    /// Mean episodic return per update in this session: (env steps, return).
+    pub returns: Vec<(u64, f64)>,
+    /// Mean payload RMSE of finished episodes per update: (env steps, m).
+    pub rmse: Vec<(u64, f64)>,
+    /// Whether the run stopped early (Ctrl-C).
+    pub interrupted: bool,
+}
+
+/// Mean of the finished episodes' stats.
+fn episode_means(eps: &[EpisodeStats]) -> Option<(f64, f64, f64)> {
+    if eps.is_empty() {
+        return None;
+    }
+    let n = eps.len() as f64;
+    Some((
+        eps.iter().map(|e| e.episode_return).sum::<f64>() / n,
+        eps.iter().map(|e| f64::from(e.length)).sum::<f64>() / n,
+        eps.iter().map(|e| e.payload_rmse).sum::<f64>() / n,
+    ))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn log_update(
+    m: &mut Metrics,
+    step: u64,
+    st: &UpdateStats,
+    eps: &[EpisodeStats],
+    sps: f64,
+    lags: &[u64],
+    dropped: u64,
+) -> std::io::Result<()> {
+    m.scalar("charts/SPS", sps, step)?;
+    m.scalar("charts/learning_rate", st.lr, step)?;
+    m.scalar("charts/clip_range", st.clip, step)?;
+    m.scalar("charts/action_std", st.std, step)?;
+    m.scalar("losses/policy_loss", st.policy_loss, step)?;
+    m.scalar("losses/value_loss", st.value_loss, step)?;
+    m.scalar("losses/entropy", st.entropy, step)?;
+    m.scalar("losses/approx_kl", st.approx_kl, step)?;
+    m.scalar("losses/clipfrac", st.clipfrac, step)?;
+    m.scalar("losses/explained_variance", st.explained_variance, step)?;
+    m.scalar("losses/grad_norm", st.grad_norm, step)?;
+    m.scalar("losses/epochs", st.epochs as f64, step)?;
+    if let Some((ret, len, rmse)) = episode_means(eps) {
+        m.scalar("charts/episodic_return", ret, step)?;
+        m.scalar("charts/episodic_length", len, step)?;
+        m.scalar("charts/payload_rmse", rmse, step)?;
+        let n = eps.len() as f64;
+        let mean = |f: fn(&EpisodeStats) -> f64| eps.iter().map(f).sum::<f64>() / n;
+        m.scalar(
+            "reward/payload_position",
+            mean(|e| e.reward_terms.payload_position),
+            step,
+        )?;
+        m.scalar("reward/yaw", mean(|e| e.reward_terms.yaw), step)?;
+        m.scalar("reward/body_rate", mean(|e| e.reward_terms.body_rate), step)?;
+        m.scalar(
+            "reward/cable_rate",
+            mean(|e| e.reward_terms.cable_rate),
+            step,
+        )?;
+        m.scalar("reward/action", mean(|e| e.reward_terms.action), step)?;
+        m.scalar(
+            "reward/action_rate",
+            mean(|e| e.reward_terms.action_rate),
+            step,
+        )?;
+        let truncated = eps
+            .iter()
+            .filter(|e| e.end == EpisodeEnd::Truncated)
+            .count();
+        m.scalar("charts/truncated_fraction", truncated as f64 / n, step)?;
+        for cause in TerminationCause::ALL {
+            let k = eps
+                .iter()
+                .filter(|e| e.end == EpisodeEnd::Terminated(cause))
+                .count();
+            m.scalar(
+                &format!("terminations/{}", cause.name()),
+                k as f64 / n,
+                step,
+            )?;
+        }
+    }
+    if !lags.is_empty() {
+        let mean = lags.iter().sum::<u64>() as f64 / lags.len() as f64;
+        m.scalar("charts/policy_lag_mean", mean, step)?;
+        m.scalar(
+            "charts/policy_lag_max",
+            lags.iter().copied().max().unwrap_or(0) as f64,
+            step,
+        )?;
+        m.scalar(
+            "charts/policy_lag_min",
+            lags.iter().copied().min().unwrap_or(0) as f64,
+            step,
+        )?;
+    }
+    m.scalar("charts/dropped_chunks", dropped as f64, step)?;
+    m.flush()
+}
+
+/// Trains `cfg` in one process into `run_dir`, from scratch or from `resume`. Stops at
+/// `total_env_steps` or when `stop` is set (Ctrl-C), writing a checkpoint either way.
+pub fn train(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    resume: Option<Checkpoint>,
+    stop: &Arc<AtomicBool>,
+    progress: bool,
+) -> Result<RunSummary> {
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
+    let config_toml = cfg.to_toml()?;
+    std::fs::write(run_dir.join("config.toml"), &config_toml)
+        .with_context(|| format!("cannot write {}/config.toml", run_dir.display()))?;
+    let hash = cfg.hash();
+    let env_cfg = Arc::new(cfg.env.clone());
+    let layout = Env::new(Arc::clone(&env_cfg), cfg.seed, 0)?
+        .layout()
+        .clone();
+    let mut ppo = Ppo::new(cfg.ppo.clone(), &cfg.policy, &layout, cfg.seed, &hash)
+        .map_err(|e| anyhow!("cannot build the network: {e}"))?;
+
+    let mut state = TrainState {
+        format_version: CHECKPOINT_FORMAT_VERSION,
+        update: 0,
+        env_steps: 0,
+        episodes: 0,
+        wall_seconds: 0.0,
+        resumes: 0,
+        shuffle_rng: RngState::of(ppo.rng()),
+        config_hash: hash.clone(),
+    };
+    if let Some(ck) = resume {
+        if ck.snapshot.layout != layout {
+            bail!(
+                "checkpoint observation layout (H {}, F {}, A {}) does not match the configured \
+                 environment's (H {}, F {}, A {})",
+                ck.snapshot.layout.history,
+                ck.snapshot.layout.preview,
+                ck.snapshot.layout.action_dim,
+                layout.history,
+                layout.preview,
+                layout.action_dim
+            );
+        }
+        if ck.snapshot.policy != cfg.policy {
+            bail!("checkpoint network configuration does not match the configured [policy]");
+        }
+        ppo.load_snapshot(&ck.snapshot)
+            .map_err(|e| anyhow!("cannot load checkpoint weights: {e}"))?;
+        ppo.opt = ck.adam;
+        ppo.opt.config = cfg.ppo.adam;
+        ppo.set_rng(
+            ck.state
+                .shuffle_rng
+                .restore()
+                .ok_or_else(|| anyhow!("checkpoint shuffle RNG unreadable"))?,
+        );
+        state = ck.state;
+        state.resumes += 1;
+    }
+
+    let mut metrics = Metrics::open(run_dir)
+        .with_context(|| format!("cannot open metrics in {}", run_dir.display()))?;
+    let r = &cfg.rollout;
+    let (sink, mut source, mut board, weights) = transport::local(2 * r.actors);
+    board.publish(Arc::new(ppo.snapshot()?))?;
+
+    // Each resume draws fresh environment streams, so a resumed run does not replay episodes.
+    let env_seed = cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let actor_stop = Arc::new(AtomicBool::new(false));
+    let mut handles: Vec<JoinHandle<Result<(), RolloutError>>> = Vec::new();
+    for k in 0..r.actors {
+        let env_cfg = Arc::clone(&env_cfg);
+        let mut sink = sink.clone();
+        let mut weights = weights.clone();
+        let stop = Arc::clone(&actor_stop);
+        let (n, steps, sync) = (r.num_envs as u64, r.steps_per_env, r.synchronous);
+        let seed = cfg.seed;
+        let incarnation = state.resumes;
+        let h = std::thread::Builder::new()
+            .name(format!("actor-{k}"))
+            .spawn(move || -> Result<(), RolloutError> {
+                let ku = k as u64;
+                let envs = VecEnv::with_streams(env_cfg, env_seed, ku * n..(ku + 1) * n, 1)
+                    .map_err(|e| RolloutError::Policy(e.to_string()))?;
+                let mut w = RolloutWorker::new(k as u32, incarnation, envs, seed ^ incarnation);
+                match w.run(steps, sync, &mut sink, &mut weights, &stop) {
+                    Err(RolloutError::Closed(_)) => Ok(()),
+                    other => other,
+                }
+            })
+            .context("cannot start an actor thread")?;
+        handles.push(h);
+    }
+    drop(sink);
+
+    let bar = progress.then(|| {
+        let b = indicatif::ProgressBar::new(cfg.total_env_steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps  {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        b.set_position(state.env_steps);
+        b
+    });
+
+    let start = Instant::now();
+    let wall0 = state.wall_seconds;
+    let steps0 = state.env_steps;
+    let mut summary = RunSummary {
+        run_dir: run_dir.to_path_buf(),
+        ..RunSummary::default()
+    };
+    let mut dropped = 0u64;
+    let mut last_ckpt = state.update;
+    let result: Result<()> = (|| {
+        while state.env_steps < cfg.total_env_steps {
+            if stop.load(Ordering::Relaxed) {
+                summary.interrupted = true;
+                break;
+            }
+            // One chunk from every actor, none older than max_policy_lag versions.
+            let mut chunks: Vec<TrajectoryChunk> = Vec::with_capacity(r.actors);
+            let mut lags = Vec::new();
+            while chunks.len() < r.actors {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                if let Some(h) = handles.iter().find(|h| h.is_finished()) {
+                    let _ = h;
+                    bail!("an actor thread stopped unexpectedly");
+                }
+                match source.recv(Duration::from_millis(100)) {
+                    Ok(Some(c)) => {
+                        if let Err(e) = c.validate() {
+                            dropped += 1;
+                            eprintln!("dropped a malformed chunk from actor {}: {e}", c.actor);
+                            continue;
+                        }
+                        let lag = ppo.version.saturating_sub(c.policy_version);
+                        if lag > r.max_policy_lag {
+                            dropped += 1;
+                            continue;
+                        }
+                        lags.push(lag);
+                        chunks.push(c);
+                    }
+                    Ok(None) => {}
+                    Err(TransportClosed(m)) => bail!("transport closed: {m}"),
+                }
+            }
+            if chunks.len() < r.actors {
+                summary.interrupted = true;
+                break;
+            }
+            let progress = state.env_steps as f64 / cfg.total_env_steps as f64;
+            let st = ppo
+                .update(&chunks, progress)
+                .map_err(|e| anyhow!("PPO update failed: {e}"))?;
+            let batch: u64 = chunks.iter().map(|c| c.len() as u64).sum();
+            state.env_steps += batch;
+            state.update = ppo.version;
+            board.publish(Arc::new(ppo.snapshot()?))?;
+            let eps: Vec<EpisodeStats> = chunks.iter().flat_map(|c| c.episodes.clone()).collect();
+            state.episodes += eps.len() as u64;
+            let elapsed = start.elapsed().as_secs_f64();
+            let sps = (state.env_steps - steps0) as f64 / elapsed.max(1e-9);
+            if let Some((ret, _, rmse)) = episode_means(&eps) {
+                summary.returns.push((state.env_steps, ret));
+                summary.rmse.push((state.env_steps, rmse));
+            }
+            if state.update % cfg.log.every_updates == 0 {
+                log_update(
+                    &mut metrics,
+                    state.env_steps,
+                    &st,
+                    &eps,
+                    sps,
+                    &lags,
+                    dropped,
+                )
+                .context("cannot write metrics")?;
+            }
+            if let Some(b) = &bar {
+                b.set_position(state.env_steps.min(cfg.total_env_steps));
+                let (ret, rmse) = summary
+                    .returns
+                    .last()
+                    .zip(summary.rmse.last())
+                    .map_or((f64::NAN, f64::NAN), |(a, b)| (a.1, b.1));
+                b.set_message(format!(
+                    "{sps:.0} steps/s  return {ret:.1}  payload RMSE {rmse:.3} m  v{}",
+                    state.update
+                ));
+            }
+            if state.update - last_ckpt >= cfg.checkpoint.every_updates {
+                state.wall_seconds = wall0 + start.elapsed().as_secs_f64();
+                state.shuffle_rng = RngState::of(ppo.rng());
+                let ck = Checkpoint {
+                    snapshot: ppo.snapshot()?,
+                    adam: ppo.opt.clone(),
+                    state: state.clone(),
+                    config_toml: config_toml.clone(),
+                };
+                checkpoint::write(run_dir, &ck, cfg.checkpoint.keep)?;
+                last_ckpt = state.update;
+            }
+        }
+        Ok(())
+    })();
+
+    // Always: stop the actors, write the final checkpoint, the plot.
+    actor_stop.store(true, Ordering::Relaxed);
+    drop(source);
+    for h in handles {
+        match h.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => eprintln!("actor stopped with an error: {e}"),
+            Err(_) => eprintln!("an actor thread panicked"),
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish();
+    }
+    state.wall_seconds = wall0 + start.elapsed().as_secs_f64();
+    state.shuffle_rng = RngState::of(ppo.rng());
+    if state.update > 0 {
+        let ck = Checkpoint {
+            snapshot: ppo.snapshot()?,
+            adam: ppo.opt.clone(),
+            state: state.clone(),
+            config_toml,
+        };
+        checkpoint::write(run_dir, &ck, cfg.checkpoint.keep)?;
+    }
+    metrics.flush().context("cannot flush metrics")?;
+    if let Err(e) = plot::learning_curve(run_dir) {
+        eprintln!("could not draw the learning curve: {e}");
+    }
+    result?;
+    summary.updates = state.update;
+    summary.env_steps = state.env_steps;
+    summary.session_seconds = start.elapsed().as_secs_f64();
+    Ok(summary)
+}

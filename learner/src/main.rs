@@ -1,0 +1,141 @@
+//! `roverfly-learner`: trains the RoVerFly policy. `--local` runs actors on threads in the
+//! same process; the distributed mode arrives with the Zenoh transport.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use roverfly_learner::checkpoint;
+use roverfly_learner::config::{TrainConfig, DEFAULT_CONFIG};
+use roverfly_learner::local;
+
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Train the RoVerFly quadrotor-payload policy with PPO.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    /// Run learner and actors in this process (no Zenoh).
+    #[arg(long)]
+    local: bool,
+    /// Training configuration (TOML); the embedded configs/default.toml when absent.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Override a configuration key, e.g. `--set ppo.lr=3e-4` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Folder that holds the runs.
+    #[arg(long, default_value = "runs", value_name = "DIR")]
+    runs_dir: PathBuf,
+    /// Continue the run in this folder from its latest checkpoint.
+    #[arg(long, value_name = "RUN_DIR")]
+    resume: Option<PathBuf>,
+    /// Seed (shorthand for `--set seed=N`).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn run(cli: Cli) -> Result<()> {
+    if !cli.local {
+        bail!(
+            "the distributed mode comes with the Zenoh transport; run with --local to train in \
+             one process"
+        );
+    }
+    let mut sets = cli.set.clone();
+    if let Some(s) = cli.seed {
+        sets.push(format!("seed={s}"));
+    }
+    let (cfg, run_dir, resume) = match &cli.resume {
+        Some(dir) => {
+            if cli.config.is_some() {
+                bail!("--resume continues a run with its own config.toml; drop --config (use --set to change a key)");
+            }
+            let path = dir.join("config.toml");
+            let cfg = TrainConfig::from_file(&path, &sets)?;
+            let ck = checkpoint::read_latest(dir)
+                .with_context(|| format!("cannot resume {}", dir.display()))?;
+            (cfg, dir.clone(), Some(ck))
+        }
+        None => {
+            let cfg = match &cli.config {
+                Some(p) => TrainConfig::from_file(p, &sets)?,
+                None => TrainConfig::from_toml_str(DEFAULT_CONFIG, &sets)?,
+            };
+            let dir = cli.runs_dir.join(&cfg.run_name);
+            if checkpoint::dir(&dir).join("latest").exists() {
+                bail!(
+                    "run folder {} already holds a run: continue it with --resume {}, or pick \
+                     another name with --set run_name=...",
+                    dir.display(),
+                    dir.display()
+                );
+            }
+            (cfg, dir, None)
+        }
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::Relaxed) {
+                eprintln!("second Ctrl-C: exiting without a final checkpoint");
+                std::process::exit(130);
+            }
+            eprintln!("stopping after this update; writing a checkpoint (Ctrl-C again to abort)");
+        })
+        .context("cannot install the Ctrl-C handler")?;
+    }
+    eprintln!(
+        "run {}: {} env steps, batch {} ({} actor(s) × {} envs × {} steps), {} epochs × minibatch {}",
+        run_dir.display(),
+        cfg.total_env_steps,
+        cfg.batch_steps(),
+        cfg.rollout.actors,
+        cfg.rollout.num_envs,
+        cfg.rollout.steps_per_env,
+        cfg.ppo.epochs,
+        cfg.ppo.minibatch_size
+    );
+    let progress = !cli.quiet && cfg.log.progress_bar;
+    let s = local::train(&cfg, &run_dir, resume, &stop, progress)?;
+    let last = |v: &[(u64, f64)]| v.last().map_or(f64::NAN, |p| p.1);
+    let first = |v: &[(u64, f64)]| v.first().map_or(f64::NAN, |p| p.1);
+    println!(
+        "{} at update {} ({} env steps, {:.0} s this session): episodic return {:.1} → {:.1}, \
+         payload RMSE {:.3} → {:.3} m. Metrics, learning_curve.png and checkpoints in {}",
+        if s.interrupted { "stopped" } else { "finished" },
+        s.updates,
+        s.env_steps,
+        s.session_seconds,
+        first(&s.returns),
+        last(&s.returns),
+        first(&s.rmse),
+        last(&s.rmse),
+        s.run_dir.display()
+    );
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    // candle's thread pools spin on a busy 2-core machine (candle-zenoh-notes.md §0.1): one
+    // thread unless the user asks otherwise. Set before candle reads it.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
