@@ -185,3 +185,51 @@ impl RolloutWorker {
         Ok(())
     }
 }
+
+/// Summary of deterministic evaluation episodes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EvalSummary {
+    /// Episodes run.
+    pub episodes: usize,
+    /// Mean return.
+    pub mean_return: f64,
+    /// Mean payload RMSE over the episodes, m.
+    pub mean_rmse: f64,
+    /// Largest per-episode payload RMSE, m.
+    pub max_rmse: f64,
+    /// Episodes that ended early (failure).
+    pub failures: usize,
+}
+
+/// Runs one episode in each of `envs`' environments with the deterministic policy (the
+/// Gaussian mean) and summarises them. The environments are reset first.
+pub fn evaluate(policy: &mut ActingPolicy, envs: &mut VecEnv) -> Result<EvalSummary, RolloutError> {
+    let n = envs.len();
+    let mut done = vec![false; n];
+    let mut stats: Vec<Option<roverfly_common::env::EpisodeStats>> = vec![None; n];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    while done.iter().any(|d| !d) {
+        let out = policy
+            .act(envs.observations(), n, true, &mut rng)
+            .map_err(|e| RolloutError::Policy(e.to_string()))?;
+        envs.step(&out.actions)?;
+        for f in envs.finished() {
+            if !done[f.env] {
+                done[f.env] = true;
+                stats[f.env] = Some(f.stats.clone());
+            }
+        }
+    }
+    let s: Vec<_> = stats.into_iter().flatten().collect();
+    let k = s.len().max(1) as f64;
+    Ok(EvalSummary {
+        episodes: s.len(),
+        mean_return: s.iter().map(|e| e.episode_return).sum::<f64>() / k,
+        mean_rmse: s.iter().map(|e| e.payload_rmse).sum::<f64>() / k,
+        max_rmse: s.iter().map(|e| e.payload_rmse).fold(0.0, f64::max),
+        failures: s
+            .iter()
+            .filter(|e| e.end != roverfly_common::env::EpisodeEnd::Truncated)
+            .count(),
+    })
+}

@@ -62,6 +62,28 @@ impl Default for CheckpointConfig {
     }
 }
 
+/// Periodic deterministic evaluation during training (held-out environment streams).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate every this many updates (0: never).
+    pub every_updates: u64,
+    /// Episodes per evaluation (run as one batch).
+    pub episodes: usize,
+    /// Seed of the evaluation environments (disjoint from the training seed's streams).
+    pub seed: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every_updates: 25,
+            episodes: 8,
+            seed: 1_000_003,
+        }
+    }
+}
+
 /// Logging.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -93,6 +115,7 @@ struct Settings {
     policy: PolicyConfig,
     checkpoint: CheckpointConfig,
     log: LogConfig,
+    eval: EvalConfig,
 }
 
 impl Default for Settings {
@@ -106,6 +129,7 @@ impl Default for Settings {
             policy: PolicyConfig::default(),
             checkpoint: CheckpointConfig::default(),
             log: LogConfig::default(),
+            eval: EvalConfig::default(),
         }
     }
 }
@@ -129,6 +153,8 @@ pub struct TrainConfig {
     pub checkpoint: CheckpointConfig,
     /// Logging.
     pub log: LogConfig,
+    /// Periodic evaluation.
+    pub eval: EvalConfig,
     /// The environment.
     pub env: EnvConfig,
 }
@@ -171,6 +197,7 @@ impl TrainConfig {
             policy: s.policy,
             checkpoint: s.checkpoint,
             log: s.log,
+            eval: s.eval,
             env,
         };
         cfg.validate()?;

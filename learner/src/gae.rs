@@ -3,7 +3,7 @@
 /// Advantages and returns of one chunk (`[steps, num_envs]`, time-major). A terminated step
 /// does not bootstrap; a truncated one bootstraps from the value of its final observation
 /// (`truncation_values`); the chunk's end bootstraps from `last_values`.
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 pub fn gae(
     rewards: &[f32],
     values: &[f32],

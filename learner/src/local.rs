@@ -8,8 +8,9 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use roverfly_actor::rollout::{RolloutError, RolloutWorker};
+use roverfly_actor::rollout::{evaluate, RolloutError, RolloutWorker};
 use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats, TerminationCause, VecEnv};
+use roverfly_common::policy::ActingPolicy;
 use roverfly_common::transport::{self, ChunkSource, TransportClosed, WeightSink};
 use roverfly_common::wire::TrajectoryChunk;
 
@@ -34,6 +35,8 @@ pub struct RunSummary {
     pub returns: Vec<(u64, f64)>,
     /// Mean payload RMSE of finished episodes per update: (env steps, m).
     pub rmse: Vec<(u64, f64)>,
+    /// Deterministic evaluations: (env steps, mean payload RMSE m, failures, episodes).
+    pub evals: Vec<(u64, f64, usize, usize)>,
     /// Whether the run stopped early (Ctrl-C).
     pub interrupted: bool,
 }
@@ -330,6 +333,30 @@ pub fn train(
                     "{sps:.0} steps/s  return {ret:.1}  payload RMSE {rmse:.3} m  v{}",
                     state.update
                 ));
+            }
+            let ev = &cfg.eval;
+            if ev.every_updates > 0 && ev.episodes > 0 && state.update % ev.every_updates == 0 {
+                let snap = ppo.snapshot()?;
+                let mut pol = ActingPolicy::from_snapshot(&snap)?;
+                let mut envs = VecEnv::new(Arc::clone(&env_cfg), ev.episodes, ev.seed, 1)?;
+                let e = evaluate(&mut pol, &mut envs)?;
+                metrics.scalar("eval/payload_rmse", e.mean_rmse, state.env_steps)?;
+                metrics.scalar("eval/payload_rmse_max", e.max_rmse, state.env_steps)?;
+                metrics.scalar("eval/episodic_return", e.mean_return, state.env_steps)?;
+                metrics.scalar(
+                    "eval/failure_fraction",
+                    e.failures as f64 / e.episodes.max(1) as f64,
+                    state.env_steps,
+                )?;
+                metrics.scalar(
+                    "eval/wall_seconds",
+                    wall0 + start.elapsed().as_secs_f64(),
+                    state.env_steps,
+                )?;
+                metrics.flush()?;
+                summary
+                    .evals
+                    .push((state.env_steps, e.mean_rmse, e.failures, e.episodes));
             }
             if state.update - last_ckpt >= cfg.checkpoint.every_updates {
                 state.wall_seconds = wall0 + start.elapsed().as_secs_f64();

@@ -1,0 +1,213 @@
+//! The learner binary end to end: the smoke run learns, writes its metrics, plot and
+//! checkpoints, resumes with continuous counters, and refuses bad input with clear messages.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_roverfly-learner")
+}
+
+fn smoke() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml")
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(bin())
+        .args(args)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("the learner binary runs")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn series(csv: &str, tag: &str) -> Vec<(u64, f64)> {
+    csv.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            if f.get(2) != Some(&tag) {
+                return None;
+            }
+            Some((f[0].parse::<u64>().ok()?, f.get(3)?.parse::<f64>().ok()?))
+        })
+        .collect()
+}
+
+/// Every TFRecord in an event file has a valid length and masked CRC-32C.
+fn check_event_file(path: &Path) -> usize {
+    fn crc32c(data: &[u8]) -> u32 {
+        let mut c = !0u32;
+        for &b in data {
+            c ^= u32::from(b);
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0x82F6_3B78 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+    let masked = |d: &[u8]| crc32c(d).rotate_right(15).wrapping_add(0xa282_ead8);
+    let b = std::fs::read(path).expect("event file");
+    let mut i = 0;
+    let mut n = 0;
+    while i < b.len() {
+        let len_bytes = &b[i..i + 8];
+        let len = u64::from_le_bytes(len_bytes.try_into().expect("8 bytes")) as usize;
+        let crc = u32::from_le_bytes(b[i + 8..i + 12].try_into().expect("4 bytes"));
+        assert_eq!(crc, masked(len_bytes), "length CRC of record {n}");
+        let data = &b[i + 12..i + 12 + len];
+        let dcrc = u32::from_le_bytes(b[i + 12 + len..i + 16 + len].try_into().expect("4"));
+        assert_eq!(dcrc, masked(data), "data CRC of record {n}");
+        i += 16 + len;
+        n += 1;
+    }
+    n
+}
+
+#[test]
+fn smoke_run_learns_resumes_and_refuses_bad_input() {
+    let tmp = std::env::temp_dir().join(format!("roverfly-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let runs = tmp.to_str().expect("utf-8 path");
+    let cfg = smoke();
+    let cfg = cfg.to_str().expect("utf-8 path");
+
+    let o = run(&["--local", "--config", cfg, "--runs-dir", runs, "--quiet"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let dir = tmp.join("smoke");
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
+    let ret = series(&csv, "charts/episodic_return");
+    assert!(ret.len() >= 30, "{} return points", ret.len());
+    let first = ret[..3].iter().map(|p| p.1).sum::<f64>() / 3.0;
+    let last = ret[ret.len() - 5..].iter().map(|p| p.1).sum::<f64>() / 5.0;
+    eprintln!("smoke: episodic return {first:.2} at the start, {last:.2} at the end");
+    assert!(
+        last > 1.3 * first,
+        "return {first:.2} → {last:.2}: it did not learn"
+    );
+    for tag in [
+        "charts/SPS",
+        "losses/approx_kl",
+        "losses/value_loss",
+        "charts/payload_rmse",
+        "reward/payload_position",
+        "eval/payload_rmse",
+    ] {
+        assert!(!series(&csv, tag).is_empty(), "metric {tag} missing");
+    }
+    let png = std::fs::read(dir.join("learning_curve.png")).expect("plot");
+    assert_eq!(&png[1..4], b"PNG");
+    let events: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .expect("run dir")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.to_string_lossy().contains("tfevents"))
+        .collect();
+    assert_eq!(events.len(), 1);
+    assert!(check_event_file(&events[0]) > 100);
+    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
+    assert_eq!(latest.trim(), "update-00000040");
+
+    // The same run name again is refused rather than overwritten.
+    let o = run(&["--local", "--config", cfg, "--runs-dir", runs, "--quiet"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--resume"), "{}", text(&o));
+
+    // Resume for 20 more updates: counters and the metrics log continue.
+    let d = dir.to_str().expect("utf-8");
+    let o = run(&[
+        "--local",
+        "--resume",
+        d,
+        "--set",
+        "total_env_steps=61440",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
+    assert_eq!(latest.trim(), "update-00000060");
+    let csv2 = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
+    let sps = series(&csv2, "charts/SPS");
+    assert_eq!(
+        sps.len(),
+        60,
+        "one SPS point per update across both sessions"
+    );
+    assert!(
+        sps.windows(2).all(|w| w[1].0 > w[0].0),
+        "steps increase across the resume"
+    );
+    assert_eq!(sps.last().map(|p| p.0), Some(61_440));
+    let state =
+        std::fs::read_to_string(dir.join("checkpoints/update-00000060/state.json")).expect("state");
+    assert!(state.contains("\"resumes\": 1"), "{state}");
+
+    // A mismatched resume is refused.
+    let o = run(&[
+        "--local",
+        "--resume",
+        d,
+        "--set",
+        "env.observation.history=3",
+        "--set",
+        "total_env_steps=81920",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("layout"), "{}", text(&o));
+
+    // A corrupt checkpoint is refused with the file named.
+    let policy = dir.join("checkpoints/update-00000060/policy.safetensors");
+    let bytes = std::fs::read(&policy).expect("policy");
+    std::fs::write(&policy, &bytes[..bytes.len() / 2]).expect("truncate");
+    let o = run(&[
+        "--local",
+        "--resume",
+        d,
+        "--set",
+        "total_env_steps=81920",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("policy.safetensors"), "{}", text(&o));
+
+    // Bad configuration values and unknown keys are named.
+    for (set, needle) in [
+        ("ppo.lr=-1", "ppo.lr"),
+        ("ppo.lrr=1", "lrr"),
+        (
+            "env.randomization.payload_mass=[0.3, 0.1]",
+            "env.randomization.payload_mass",
+        ),
+        ("rollout.num_envs=0", "rollout.num_envs"),
+    ] {
+        let o = run(&[
+            "--local",
+            "--config",
+            cfg,
+            "--runs-dir",
+            runs,
+            "--set",
+            set,
+            "--set",
+            "run_name=bad",
+            "--quiet",
+        ]);
+        assert!(!o.status.success(), "{set}");
+        assert!(text(&o).contains(needle), "{set}: {}", text(&o));
+    }
+    let o = run(&["--config", cfg]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--local"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(&tmp);
+}

@@ -1,0 +1,271 @@
+//! PPO against hand computations, the network gradient against finite differences, and a tiny
+//! task PPO must solve.
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::ObsLayout;
+use roverfly_common::policy::{ActingPolicy, ActorCritic, PolicyConfig};
+use roverfly_common::wire::TrajectoryChunk;
+use roverfly_learner::ppo::{losses, Ppo, PpoConfig, Schedule};
+
+fn tiny_cfg() -> PolicyConfig {
+    PolicyConfig {
+        history_encoder: vec![4],
+        preview_encoder: vec![3],
+        actor_hidden: vec![5],
+        critic_hidden: vec![6],
+        log_std_init: -0.3,
+        obs_clip: 10.0,
+    }
+}
+
+fn batch(layout: &ObsLayout, b: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let x = (0..b * layout.dim)
+        .map(|_| rng.random::<f32>() * 2.0 - 1.0)
+        .collect();
+    let a = (0..b * layout.action_dim)
+        .map(|_| rng.random::<f32>() - 0.5)
+        .collect();
+    (x, a)
+}
+
+#[test]
+fn losses_match_a_hand_computation() {
+    let layout = ObsLayout::new(1, 1, 2);
+    let cfg = tiny_cfg();
+    let (net, _) = ActorCritic::init(&cfg, &layout, 4).expect("init");
+    let b = 3;
+    let (x, a) = batch(&layout, b, 1);
+    let dev = Device::Cpu;
+    let xt = Tensor::from_vec(x.clone(), (b, layout.dim), &dev).expect("x");
+    let at = Tensor::from_vec(a.clone(), (b, 2), &dev).expect("a");
+    let mean: Vec<f32> = net
+        .actor_mean(&xt)
+        .and_then(|m| m.flatten_all())
+        .and_then(|m| m.to_vec1())
+        .expect("mean");
+    let value: Vec<f32> = net.value(&xt).and_then(|v| v.to_vec1()).expect("value");
+    let log_std: Vec<f32> = net.log_std().to_vec1().expect("log_std");
+    // Hand log-densities.
+    let ln2pi = (2.0 * std::f64::consts::PI).ln();
+    let logp: Vec<f64> = (0..b)
+        .map(|i| {
+            (0..2)
+                .map(|j| {
+                    let s = f64::from(log_std[j]);
+                    let z = (f64::from(a[2 * i + j]) - f64::from(mean[2 * i + j])) / s.exp();
+                    -0.5 * z * z - s - 0.5 * ln2pi
+                })
+                .sum()
+        })
+        .collect();
+    // Behaviour log-probs chosen so the ratios are 1.3 (clipped), 0.9 and 1.05.
+    let ratios = [1.3f64, 0.9, 1.05];
+    let old: Vec<f32> = logp
+        .iter()
+        .zip(ratios)
+        .map(|(l, r)| (l - r.ln()) as f32)
+        .collect();
+    let adv = [1.0f32, -2.0, 0.5];
+    let ret = [0.3f32, -0.1, 0.7];
+    let clip = 0.2;
+    let cfgp = PpoConfig {
+        vf_coef: 0.5,
+        ent_coef: 0.01,
+        ..PpoConfig::default()
+    };
+    let t = |v: &[f32]| Tensor::from_slice(v, v.len(), &dev).expect("t");
+    let l = losses(
+        &net,
+        &xt,
+        &at,
+        &t(&old),
+        &t(&adv),
+        &t(&ret),
+        &t(&value),
+        clip,
+        &cfgp,
+    )
+    .expect("losses");
+    let pg: f64 = (0..b)
+        .map(|i| {
+            let r = ratios[i];
+            let a = f64::from(adv[i]);
+            (-a * r).max(-a * r.clamp(1.0 - clip, 1.0 + clip))
+        })
+        .sum::<f64>()
+        / b as f64;
+    let v: f64 = (0..b)
+        .map(|i| (f64::from(value[i]) - f64::from(ret[i])).powi(2))
+        .sum::<f64>()
+        / b as f64;
+    let ent: f64 = log_std.iter().map(|&s| f64::from(s)).sum::<f64>() + (1.0 + ln2pi);
+    assert!((l.policy - pg).abs() < 1e-5, "{} vs {pg}", l.policy);
+    assert!((l.value - v).abs() < 1e-5, "{} vs {v}", l.value);
+    assert!((l.entropy - ent).abs() < 1e-5, "{} vs {ent}", l.entropy);
+    let total: f32 = l.total.to_scalar().expect("scalar");
+    assert!((f64::from(total) - (pg + 0.5 * v - 0.01 * ent)).abs() < 1e-5);
+    assert!((l.clipfrac - 1.0 / 3.0).abs() < 1e-9, "{}", l.clipfrac);
+    let kl: f64 = ratios.iter().map(|r| r - 1.0 - r.ln()).sum::<f64>() / 3.0;
+    assert!((l.approx_kl - kl).abs() < 1e-5);
+}
+
+#[test]
+fn gradient_matches_finite_differences() {
+    let layout = ObsLayout::new(1, 1, 2);
+    let cfg = tiny_cfg();
+    let (net, vars) = ActorCritic::init(&cfg, &layout, 9).expect("init");
+    let b = 4;
+    let (x, a) = batch(&layout, b, 2);
+    let dev = Device::Cpu;
+    let xt = Tensor::from_vec(x, (b, layout.dim), &dev).expect("x");
+    let at = Tensor::from_vec(a, (b, 2), &dev).expect("a");
+    let t = |v: &[f32]| Tensor::from_slice(v, v.len(), &dev).expect("t");
+    let old = t(&[-1.0, -1.5, -2.0, -1.2]);
+    let adv = t(&[1.0, -0.5, 0.3, 2.0]);
+    let ret = t(&[0.2, 0.1, -0.3, 0.5]);
+    let oldv = t(&[0.0; 4]);
+    let ppo = PpoConfig {
+        ent_coef: 0.05,
+        ..PpoConfig::default()
+    };
+    // A wide clip keeps the loss smooth around the current point.
+    let loss = |n: &ActorCritic| -> f64 {
+        let l = losses(n, &xt, &at, &old, &adv, &ret, &oldv, 10.0, &ppo).expect("loss");
+        f64::from(l.total.to_scalar::<f32>().expect("scalar"))
+    };
+    let l = losses(&net, &xt, &at, &old, &adv, &ret, &oldv, 10.0, &ppo).expect("loss");
+    let grads = l.total.backward().expect("backward");
+    let mut checked = 0;
+    for (name, var) in &vars {
+        let g: Vec<f32> = grads
+            .get(var.as_tensor())
+            .expect("every parameter gets a gradient")
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .expect("grad");
+        let p0: Vec<f32> = var.flatten_all().and_then(|t| t.to_vec1()).expect("p");
+        for k in [0, p0.len() / 2, p0.len() - 1] {
+            let h = 1e-2f32;
+            let mut p = p0.clone();
+            p[k] += h;
+            var.set(&Tensor::from_vec(p.clone(), var.dims(), &dev).expect("t"))
+                .expect("set");
+            let up = loss(&net);
+            p[k] -= 2.0 * h;
+            var.set(&Tensor::from_vec(p, var.dims(), &dev).expect("t"))
+                .expect("set");
+            let down = loss(&net);
+            var.set(&Tensor::from_vec(p0.clone(), var.dims(), &dev).expect("t"))
+                .expect("set");
+            let fd = (up - down) / (2.0 * f64::from(h));
+            let an = f64::from(g[k]);
+            assert!(
+                (fd - an).abs() <= 2e-3 + 2e-2 * an.abs(),
+                "{name}[{k}]: analytic {an}, finite difference {fd}"
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 3 * vars.len());
+}
+
+/// A 1-D point mass: x' = x + 0.1 v, v' = 0.9 v + 0.2 a, reward −|x|, 40 steps from
+/// x ~ U(−1, 1). Features sit in the first two observation entries.
+fn point_mass_rollout(
+    policy: &mut ActingPolicy,
+    layout: &ObsLayout,
+    envs: usize,
+    steps: usize,
+    rng: &mut ChaCha8Rng,
+    deterministic: bool,
+) -> (TrajectoryChunk, f64) {
+    let d = layout.dim;
+    let mut x: Vec<f32> = (0..envs).map(|_| rng.random::<f32>() * 2.0 - 1.0).collect();
+    let mut v = vec![0.0f32; envs];
+    let mut c = TrajectoryChunk {
+        num_envs: envs,
+        steps,
+        obs_dim: d,
+        action_dim: 1,
+        policy_version: policy.version(),
+        ..TrajectoryChunk::default()
+    };
+    let mut total = 0.0;
+    let obs_of = |x: &[f32], v: &[f32]| {
+        let mut o = vec![0.0f32; envs * d];
+        for e in 0..envs {
+            o[e * d] = x[e];
+            o[e * d + 1] = v[e];
+        }
+        o
+    };
+    for t in 0..steps {
+        let o = obs_of(&x, &v);
+        let out = policy.act(&o, envs, deterministic, rng).expect("act");
+        c.obs.extend_from_slice(&o);
+        c.actions.extend_from_slice(&out.actions);
+        c.log_probs.extend_from_slice(&out.log_probs);
+        c.values.extend_from_slice(&out.values);
+        for e in 0..envs {
+            let a = out.actions[e].clamp(-1.0, 1.0);
+            x[e] += 0.1 * v[e];
+            v[e] = 0.9 * v[e] + 0.2 * a;
+            let r = -x[e].abs();
+            total += f64::from(r);
+            c.rewards.push(r);
+            let end = t + 1 == steps;
+            c.terminated.push(false);
+            c.truncated.push(end);
+            c.truncation_values.push(0.0);
+        }
+    }
+    c.last_values = vec![0.0; envs];
+    (c, total / envs as f64)
+}
+
+#[test]
+fn ppo_solves_a_point_mass_in_seconds() {
+    let layout = ObsLayout::new(0, 1, 1);
+    let policy = PolicyConfig {
+        history_encoder: vec![],
+        preview_encoder: vec![],
+        actor_hidden: vec![32, 32],
+        critic_hidden: vec![32, 32],
+        log_std_init: -0.5,
+        obs_clip: 10.0,
+    };
+    let cfg = PpoConfig {
+        lr: 3e-3,
+        clip: 0.2,
+        clip_schedule: Schedule::Constant,
+        epochs: 4,
+        minibatch_size: 256,
+        gamma: 0.95,
+        gae_lambda: 0.95,
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::new(cfg, &policy, &layout, 7, "test").expect("ppo");
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let eval = |ppo: &Ppo, rng: &mut ChaCha8Rng| {
+        let mut p = ActingPolicy::from_snapshot(&ppo.snapshot().expect("snap")).expect("policy");
+        point_mass_rollout(&mut p, &layout, 64, 40, rng, true).1
+    };
+    let before = eval(&ppo, &mut rng);
+    for _ in 0..60 {
+        let mut p = ActingPolicy::from_snapshot(&ppo.snapshot().expect("snap")).expect("policy");
+        let (chunk, _) = point_mass_rollout(&mut p, &layout, 32, 40, &mut rng, false);
+        chunk.validate().expect("valid chunk");
+        ppo.update(&[chunk], 0.0).expect("update");
+    }
+    let after = eval(&ppo, &mut rng);
+    eprintln!("point mass: return {before:.2} untrained, {after:.2} trained");
+    // Doing nothing keeps |x| ≈ 0.5 for 40 steps (return ≈ −20); steering to 0 does far better.
+    assert!(before < -12.0, "untrained return {before}");
+    assert!(
+        after > 0.35 * before,
+        "trained return {after} vs untrained {before}"
+    );
+}
