@@ -1,0 +1,93 @@
+//! Learner-side throughput: batched acting forward pass and the PPO update, for the paper's
+//! network and the reference code's flat MLP, on the paper profile's 372-entry observation.
+
+use std::sync::Arc;
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::{Env, EnvConfig};
+use roverfly_common::policy::{ActingPolicy, PolicyConfig};
+use roverfly_common::wire::TrajectoryChunk;
+use roverfly_learner::ppo::{Ppo, PpoConfig};
+
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn nets() -> [(&'static str, PolicyConfig); 2] {
+    [
+        ("paper", PolicyConfig::default()),
+        ("flat256-128-64", PolicyConfig::reference()),
+    ]
+}
+
+fn chunk(d: usize, a: usize, envs: usize, steps: usize) -> TrajectoryChunk {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let n = envs * steps;
+    let mut f = |k: usize| {
+        (0..k)
+            .map(|_| rng.random::<f32>() - 0.5)
+            .collect::<Vec<f32>>()
+    };
+    TrajectoryChunk {
+        num_envs: envs,
+        steps,
+        obs_dim: d,
+        action_dim: a,
+        obs: f(n * d),
+        actions: f(n * a),
+        log_probs: f(n).iter().map(|x| x - 3.0).collect(),
+        values: f(n),
+        rewards: f(n),
+        terminated: vec![false; n],
+        truncated: vec![false; n],
+        truncation_values: vec![0.0; n],
+        last_values: vec![0.0; envs],
+        ..TrajectoryChunk::default()
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    let env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
+    let layout = env.layout().clone();
+    let (d, a) = (layout.dim, layout.action_dim);
+    for (name, policy) in nets() {
+        let ppo = Ppo::new(
+            PpoConfig {
+                epochs: 1,
+                ..PpoConfig::default()
+            },
+            &policy,
+            &layout,
+            1,
+            "bench",
+        )
+        .expect("ppo");
+        let snap = ppo.snapshot().expect("snapshot");
+        let mut g = c.benchmark_group(format!("act/{name}"));
+        for batch in [32usize, 256] {
+            let mut p = ActingPolicy::from_snapshot(&snap).expect("policy");
+            let obs = chunk(d, a, batch, 1).obs;
+            let mut rng = ChaCha8Rng::seed_from_u64(2);
+            g.throughput(Throughput::Elements(batch as u64));
+            g.bench_function(format!("batch{batch}"), |b| {
+                b.iter(|| black_box(p.act(black_box(&obs), batch, false, &mut rng).expect("act")))
+            });
+        }
+        g.finish();
+        let mut g = c.benchmark_group(format!("ppo_update/{name}"));
+        g.sample_size(10);
+        let ch = chunk(d, a, 32, 64);
+        // One epoch over 2048 samples in minibatches of 1024: samples × epochs per second.
+        g.throughput(Throughput::Elements(2048));
+        let mut ppo = ppo;
+        g.bench_function("2048x1epoch_mb1024", |b| {
+            b.iter(|| black_box(ppo.update(std::slice::from_ref(&ch), 0.0).expect("update")))
+        });
+        g.finish();
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
