@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EnvConfig};
 use roverfly_common::policy::{ActingPolicy, PolicyConfig};
 use roverfly_common::wire::TrajectoryChunk;
-use roverfly_learner::ppo::{Ppo, PpoConfig};
+use roverfly_learner::ppo::{Backend, Ppo, PpoConfig};
 
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -81,10 +81,18 @@ fn bench(c: &mut Criterion) {
         let ch = chunk(d, a, 32, 64);
         // One epoch over 2048 samples in minibatches of 1024: samples × epochs per second.
         g.throughput(Throughput::Elements(2048));
-        let mut ppo = ppo;
-        g.bench_function("2048x1epoch_mb1024", |b| {
-            b.iter(|| black_box(ppo.update(std::slice::from_ref(&ch), 0.0).expect("update")))
-        });
+        drop(ppo);
+        for backend in [Backend::Fused, Backend::Candle] {
+            let cfg = PpoConfig {
+                epochs: 1,
+                backend,
+                ..PpoConfig::default()
+            };
+            let mut ppo = Ppo::new(cfg, &policy, &layout, 1, "bench").expect("ppo");
+            g.bench_function(format!("{backend:?}/2048x1epoch_mb1024"), |b| {
+                b.iter(|| black_box(ppo.update(std::slice::from_ref(&ch), 0.0).expect("update")))
+            });
+        }
         g.finish();
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod fused;
 pub mod gae;
 pub mod local;
 pub mod metrics;

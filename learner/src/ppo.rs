@@ -11,6 +11,7 @@ use roverfly_common::policy::{ActorCritic, Normalizer, PolicyConfig, PolicySnaps
 use roverfly_common::wire::TrajectoryChunk;
 use serde::{Deserialize, Serialize};
 
+use crate::fused::FusedNet;
 use crate::gae::gae;
 use crate::optim::{clip_grad_norm, Adam, AdamConfig};
 
@@ -32,6 +33,17 @@ impl Schedule {
             Self::Linear => initial * (1.0 - progress.clamp(0.0, 1.0)),
         }
     }
+}
+
+/// How gradients are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// The hand-written forward/backward of [`crate::fused`] (the fast path; tested against
+    /// Candle's autograd).
+    Fused,
+    /// Candle's autograd over the network (the reference path).
+    Candle,
 }
 
 /// PPO hyper-parameters.
@@ -68,6 +80,8 @@ pub struct PpoConfig {
     pub value_clip: Option<f64>,
     /// Adam settings.
     pub adam: AdamConfig,
+    /// Gradient computation.
+    pub backend: Backend,
 }
 
 impl Default for PpoConfig {
@@ -89,6 +103,7 @@ impl Default for PpoConfig {
             normalize_advantages: true,
             value_clip: None,
             adam: AdamConfig::default(),
+            backend: Backend::Fused,
         }
     }
 }
@@ -258,6 +273,9 @@ pub struct Ppo {
     layout: ObsLayout,
     net: ActorCritic,
     vars: Vec<(String, Var)>,
+    /// Host copy of the parameters (the optimiser's), in parameter order.
+    params: Vec<Vec<f32>>,
+    fused: FusedNet,
     /// Optimiser state.
     pub opt: Adam,
     /// Observation normaliser.
@@ -286,7 +304,13 @@ impl Ppo {
         let opt = Adam::new(cfg.adam, &sizes);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(1 << 32);
+        let params = vars
+            .iter()
+            .map(|(_, v)| host(v.as_tensor()))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
+            params,
+            fused: FusedNet::new(policy, layout),
             opt,
             normalizer: Normalizer::new(layout.dim, policy.obs_clip),
             cfg,
@@ -319,6 +343,18 @@ impl Ppo {
         self.rng = rng;
     }
 
+    /// The host parameters, in parameter order.
+    pub fn params(&self) -> &[Vec<f32>] {
+        &self.params
+    }
+
+    fn sync_vars(&self) -> candle_core::Result<()> {
+        for ((_, v), data) in self.vars.iter().zip(&self.params) {
+            v.set(&Tensor::from_slice(data, v.dims(), &Device::Cpu)?)?;
+        }
+        Ok(())
+    }
+
     /// The current weights and normaliser as a snapshot.
     pub fn snapshot(&self) -> candle_core::Result<PolicySnapshot> {
         PolicySnapshot::capture(
@@ -341,6 +377,7 @@ impl Ppo {
             }
             var.set(&Tensor::from_slice(data, shape.as_slice(), &Device::Cpu)?)?;
         }
+        self.params = s.params.iter().map(|(_, _, d)| d.clone()).collect();
         self.normalizer = s.normalizer.clone();
         self.version = s.version;
         Ok(())
@@ -424,37 +461,54 @@ impl Ppo {
                     ad.iter_mut()
                         .for_each(|v| *v = ((f64::from(*v) - m) / s) as f32);
                 }
-                let l = losses(
-                    &self.net,
-                    &Tensor::from_vec(x, (b, d), &dev)?,
-                    &Tensor::from_vec(ac, (b, a), &dev)?,
-                    &Tensor::from_vec(lp, b, &dev)?,
-                    &Tensor::from_vec(ad, b, &dev)?,
-                    &Tensor::from_vec(re, b, &dev)?,
-                    &Tensor::from_vec(ov, b, &dev)?,
-                    clip,
-                    &cfg,
-                )?;
-                let grads = l.total.backward()?;
-                let mut g = Vec::with_capacity(self.vars.len());
-                let mut p = Vec::with_capacity(self.vars.len());
-                for (_, v) in &self.vars {
-                    g.push(match grads.get(v.as_tensor()) {
-                        Some(t) => host(t)?,
-                        None => vec![0.0; v.elem_count()],
-                    });
-                    p.push(host(v.as_tensor())?);
-                }
-                st.grad_norm += clip_grad_norm(&mut g, cfg.max_grad_norm);
-                self.opt.update(&mut p, &g, lr);
-                for ((_, v), data) in self.vars.iter().zip(p) {
-                    v.set(&Tensor::from_vec(data, v.dims(), &dev)?)?;
-                }
-                st.policy_loss += l.policy;
-                st.value_loss += l.value;
-                st.entropy = l.entropy;
-                st.clipfrac += l.clipfrac;
-                kl_sum += l.approx_kl;
+                let (policy_loss, value_loss, entropy, approx_kl, clipfrac) = match cfg.backend {
+                    Backend::Fused => {
+                        let (mut g, fs) = self.fused.loss_and_grads(
+                            &self.params,
+                            &x,
+                            &ac,
+                            &lp,
+                            &ad,
+                            &re,
+                            &ov,
+                            clip,
+                            &cfg,
+                        );
+                        st.grad_norm += clip_grad_norm(&mut g, cfg.max_grad_norm);
+                        self.opt.update(&mut self.params, &g, lr);
+                        (fs.policy, fs.value, fs.entropy, fs.approx_kl, fs.clipfrac)
+                    }
+                    Backend::Candle => {
+                        let l = losses(
+                            &self.net,
+                            &Tensor::from_vec(x, (b, d), &dev)?,
+                            &Tensor::from_vec(ac, (b, a), &dev)?,
+                            &Tensor::from_vec(lp, b, &dev)?,
+                            &Tensor::from_vec(ad, b, &dev)?,
+                            &Tensor::from_vec(re, b, &dev)?,
+                            &Tensor::from_vec(ov, b, &dev)?,
+                            clip,
+                            &cfg,
+                        )?;
+                        let grads = l.total.backward()?;
+                        let mut g = Vec::with_capacity(self.vars.len());
+                        for (_, v) in &self.vars {
+                            g.push(match grads.get(v.as_tensor()) {
+                                Some(t) => host(t)?,
+                                None => vec![0.0; v.elem_count()],
+                            });
+                        }
+                        st.grad_norm += clip_grad_norm(&mut g, cfg.max_grad_norm);
+                        self.opt.update(&mut self.params, &g, lr);
+                        self.sync_vars()?;
+                        (l.policy, l.value, l.entropy, l.approx_kl, l.clipfrac)
+                    }
+                };
+                st.policy_loss += policy_loss;
+                st.value_loss += value_loss;
+                st.entropy = entropy;
+                st.clipfrac += clipfrac;
+                kl_sum += approx_kl;
                 kl_n += 1;
                 steps += 1;
             }
@@ -463,6 +517,9 @@ impl Ppo {
             if cfg.target_kl.is_some_and(|k| st.approx_kl > 1.5 * k) {
                 break 'epochs;
             }
+        }
+        if cfg.backend == Backend::Fused {
+            self.sync_vars()?;
         }
         let k = steps.max(1) as f64;
         st.policy_loss /= k;

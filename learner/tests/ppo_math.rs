@@ -269,3 +269,96 @@ fn ppo_solves_a_point_mass_in_seconds() {
         "trained return {after} vs untrained {before}"
     );
 }
+
+/// The fused forward/backward equals Candle's autograd, gradient for gradient.
+#[test]
+fn fused_gradients_equal_candle_autograd() {
+    use roverfly_learner::fused::FusedNet;
+    let cases = [
+        (ObsLayout::new(1, 1, 2), tiny_cfg(), None),
+        (ObsLayout::new(2, 3, 3), tiny_cfg(), Some(0.1)),
+        (
+            ObsLayout::new(2, 2, 4),
+            PolicyConfig {
+                history_encoder: vec![],
+                preview_encoder: vec![],
+                actor_hidden: vec![7, 5],
+                critic_hidden: vec![6],
+                log_std_init: 0.2,
+                obs_clip: 10.0,
+            },
+            None,
+        ),
+        (
+            ObsLayout::new(0, 2, 4),
+            PolicyConfig {
+                history_encoder: vec![8, 4],
+                ..tiny_cfg()
+            },
+            None,
+        ),
+    ];
+    for (k, (layout, cfg, value_clip)) in cases.into_iter().enumerate() {
+        let (net, vars) = ActorCritic::init(&cfg, &layout, 20 + k as u64).expect("init");
+        let b = 6;
+        let (x, a) = batch(&layout, b, 30 + k as u64);
+        let dev = Device::Cpu;
+        let old: Vec<f32> = (0..b).map(|i| -2.0 + 0.3 * i as f32).collect();
+        let adv: Vec<f32> = (0..b).map(|i| (i as f32 * 1.7).sin()).collect();
+        let ret: Vec<f32> = (0..b).map(|i| (i as f32 * 0.9).cos()).collect();
+        let oldv: Vec<f32> = (0..b).map(|i| 0.2 * i as f32 - 0.5).collect();
+        let ppo = PpoConfig {
+            value_clip,
+            ent_coef: 0.03,
+            ..PpoConfig::default()
+        };
+        let clip = 0.2;
+        let t = |v: &[f32]| Tensor::from_slice(v, v.len(), &dev).expect("t");
+        let l = losses(
+            &net,
+            &Tensor::from_slice(&x, (b, layout.dim), &dev).expect("x"),
+            &Tensor::from_slice(&a, (b, layout.action_dim), &dev).expect("a"),
+            &t(&old),
+            &t(&adv),
+            &t(&ret),
+            &t(&oldv),
+            clip,
+            &ppo,
+        )
+        .expect("losses");
+        let grads = l.total.backward().expect("backward");
+        let params: Vec<Vec<f32>> = vars
+            .iter()
+            .map(|(_, v)| v.flatten_all().and_then(|t| t.to_vec1()).expect("p"))
+            .collect();
+        let fused = FusedNet::new(&cfg, &layout);
+        let (fg, fs) = fused.loss_and_grads(&params, &x, &a, &old, &adv, &ret, &oldv, clip, &ppo);
+        assert!(
+            (fs.policy - l.policy).abs() < 1e-5,
+            "case {k}: policy {} vs {}",
+            fs.policy,
+            l.policy
+        );
+        assert!((fs.value - l.value).abs() < 1e-5, "case {k}: value");
+        assert!((fs.entropy - l.entropy).abs() < 1e-5, "case {k}: entropy");
+        assert!(
+            (fs.clipfrac - l.clipfrac).abs() < 1e-9,
+            "case {k}: clipfrac"
+        );
+        for ((name, var), g) in vars.iter().zip(&fg) {
+            let want: Vec<f32> = grads
+                .get(var.as_tensor())
+                .expect("grad")
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .expect("grad");
+            assert_eq!(want.len(), g.len(), "{name}");
+            for (i, (w, f)) in want.iter().zip(g).enumerate() {
+                assert!(
+                    (w - f).abs() <= 1e-5 + 1e-4 * w.abs(),
+                    "case {k}: {name}[{i}]: candle {w}, fused {f}"
+                );
+            }
+        }
+    }
+}
