@@ -190,7 +190,8 @@ mod tests {
         let e = event(1.0, 5, None, Some(("a", 2.0)));
         let mut want = vec![0x09];
         want.extend_from_slice(&1.0f64.to_le_bytes());
-        want.extend_from_slice(&[0x10, 5, 0x2a, 9, 0x0a, 7, 0x0a, 1, b'a', 0x15]);
+        // Event.summary (5) = Summary { value (1) = Value { tag (1) = "a", simple_value (2) } }.
+        want.extend_from_slice(&[0x10, 5, 0x2a, 10, 0x0a, 8, 0x0a, 1, b'a', 0x15]);
         want.extend_from_slice(&2.0f32.to_le_bytes());
         assert_eq!(e, want);
     }
