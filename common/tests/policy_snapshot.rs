@@ -7,7 +7,9 @@ use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EnvConfig};
-use roverfly_common::policy::{ActingPolicy, ActorCritic, Normalizer, PolicyConfig, PolicySnapshot};
+use roverfly_common::policy::{
+    ActingPolicy, ActorCritic, Normalizer, PolicyConfig, PolicySnapshot,
+};
 
 fn snapshot() -> PolicySnapshot {
     let env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
@@ -26,12 +28,18 @@ fn round_trip_is_exact_and_acting_matches_the_network() {
     assert_eq!(back, s);
     assert_eq!(back.version, 7);
     // Sizes of the paper network on the 372-entry observation.
-    let n: usize = s.params.iter().map(|(_, sh, _)| sh.iter().product::<usize>()).sum();
+    let n: usize = s
+        .params
+        .iter()
+        .map(|(_, sh, _)| sh.iter().product::<usize>())
+        .sum();
     assert_eq!(s.layout.dim, 372);
     assert_eq!(n, 294_217, "parameters of the paper network");
 
     let mut p = ActingPolicy::from_snapshot(&back).expect("policy");
-    let obs: Vec<f32> = (0..2 * 372).map(|i| ((i % 17) as f32) * 0.1 - 0.8).collect();
+    let obs: Vec<f32> = (0..2 * 372)
+        .map(|i| ((i % 17) as f32) * 0.1 - 0.8)
+        .collect();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let out = p.act(&obs, 2, true, &mut rng).expect("act");
     // The same through the network directly, with the normaliser applied by hand.
@@ -59,7 +67,11 @@ fn garbage_and_inconsistent_snapshots_are_refused() {
         bytes[..bytes.len() / 2].to_vec(),
         bytes[..7].to_vec(),
     ] {
-        assert!(PolicySnapshot::from_bytes(&bad).is_err(), "{} bytes", bad.len());
+        assert!(
+            PolicySnapshot::from_bytes(&bad).is_err(),
+            "{} bytes",
+            bad.len()
+        );
     }
     // A header claiming a huge length does not allocate it.
     let mut huge = (u64::MAX / 2).to_le_bytes().to_vec();

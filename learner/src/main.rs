@@ -40,9 +40,18 @@ struct Cli {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Redraw RUN_DIR/learning_curve.png from its metrics.csv and exit.
+    #[arg(long, value_name = "RUN_DIR")]
+    plot: Option<PathBuf>,
 }
 
 fn run(cli: Cli) -> Result<()> {
+    if let Some(dir) = &cli.plot {
+        roverfly_learner::plot::learning_curve(dir)
+            .with_context(|| format!("cannot draw {}/learning_curve.png", dir.display()))?;
+        println!("{}", dir.join("learning_curve.png").display());
+        return Ok(());
+    }
     if !cli.local {
         bail!(
             "the distributed mode comes with the Zenoh transport; run with --local to train in \

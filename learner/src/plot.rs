@@ -141,7 +141,19 @@ fn panel(
     cv.text(5, b as i64 - 10, &short(y0), 1);
     cv.text(l as i64, b as i64 + 8, if x0 == 0.0 { "0" } else { "" }, 1);
     cv.text(r as i64 - 60, b as i64 + 8, &short(x1), 1);
+    // The raw series in grey, its running mean (window n/50) in colour on top.
     for w in pts.windows(2) {
+        cv.line((sx(w[0].0), sy(w[0].1)), (sx(w[1].0), sy(w[1].1)), 2);
+    }
+    let k = (pts.len() / 50).max(1);
+    let smooth: Vec<(f64, f64)> = (0..pts.len())
+        .map(|i| {
+            let lo = i.saturating_sub(k - 1);
+            let m = pts[lo..=i].iter().map(|p| p.1).sum::<f64>() / (i - lo + 1) as f64;
+            (pts[i].0, m)
+        })
+        .collect();
+    for w in smooth.windows(2) {
         cv.line((sx(w[0].0), sy(w[0].1)), (sx(w[1].0), sy(w[1].1)), color);
     }
 }
