@@ -211,3 +211,39 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     assert!(text(&o).contains("--local"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+#[test]
+fn asynchronous_actors_train_with_bounded_policy_lag() {
+    let tmp = std::env::temp_dir().join(format!("roverfly-cli-async-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let runs = tmp.to_str().expect("utf-8 path");
+    let cfg = smoke();
+    let cfg = cfg.to_str().expect("utf-8 path");
+    let o = run(&[
+        "--local",
+        "--config",
+        cfg,
+        "--runs-dir",
+        runs,
+        "--set",
+        "rollout.synchronous=false",
+        "--set",
+        "rollout.actors=2",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = std::fs::read_to_string(tmp.join("smoke/metrics.csv")).expect("metrics.csv");
+    let lag = series(&csv, "charts/policy_lag_max");
+    assert_eq!(
+        lag.len(),
+        20,
+        "two actors' chunks make one batch of 2048: 20 updates"
+    );
+    assert!(lag.iter().all(|p| p.1 <= 1.0), "max_policy_lag = 1 holds");
+    let mean = series(&csv, "charts/policy_lag_mean");
+    assert!(
+        mean.iter().any(|p| p.1 > 0.0),
+        "actors acted ahead of the learner"
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}
