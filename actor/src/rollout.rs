@@ -199,10 +199,12 @@ pub struct EvalSummary {
     pub max_rmse: f64,
     /// Episodes that ended early (failure).
     pub failures: usize,
+    /// Each episode's statistics, in environment order.
+    pub per_episode: Vec<roverfly_common::env::EpisodeStats>,
 }
 
-/// Runs one episode in each of `envs`' environments with the deterministic policy (the
-/// Gaussian mean) and summarises them. The environments are reset first.
+/// Finishes the current episode of each of `envs`' environments with the deterministic policy
+/// (the Gaussian mean) and summarises them (a fresh `VecEnv` holds fresh episodes).
 pub fn evaluate(policy: &mut ActingPolicy, envs: &mut VecEnv) -> Result<EvalSummary, RolloutError> {
     let n = envs.len();
     let mut done = vec![false; n];
@@ -231,5 +233,6 @@ pub fn evaluate(policy: &mut ActingPolicy, envs: &mut VecEnv) -> Result<EvalSumm
             .iter()
             .filter(|e| e.end != roverfly_common::env::EpisodeEnd::Truncated)
             .count(),
+        per_episode: s,
     })
 }
