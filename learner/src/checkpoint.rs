@@ -334,3 +334,32 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
         config_toml,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn rng_state_restores_the_exact_stream_position() {
+        let mut rng = ChaCha8Rng::seed_from_u64(42);
+        rng.set_stream(7);
+        for _ in 0..1001 {
+            rng.random::<u32>();
+        }
+        let saved = RngState::of(&rng);
+        let json = serde_json::to_string(&saved).expect("json");
+        let mut back = serde_json::from_str::<RngState>(&json)
+            .expect("parse")
+            .restore()
+            .expect("restore");
+        for _ in 0..100 {
+            assert_eq!(rng.random::<u64>(), back.random::<u64>());
+        }
+        let bad = RngState {
+            seed: "zz".to_owned(),
+            ..saved
+        };
+        assert!(bad.restore().is_none());
+    }
+}
