@@ -267,9 +267,13 @@ pub fn train(
                 if stop.load(Ordering::Relaxed) {
                     break;
                 }
-                if let Some(h) = handles.iter().find(|h| h.is_finished()) {
-                    let _ = h;
-                    bail!("an actor thread stopped unexpectedly");
+                if let Some(i) = handles.iter().position(|h| h.is_finished()) {
+                    let why = match handles.swap_remove(i).join() {
+                        Ok(Ok(())) => "it returned early".to_owned(),
+                        Ok(Err(e)) => e.to_string(),
+                        Err(_) => "it panicked".to_owned(),
+                    };
+                    bail!("an actor thread stopped: {why}");
                 }
                 match source.recv(Duration::from_millis(100)) {
                     Ok(Some(c)) => {

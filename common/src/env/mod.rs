@@ -676,10 +676,10 @@ impl Env {
     }
 
     /// Builds observation `self.step` from fresh measurements into `obs`, then records its
-    /// history row (with `raw`, the raw action that led to it).
-    /// `euler`: the true state's ZYX angles when the caller has them.
+    /// history row (with `raw`, the raw action that led to it). The caller has refreshed the
+    /// reference window for this step. `euler`: the true state's ZYX angles when the caller
+    /// has them.
     fn observe(&mut self, raw: &ActionVec, euler: Option<Vector3<f64>>, obs: &mut [f32]) {
-        self.refresh_refs();
         let m = self.measure(euler);
         self.measured = m;
         let a = self.action_dim();
@@ -757,9 +757,9 @@ impl Env {
     fn first_observation(&mut self, obs: &mut [f32]) {
         // The history starts as H copies of a first measurement with its own noise draw, the
         // reference start and the initial action.
+        self.refresh_refs();
         let h = self.cfg.observation.history;
         if h > 0 {
-            self.refresh_refs();
             let m = self.measure(None);
             let mut row = vec![0.0f32; self.row_dim];
             self.write_state(&m, &mut row[..STATE_DIM]);

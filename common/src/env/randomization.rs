@@ -5,7 +5,7 @@ use nalgebra::{Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::config::{ActionKind, DelayModel, EnvConfig, TaskConfig};
+use super::config::{ActionKind, DelayModel, EnvConfig};
 use super::reference::Trajectory;
 use crate::sim::{Params, State};
 
@@ -112,7 +112,7 @@ pub fn sample_episode<R: Rng + ?Sized>(
 
     let drawn = Trajectory::sample(&cfg.task, cfg.horizon(), rng);
     let trajectory = overrides.trajectory.unwrap_or(drawn);
-    let initial = sample_initial_state(cfg, &cfg.task, &p, &trajectory, cable_length, rng);
+    let initial = sample_initial_state(cfg, &p, &trajectory, cable_length, rng);
     Episode {
         params: p,
         delay,
@@ -127,7 +127,6 @@ pub fn sample_episode<R: Rng + ?Sized>(
 /// taut cable length above it at a random tilt, random attitude, common velocity and body rate.
 fn sample_initial_state<R: Rng + ?Sized>(
     cfg: &EnvConfig,
-    _task: &TaskConfig,
     p: &Params,
     trajectory: &Trajectory,
     cable_length: f64,

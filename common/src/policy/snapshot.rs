@@ -87,6 +87,10 @@ impl View for Raw<'_> {
     }
 }
 
+fn json<T: serde::Serialize>(v: &T) -> Result<String, SnapshotError> {
+    serde_json::to_string(v).map_err(|e| SnapshotError::Format(e.to_string()))
+}
+
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -155,7 +159,6 @@ impl PolicySnapshot {
 
     /// The safetensors document.
     pub fn to_bytes(&self) -> Result<Vec<u8>, SnapshotError> {
-        let json = |v: &dyn erased::Json| v.json();
         let mut m = HashMap::new();
         m.insert("format".to_owned(), SNAPSHOT_FORMAT.to_owned());
         m.insert(
@@ -323,19 +326,5 @@ impl PolicySnapshot {
             params,
             normalizer,
         })
-    }
-}
-
-mod erased {
-    use super::SnapshotError;
-
-    pub(super) trait Json {
-        fn json(&self) -> Result<String, SnapshotError>;
-    }
-
-    impl<T: serde::Serialize> Json for T {
-        fn json(&self) -> Result<String, SnapshotError> {
-            serde_json::to_string(self).map_err(|e| SnapshotError::Format(e.to_string()))
-        }
     }
 }
