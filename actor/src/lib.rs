@@ -1,5 +1,6 @@
 //! RoVerFly actors: rollout workers (batched environments under one batched policy, cut into
-//! trajectory chunks) and the demo flight.
+//! trajectory chunks), the actor process of a distributed run, and the demo flight.
 
 pub mod demo;
+pub mod remote;
 pub mod rollout;

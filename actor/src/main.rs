@@ -1,12 +1,21 @@
-//! `roverfly-actor`: runs episodes of the simulator.
+//! `roverfly-actor`: runs episodes of the simulator; `roverfly-actor run` is an actor process
+//! of a distributed training run.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use roverfly_actor::demo;
+use roverfly_actor::{demo, remote};
+use roverfly_common::config;
+use roverfly_common::net::NetConfig;
 use roverfly_common::sim::Params;
+
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -20,6 +29,44 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Cmd {
+    /// Join a training run over Zenoh: act with the learner's newest weights and stream
+    /// trajectory chunks to it, until Ctrl-C (or SIGTERM).
+    Run {
+        /// Run name (the learner's `run_name`).
+        #[arg(long)]
+        run: String,
+        /// Actor id, distinct per actor of the run.
+        #[arg(long, default_value_t = 0)]
+        id: u32,
+        /// Environments (default: the run's `rollout.num_envs`).
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Threads stepping the environments.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// `[net]` settings (TOML file with a `[net]` table, as in the learner's config).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Zenoh mode, `peer` or `client`.
+        #[arg(long)]
+        mode: Option<String>,
+        /// Zenoh endpoint to connect to (repeatable; default in peer mode: the learner's
+        /// default `tcp/127.0.0.1:7447`).
+        #[arg(long, value_name = "ENDPOINT")]
+        connect: Vec<String>,
+        /// Zenoh endpoint to listen on (repeatable).
+        #[arg(long, value_name = "ENDPOINT")]
+        listen: Vec<String>,
+        /// Override a `[net]` key, e.g. `--set net.lease_ms=2000` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Seconds to wait for the learner at start.
+        #[arg(long, default_value_t = 600.0)]
+        wait: f64,
+        /// Seconds between progress lines (0: none).
+        #[arg(long, default_value_t = 10.0)]
+        report_every: f64,
+    },
     /// Hover, release the payload slack, and watch the cable snap taut.
     DemoFlight {
         /// Simulator preset (TOML, see configs/sim/); defaults to the nominal airframe.
@@ -38,6 +85,11 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
+    // One gemm thread: actors share the cores with each other and the learner
+    // (candle-zenoh-notes.md §0.1).
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -47,8 +99,100 @@ fn main() -> ExitCode {
     }
 }
 
+/// The `[net]` table of `file` (if any) with the command-line changes on top.
+fn net_config(
+    file: Option<&PathBuf>,
+    mode: Option<&str>,
+    connect: &[String],
+    listen: &[String],
+    sets: &[String],
+) -> anyhow::Result<NetConfig> {
+    let mut table = match file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            let mut t = config::parse_table(&text).with_context(|| p.display().to_string())?;
+            match t.remove("net") {
+                Some(toml::Value::Table(n)) => n,
+                Some(_) => anyhow::bail!("{}: `net` is not a table", p.display()),
+                None => toml::Table::new(),
+            }
+        }
+        None => toml::Table::new(),
+    };
+    for s in sets {
+        let s = s.strip_prefix("net.").ok_or_else(|| {
+            anyhow::anyhow!(
+                "--set {s}: an actor only takes `net.*` keys (the run decides the rest)"
+            )
+        })?;
+        config::apply_override(&mut table, s)?;
+    }
+    if let Some(m) = mode {
+        table.insert("mode".to_owned(), toml::Value::String(m.to_owned()));
+    }
+    let list =
+        |v: &[String]| toml::Value::Array(v.iter().cloned().map(toml::Value::String).collect());
+    if !connect.is_empty() {
+        table.insert("connect".to_owned(), list(connect));
+    }
+    if !listen.is_empty() {
+        table.insert("listen".to_owned(), list(listen));
+    }
+    let mut base = config::to_table(&NetConfig::default())?;
+    config::merge(&mut base, table);
+    let cfg: NetConfig = config::from_table(base).map_err(|e| anyhow::anyhow!("[net]: {e}"))?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Cmd::Run {
+            run,
+            id,
+            envs,
+            threads,
+            config,
+            mode,
+            connect,
+            listen,
+            set,
+            wait,
+            report_every,
+        } => {
+            let net = net_config(config.as_ref(), mode.as_deref(), &connect, &listen, &set)?;
+            let stop = Arc::new(AtomicBool::new(false));
+            {
+                let stop = Arc::clone(&stop);
+                ctrlc::set_handler(move || {
+                    if stop.swap(true, Ordering::Relaxed) {
+                        std::process::exit(130);
+                    }
+                    eprintln!("stopping after this chunk (Ctrl-C again to abort)");
+                })
+                .context("cannot install the Ctrl-C handler")?;
+            }
+            let opts = remote::ActorOptions {
+                run,
+                id,
+                num_envs: envs,
+                threads,
+                net,
+                wait_for_learner: Duration::from_secs_f64(wait.max(0.0)),
+                sync_wait: Duration::from_secs(2),
+                report_every: Duration::from_secs_f64(report_every.max(0.0)),
+            };
+            let r = remote::run(&opts, &stop)?;
+            println!(
+                "actor {id}: sent {} chunks ({} env steps, {:.1} MB), policy versions {:?}",
+                r.chunks,
+                r.env_steps,
+                r.bytes as f64 / 1e6,
+                r.versions
+            );
+            Ok(())
+        }
         Cmd::DemoFlight {
             params,
             hover_z,

@@ -155,38 +155,53 @@ impl RolloutWorker {
         Ok(c)
     }
 
-    /// The worker loop: waits for weights, then collects and sends chunks until `stop`. With
-    /// `synchronous`, after each chunk it waits for a policy newer than the one it used (the
-    /// on-policy schedule of local mode); otherwise it keeps acting with the newest it has.
+    /// The worker loop: waits for weights, then collects and sends chunks until `stop`.
+    ///
+    /// Flow control: after `per_version` chunks acted with one policy version it waits for
+    /// another version (`per_version = 1` is the synchronous, on-policy schedule; a learner
+    /// drops chunks more than `max_policy_lag` versions old, so more than `max_policy_lag + 1`
+    /// chunks per version would be wasted work and a flood on the wire). `sync_wait` bounds
+    /// that wait: when no new version arrives in time (the learner is waiting for data another
+    /// actor will not deliver, or a weights message was lost), it collects one more chunk with
+    /// the policy it holds. A "new" policy is any version other than the held one, so a
+    /// learner restarted from an older checkpoint is followed.
     pub fn run(
         &mut self,
         steps: usize,
-        synchronous: bool,
+        per_version: usize,
+        sync_wait: Option<Duration>,
         sink: &mut dyn ChunkSink,
         weights: &mut dyn WeightSource,
         stop: &Arc<AtomicBool>,
     ) -> Result<(), RolloutError> {
         let tick = Duration::from_millis(50);
+        let mut waiting_since = std::time::Instant::now();
+        let mut sent = 0usize;
         while !stop.load(Ordering::Relaxed) {
             let current = self.policy_version();
-            let newer = if synchronous || current.is_none() {
+            let must_wait = current.is_none() || sent >= per_version.max(1);
+            let newer = if must_wait {
                 weights.wait_newer(current, tick)
             } else {
-                weights.latest().filter(|s| Some(s.version) > current)
+                weights.latest().filter(|s| Some(s.version) != current)
             };
             if let Some(s) = newer {
                 self.set_policy(&s)?;
-            } else if synchronous || current.is_none() {
+                sent = 0;
+            } else if current.is_none()
+                || (must_wait && sync_wait.is_none_or(|w| waiting_since.elapsed() < w))
+            {
                 continue;
             }
             let chunk = self.collect(steps)?;
             sink.send(chunk)?;
+            sent += 1;
+            waiting_since = std::time::Instant::now();
         }
         Ok(())
     }
 }
 
-/// Summary of deterministic evaluation episodes.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct EvalSummary {
     /// Episodes run.

@@ -6,6 +6,7 @@ pub mod config;
 pub mod control;
 pub mod env;
 pub mod error;
+pub mod net;
 pub mod policy;
 pub mod sim;
 pub mod transport;

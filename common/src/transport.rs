@@ -23,13 +23,23 @@ pub trait ChunkSink: Send {
 pub trait ChunkSource: Send {
     /// The next chunk, or `None` after `timeout`.
     fn recv(&mut self, timeout: Duration) -> Result<Option<TrajectoryChunk>, TransportClosed>;
+
+    /// Cumulative transport counters as `(metric name, value)` (received, refused by reason,
+    /// missing); none for the in-process transport.
+    fn counters(&self) -> Vec<(String, f64)> {
+        Vec::new()
+    }
+
+    /// Counts a chunk the learner refused after receiving it (`stale`, `shape`, ...).
+    fn reject(&mut self, _reason: &str) {}
 }
 
 /// Where an actor gets weights.
 pub trait WeightSource: Send {
     /// The newest snapshot, if any has been published.
     fn latest(&mut self) -> Option<Arc<PolicySnapshot>>;
-    /// Waits up to `timeout` for a snapshot newer than `version`.
+    /// Waits up to `timeout` for a snapshot other than version `version` (a source holds only
+    /// the newest snapshot it accepted, so "other" is newer, or from a restarted learner).
     fn wait_newer(
         &mut self,
         version: Option<u64>,
@@ -124,7 +134,7 @@ impl WeightSource for LocalWeights {
     ) -> Option<Arc<PolicySnapshot>> {
         let newer = |s: &Option<Arc<PolicySnapshot>>| {
             s.as_ref()
-                .filter(|s| version.is_none_or(|v| s.version > v))
+                .filter(|s| version.is_none_or(|v| s.version != v))
                 .cloned()
         };
         let guard = self.0.latest.lock().ok()?;

@@ -1,12 +1,31 @@
-//! Messages between actors and the learner. The in-process transport moves them as values;
-//! the Zenoh transport will encode them (bincode, versioned header) on the same types.
+//! Messages between actors and the learner, their byte encoding, and the Zenoh key
+//! expressions they travel on.
+//!
+//! The in-process transport moves [`TrajectoryChunk`]s as values; the Zenoh transport encodes
+//! them with [`encode_chunk`] / [`decode_chunk`]: a 4-byte magic, a little-endian `u16` format
+//! version, then the bincode body (fixed-width integers, little-endian). Weights travel as the
+//! snapshot's safetensors bytes (readable by Python's `safetensors` as they are), with a small
+//! [`WeightsHeader`] as the Zenoh attachment. Decoding untrusted bytes never panics, bounds
+//! every length by the message size before allocating, and names what is wrong.
+
+use bincode::Options as _;
+use serde::{Deserialize, Serialize};
 
 use crate::env::EpisodeStats;
+
+/// Magic of a trajectory message.
+pub const CHUNK_MAGIC: [u8; 4] = *b"RVFT";
+/// Magic of a weights attachment.
+pub const WEIGHTS_MAGIC: [u8; 4] = *b"RVFW";
+/// Format version of trajectory messages and weight attachments.
+pub const WIRE_FORMAT_VERSION: u16 = 1;
+/// Largest message decoded by default, bytes.
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 256 << 20;
 
 /// `steps` consecutive policy steps of `num_envs` environments, collected by one actor with
 /// one policy version. Arrays are time-major: entry `[t, e]` of a per-step array is at
 /// `t * num_envs + e`; observations and actions carry a trailing feature axis.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct TrajectoryChunk {
     /// Actor id.
     pub actor: u32,
@@ -48,7 +67,7 @@ pub struct TrajectoryChunk {
 impl TrajectoryChunk {
     /// Env steps in the chunk.
     pub fn len(&self) -> usize {
-        self.steps * self.num_envs
+        self.steps.saturating_mul(self.num_envs)
     }
 
     /// Whether the chunk holds no steps.
@@ -58,10 +77,23 @@ impl TrajectoryChunk {
 
     /// Checks that every array has the length its sizes promise and every float is finite.
     pub fn validate(&self) -> Result<(), String> {
-        let n = self.len();
+        let sizes = || {
+            let n = self.steps.checked_mul(self.num_envs)?;
+            Some((
+                n,
+                n.checked_mul(self.obs_dim)?,
+                n.checked_mul(self.action_dim)?,
+            ))
+        };
+        let (n, n_obs, n_act) = sizes().ok_or_else(|| {
+            format!(
+                "sizes overflow: {} steps × {} envs × ({} obs, {} action) entries",
+                self.steps, self.num_envs, self.obs_dim, self.action_dim
+            )
+        })?;
         let checks = [
-            ("obs", self.obs.len(), n * self.obs_dim),
-            ("actions", self.actions.len(), n * self.action_dim),
+            ("obs", self.obs.len(), n_obs),
+            ("actions", self.actions.len(), n_act),
             ("log_probs", self.log_probs.len(), n),
             ("values", self.values.len(), n),
             ("rewards", self.rewards.len(), n),
@@ -89,5 +121,301 @@ impl TrajectoryChunk {
             }
         }
         Ok(())
+    }
+}
+
+/// Why bytes from the wire were refused. [`WireError::reason`] is a short stable name, used
+/// as the counter's name in the metrics.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum WireError {
+    /// Fewer bytes than a header.
+    #[error("message of {0} bytes is shorter than its 6-byte header")]
+    Truncated(usize),
+    /// Not one of ours.
+    #[error("bad magic {got:02x?}, expected {want:02x?}")]
+    Magic {
+        /// The first four bytes.
+        got: [u8; 4],
+        /// What was expected.
+        want: [u8; 4],
+    },
+    /// Another format version.
+    #[error("format version {got}, this build reads {want}")]
+    Version {
+        /// The message's version.
+        got: u16,
+        /// This build's.
+        want: u16,
+    },
+    /// Larger than the configured bound.
+    #[error("message of {len} bytes exceeds the {max}-byte limit")]
+    Oversized {
+        /// Its size.
+        len: usize,
+        /// The limit.
+        max: usize,
+    },
+    /// The body does not decode.
+    #[error("undecodable body: {0}")]
+    Body(String),
+    /// Another run's message.
+    #[error("message of run `{got}`, this is run `{want}`")]
+    UnknownRun {
+        /// The message's run.
+        got: String,
+        /// Ours.
+        want: String,
+    },
+    /// Decodes, but its contents are inconsistent or not finite.
+    #[error("invalid contents: {0}")]
+    Invalid(String),
+}
+
+impl WireError {
+    /// A short stable name for counting.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            WireError::Truncated(_) => "truncated",
+            WireError::Magic { .. } => "bad_magic",
+            WireError::Version { .. } => "bad_version",
+            WireError::Oversized { .. } => "oversized",
+            WireError::Body(_) => "undecodable",
+            WireError::UnknownRun { .. } => "unknown_run",
+            WireError::Invalid(_) => "invalid",
+        }
+    }
+}
+
+fn codec(limit: usize) -> impl bincode::Options {
+    bincode::DefaultOptions::new()
+        .with_fixint_encoding()
+        .with_little_endian()
+        .with_limit(limit as u64)
+        .reject_trailing_bytes()
+}
+
+fn check_header(bytes: &[u8], magic: [u8; 4], max: usize) -> Result<&[u8], WireError> {
+    if bytes.len() > max {
+        return Err(WireError::Oversized {
+            len: bytes.len(),
+            max,
+        });
+    }
+    if bytes.len() < 6 {
+        return Err(WireError::Truncated(bytes.len()));
+    }
+    let got = [bytes[0], bytes[1], bytes[2], bytes[3]];
+    if got != magic {
+        return Err(WireError::Magic { got, want: magic });
+    }
+    let version = u16::from_le_bytes([bytes[4], bytes[5]]);
+    if version != WIRE_FORMAT_VERSION {
+        return Err(WireError::Version {
+            got: version,
+            want: WIRE_FORMAT_VERSION,
+        });
+    }
+    Ok(&bytes[6..])
+}
+
+fn header(magic: [u8; 4]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64);
+    out.extend_from_slice(&magic);
+    out.extend_from_slice(&WIRE_FORMAT_VERSION.to_le_bytes());
+    out
+}
+
+/// A trajectory chunk as sent: the run it belongs to and the actor's sequence number (one
+/// counter per actor incarnation, from 0, so the learner can count what it never received).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChunkMessage {
+    /// Run name.
+    pub run: String,
+    /// Sequence number within the actor incarnation.
+    pub seq: u64,
+    /// The chunk.
+    pub chunk: TrajectoryChunk,
+}
+
+/// Encodes a chunk message.
+pub fn encode_chunk(msg: &ChunkMessage) -> Result<Vec<u8>, WireError> {
+    let mut out = header(CHUNK_MAGIC);
+    codec(usize::MAX)
+        .serialize_into(&mut out, msg)
+        .map_err(|e| WireError::Body(e.to_string()))?;
+    Ok(out)
+}
+
+/// Decodes and checks a chunk message of run `run`: header, size bound, body, run name, and
+/// [`TrajectoryChunk::validate`].
+pub fn decode_chunk(bytes: &[u8], run: &str, max: usize) -> Result<ChunkMessage, WireError> {
+    let body = check_header(bytes, CHUNK_MAGIC, max)?;
+    let msg: ChunkMessage = codec(body.len())
+        .deserialize(body)
+        .map_err(|e| WireError::Body(e.to_string()))?;
+    if msg.run != run {
+        return Err(WireError::UnknownRun {
+            got: msg.run,
+            want: run.to_owned(),
+        });
+    }
+    let c = &msg.chunk;
+    if c.num_envs == 0 || c.steps == 0 || c.obs_dim == 0 || c.action_dim == 0 {
+        return Err(WireError::Invalid(format!(
+            "empty sizes: {} envs, {} steps, obs {}, action {}",
+            c.num_envs, c.steps, c.obs_dim, c.action_dim
+        )));
+    }
+    c.validate().map_err(WireError::Invalid)?;
+    Ok(msg)
+}
+
+/// The attachment of a weights message: which run, which learner incarnation, which version.
+/// The payload is the snapshot's safetensors bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WeightsHeader {
+    /// Run name.
+    pub run: String,
+    /// Learner incarnation (new at every learner start; a restarted learner may publish a
+    /// version lower than its predecessor's last).
+    pub learner: u64,
+    /// Policy version.
+    pub version: u64,
+}
+
+/// Encodes a weights attachment.
+pub fn encode_weights_header(h: &WeightsHeader) -> Result<Vec<u8>, WireError> {
+    let mut out = header(WEIGHTS_MAGIC);
+    codec(usize::MAX)
+        .serialize_into(&mut out, h)
+        .map_err(|e| WireError::Body(e.to_string()))?;
+    Ok(out)
+}
+
+/// Decodes a weights attachment of run `run`.
+pub fn decode_weights_header(bytes: &[u8], run: &str) -> Result<WeightsHeader, WireError> {
+    let body = check_header(bytes, WEIGHTS_MAGIC, 4096)?;
+    let h: WeightsHeader = codec(body.len())
+        .deserialize(body)
+        .map_err(|e| WireError::Body(e.to_string()))?;
+    if h.run != run {
+        return Err(WireError::UnknownRun {
+            got: h.run,
+            want: run.to_owned(),
+        });
+    }
+    Ok(h)
+}
+
+/// What an actor needs to join a run, served by the learner (JSON on the `info` key): the
+/// environment, the rollout shape, and the configuration hash the snapshots carry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// Run name.
+    pub run: String,
+    /// The `[env]` table as TOML.
+    pub env_toml: String,
+    /// Environments per actor (an actor may override).
+    pub num_envs: usize,
+    /// Steps per chunk.
+    pub steps_per_env: usize,
+    /// Wait for each new version before collecting the next chunk.
+    pub synchronous: bool,
+    /// The learner drops chunks more than this many versions old.
+    pub max_policy_lag: u64,
+    /// The run's seed.
+    pub seed: u64,
+    /// Hash of the training configuration.
+    pub config_hash: String,
+}
+
+/// Zenoh key expressions of one run, all under `<prefix>/<run>/`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    base: String,
+}
+
+impl Keys {
+    /// Keys of run `run` under `prefix`. Both must be non-empty chunks of letters, digits, `-`,
+    /// `_` and `.` (`prefix` may contain `/` between such chunks), so no key-expression
+    /// wildcard or reserved character can get in.
+    pub fn new(prefix: &str, run: &str) -> Result<Self, String> {
+        let chunk_ok = |c: &str| {
+            !c.is_empty()
+                && c.chars()
+                    .all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch))
+        };
+        if !prefix.split('/').all(chunk_ok) {
+            return Err(format!(
+                "key prefix `{prefix}`: use letters, digits, '-', '_', '.' and '/' between them"
+            ));
+        }
+        if !chunk_ok(run) {
+            return Err(format!(
+                "run name `{run}`: use letters, digits, '-', '_' and '.'"
+            ));
+        }
+        Ok(Self {
+            base: format!("{prefix}/{run}"),
+        })
+    }
+
+    /// `<prefix>/<run>`.
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    /// Weight snapshots (pub/sub).
+    pub fn weights(&self) -> String {
+        format!("{}/weights", self.base)
+    }
+
+    /// The latest weights (queryable).
+    pub fn weights_latest(&self) -> String {
+        format!("{}/weights/latest", self.base)
+    }
+
+    /// The run's [`RunInfo`] (queryable).
+    pub fn info(&self) -> String {
+        format!("{}/info", self.base)
+    }
+
+    /// Trajectory chunks of one actor.
+    pub fn traj(&self, actor: u32) -> String {
+        format!("{}/traj/{actor}", self.base)
+    }
+
+    /// Every actor's trajectory chunks.
+    pub fn traj_all(&self) -> String {
+        format!("{}/traj/*", self.base)
+    }
+
+    /// Liveliness token of an actor incarnation.
+    pub fn alive_actor(&self, actor: u32, incarnation: u64) -> String {
+        format!("{}/alive/actor/{actor}/{incarnation}", self.base)
+    }
+
+    /// Every actor's liveliness token.
+    pub fn alive_actors(&self) -> String {
+        format!("{}/alive/actor/**", self.base)
+    }
+
+    /// Liveliness token of the learner.
+    pub fn alive_learner(&self) -> String {
+        format!("{}/alive/learner", self.base)
+    }
+
+    /// Learner progress (JSON, one message per update).
+    pub fn stats_learner(&self) -> String {
+        format!("{}/stats/learner", self.base)
+    }
+
+    /// Parses `(actor, incarnation)` from an actor liveliness key.
+    pub fn parse_alive_actor(&self, key: &str) -> Option<(u32, u64)> {
+        let rest = key
+            .strip_prefix(&self.base)?
+            .strip_prefix("/alive/actor/")?;
+        let (a, i) = rest.split_once('/')?;
+        Some((a.parse().ok()?, i.parse().ok()?))
     }
 }

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use roverfly_common::config;
 use roverfly_common::env::EnvConfig;
+use roverfly_common::net::NetConfig;
 use roverfly_common::policy::PolicyConfig;
 use roverfly_common::ConfigError;
 use serde::{Deserialize, Serialize};
@@ -72,6 +73,9 @@ pub struct EvalConfig {
     pub episodes: usize,
     /// Seed of the evaluation environments (disjoint from the training seed's streams).
     pub seed: u64,
+    /// Changes to the training environment for evaluation, as `key=value` paths inside
+    /// `[env]` (e.g. `"initial.cable_tilt=0"` for the paper's hover protocol).
+    pub env: Vec<String>,
 }
 
 impl Default for EvalConfig {
@@ -80,6 +84,7 @@ impl Default for EvalConfig {
             every_updates: 25,
             episodes: 8,
             seed: 1_000_003,
+            env: Vec::new(),
         }
     }
 }
@@ -116,6 +121,7 @@ struct Settings {
     checkpoint: CheckpointConfig,
     log: LogConfig,
     eval: EvalConfig,
+    net: NetConfig,
 }
 
 impl Default for Settings {
@@ -130,6 +136,7 @@ impl Default for Settings {
             checkpoint: CheckpointConfig::default(),
             log: LogConfig::default(),
             eval: EvalConfig::default(),
+            net: NetConfig::default(),
         }
     }
 }
@@ -155,6 +162,8 @@ pub struct TrainConfig {
     pub log: LogConfig,
     /// Periodic evaluation.
     pub eval: EvalConfig,
+    /// Zenoh transport of the distributed mode (unused by `--local`; not part of the hash).
+    pub net: NetConfig,
     /// The environment.
     pub env: EnvConfig,
 }
@@ -198,10 +207,33 @@ impl TrainConfig {
             checkpoint: s.checkpoint,
             log: s.log,
             eval: s.eval,
+            net: s.net,
             env,
         };
         cfg.validate()?;
+        cfg.eval_env()?;
         Ok(cfg)
+    }
+
+    /// The evaluation environment: the training environment with `eval.env` applied.
+    pub fn eval_env(&self) -> Result<EnvConfig, ConfigError> {
+        let table = config::to_table(&self.env)?;
+        EnvConfig::from_table_with_overrides(table, &self.eval.env).map_err(|e| match e {
+            ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            } => ConfigError::Invalid {
+                field: format!("eval.env: {field}"),
+                value,
+                allowed,
+            },
+            ConfigError::Override { spec, message } => ConfigError::Override {
+                spec: format!("eval.env: {spec}"),
+                message,
+            },
+            other => other,
+        })
     }
 
     /// Reads a file (see [`Self::from_toml_str`]).
@@ -233,6 +265,7 @@ impl TrainConfig {
                 "letters, digits, '-', '_' and '.', not starting with '.'",
             ));
         }
+        self.net.validate()?;
         let r = &self.rollout;
         if !(1..=65_536).contains(&r.num_envs) {
             return Err(ConfigError::invalid(
@@ -280,7 +313,9 @@ impl TrainConfig {
 
     /// A stable hash of the resolved configuration (FNV-1a over its TOML), hex.
     pub fn hash(&self) -> String {
-        let text = self.to_toml().unwrap_or_default();
+        let mut c = self.clone();
+        c.net = NetConfig::default();
+        let text = c.to_toml().unwrap_or_default();
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;
         for b in text.bytes() {
             h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);

@@ -396,6 +396,10 @@ impl FusedNet {
     /// Gradients (in parameter order) of the PPO loss of one minibatch of normalised
     /// observations `x` `[b, d]`, and the loss statistics: the same quantities as
     /// [`crate::ppo::losses`].
+    ///
+    /// `cfg.threads` splits the minibatch into that many row blocks, each run on its own
+    /// thread; their gradients are summed in block order, so a given thread count always
+    /// gives the same result (and any count the same up to float summation order).
     #[allow(clippy::too_many_arguments)]
     pub fn loss_and_grads(
         &self,
@@ -410,6 +414,90 @@ impl FusedNet {
         cfg: &PpoConfig,
     ) -> (Vec<Vec<f32>>, FusedStats) {
         let b = old_log_probs.len();
+        // Below a few hundred rows a thread costs more than it saves.
+        let parts = cfg.threads.clamp(1, (b / 128).max(1));
+        let (mut grads, mut st) = if parts == 1 {
+            self.partial(
+                p,
+                x,
+                actions,
+                old_log_probs,
+                advantages,
+                returns,
+                old_values,
+                clip,
+                cfg,
+                b,
+            )
+        } else {
+            let (d, a) = (x.len() / b.max(1), self.a);
+            let rows = b.div_ceil(parts);
+            let results: Vec<(Vec<Vec<f32>>, FusedStats)> = std::thread::scope(|scope| {
+                let work = |k: usize| {
+                    let r = k * rows..((k + 1) * rows).min(b);
+                    self.partial(
+                        p,
+                        &x[r.start * d..r.end * d],
+                        &actions[r.start * a..r.end * a],
+                        &old_log_probs[r.clone()],
+                        &advantages[r.clone()],
+                        &returns[r.clone()],
+                        &old_values[r.clone()],
+                        clip,
+                        cfg,
+                        b,
+                    )
+                };
+                let handles: Vec<_> = (1..parts).map(|k| scope.spawn(move || work(k))).collect();
+                let mut out = vec![work(0)];
+                // A worker cannot panic short of a bug in the arithmetic; re-raise it here.
+                out.extend(
+                    handles
+                        .into_iter()
+                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
+                );
+                out
+            });
+            let mut it = results.into_iter();
+            let (mut g, mut st) = it.next().unwrap_or_default();
+            for (gk, sk) in it {
+                for (acc, part) in g.iter_mut().zip(&gk) {
+                    acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+                }
+                st.policy += sk.policy;
+                st.value += sk.value;
+                st.approx_kl += sk.approx_kl;
+                st.clipfrac += sk.clipfrac;
+            }
+            (g, st)
+        };
+        let log_std = &p[self.log_std];
+        let ln2pi = (2.0 * std::f64::consts::PI).ln();
+        let sum_log_std: f64 = log_std.iter().map(|&s| f64::from(s)).sum();
+        st.entropy = sum_log_std + 0.5 * self.a as f64 * (1.0 + ln2pi);
+        for g in grads[self.log_std].iter_mut() {
+            *g -= cfg.ent_coef as f32;
+        }
+        (grads, st)
+    }
+
+    /// The loss terms and gradients of rows `x` of a minibatch of `norm` rows, without the
+    /// entropy bonus (which does not depend on the rows).
+    #[allow(clippy::too_many_arguments)]
+    fn partial(
+        &self,
+        p: &[Vec<f32>],
+        x: &[f32],
+        actions: &[f32],
+        old_log_probs: &[f32],
+        advantages: &[f32],
+        returns: &[f32],
+        old_values: &[f32],
+        clip: f64,
+        cfg: &PpoConfig,
+        norm: usize,
+    ) -> (Vec<Vec<f32>>, FusedStats) {
+        let b = old_log_probs.len();
         let a = self.a;
         let mut grads: Vec<Vec<f32>> = self.sizes.iter().map(|&n| vec![0.0; n]).collect();
         let (mean, ca) = self.head_forward(p, &self.actor, x, b);
@@ -421,7 +509,7 @@ impl FusedNet {
             .collect();
         let ln2pi = (2.0 * std::f64::consts::PI).ln();
         let sum_log_std: f64 = log_std.iter().map(|&s| f64::from(s)).sum();
-        let bf = b as f64;
+        let bf = norm as f64;
         let (lo, hi) = (1.0 - clip, 1.0 + clip);
         let mut dmean = vec![0.0f32; b * a];
         let mut dlog_std = vec![0.0f64; a];
@@ -478,9 +566,8 @@ impl FusedNet {
             st.value += loss / bf;
             dvalue[i] = (cfg.vf_coef * grad / bf) as f32;
         }
-        st.entropy = sum_log_std + 0.5 * a as f64 * (1.0 + ln2pi);
         for (g, d) in grads[self.log_std].iter_mut().zip(&dlog_std) {
-            *g = (d - cfg.ent_coef) as f32;
+            *g = *d as f32;
         }
         self.head_backward(p, &mut grads, &self.actor, &ca, x, b, dmean);
         self.head_backward(p, &mut grads, &self.critic, &cc, x, b, dvalue);

@@ -1,5 +1,7 @@
-//! Local mode: actor workers on threads feed the learner through the in-process transport
-//! (the same traits the Zenoh transport implements), in one process.
+//! The training loop, in its two deployments: local mode (actor workers on threads feed the
+//! learner through the in-process transport, in one process) and distributed mode (actor
+//! processes on any host, over Zenoh: [`roverfly_common::net`]). Everything except the
+//! transport is the same code.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -10,9 +12,13 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use roverfly_actor::rollout::{evaluate, RolloutError, RolloutWorker};
 use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats, TerminationCause, VecEnv};
+use roverfly_common::net::{self, ActorEvent, NetConfig, Role, ZenohChunkSource, ZenohWeightSink};
 use roverfly_common::policy::ActingPolicy;
-use roverfly_common::transport::{self, ChunkSource, TransportClosed, WeightSink};
-use roverfly_common::wire::TrajectoryChunk;
+use roverfly_common::policy::PolicySnapshot;
+use roverfly_common::transport::{
+    self, ChunkSource, LocalChunkSource, LocalWeightSink, TransportClosed, WeightSink,
+};
+use roverfly_common::wire::{RunInfo, TrajectoryChunk};
 
 use crate::checkpoint::{self, Checkpoint, RngState, TrainState, CHECKPOINT_FORMAT_VERSION};
 use crate::config::TrainConfig;
@@ -135,6 +141,137 @@ fn log_update(
     m.flush()
 }
 
+/// Where the chunks come from.
+#[derive(Debug, Clone)]
+pub enum Transport {
+    /// Actor threads in this process (`rollout.actors` of them).
+    Local,
+    /// Actor processes over Zenoh (any number; the batch is `rollout.actors × num_envs ×
+    /// steps_per_env` env steps from whoever delivers).
+    Zenoh(NetConfig),
+}
+
+/// The learner's link to its actors.
+enum Link {
+    Local {
+        source: LocalChunkSource,
+        board: LocalWeightSink,
+        handles: Vec<JoinHandle<Result<(), RolloutError>>>,
+        actor_stop: Arc<AtomicBool>,
+    },
+    Zenoh {
+        source: Box<ZenohChunkSource>,
+        board: Box<ZenohWeightSink>,
+        live: std::collections::BTreeSet<(u32, u64)>,
+        _session: zenoh::Session,
+    },
+}
+
+impl Link {
+    fn source(&mut self) -> &mut dyn ChunkSource {
+        match self {
+            Link::Local { source, .. } => source,
+            Link::Zenoh { source, .. } => source.as_mut(),
+        }
+    }
+
+    fn publish(&mut self, snap: PolicySnapshot) -> Result<()> {
+        let snap = Arc::new(snap);
+        match self {
+            Link::Local { board, .. } => board.publish(snap)?,
+            Link::Zenoh { board, .. } => board.publish(snap)?,
+        }
+        Ok(())
+    }
+
+    /// Local: fails when an actor thread stopped. Zenoh: logs joins and losses and discards
+    /// the pending chunks of lost actor incarnations.
+    fn check(&mut self, pending: &mut Vec<TrajectoryChunk>) -> Result<()> {
+        match self {
+            Link::Local { handles, .. } => {
+                if let Some(i) = handles.iter().position(|h| h.is_finished()) {
+                    let why = match handles.swap_remove(i).join() {
+                        Ok(Ok(())) => "it returned early".to_owned(),
+                        Ok(Err(e)) => e.to_string(),
+                        Err(_) => "it panicked".to_owned(),
+                    };
+                    bail!("an actor thread stopped: {why}");
+                }
+            }
+            Link::Zenoh { source, live, .. } => {
+                for e in source.take_events() {
+                    match e {
+                        ActorEvent::Joined { actor, incarnation } => {
+                            if live.iter().any(|&(a, _)| a == actor) {
+                                eprintln!("actor {actor} restarted (incarnation {incarnation})");
+                            } else {
+                                eprintln!("actor {actor} joined (incarnation {incarnation})");
+                            }
+                            live.insert((actor, incarnation));
+                        }
+                        ActorEvent::Lost { actor, incarnation } => {
+                            live.remove(&(actor, incarnation));
+                            let before = pending.len();
+                            pending.retain(|c| (c.actor, c.incarnation) != (actor, incarnation));
+                            let discarded = before - pending.len();
+                            for _ in 0..discarded {
+                                source.reject("lost_actor");
+                            }
+                            eprintln!(
+                                "actor {actor} (incarnation {incarnation}) lost; {} actor(s) \
+                                 left; discarded {discarded} pending chunk(s)",
+                                live.len()
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn actors(&self) -> Option<usize> {
+        match self {
+            Link::Local { .. } => None,
+            Link::Zenoh { live, .. } => Some(live.len()),
+        }
+    }
+
+    fn stats(&self, json: &str) {
+        if let Link::Zenoh { board, .. } = self {
+            board.publish_stats(json);
+        }
+    }
+
+    fn shutdown(self) {
+        if let Link::Local {
+            source,
+            handles,
+            actor_stop,
+            ..
+        } = self
+        {
+            actor_stop.store(true, Ordering::Relaxed);
+            drop(source);
+            for h in handles {
+                match h.join() {
+                    Ok(Ok(())) => {}
+                    Ok(Err(e)) => eprintln!("actor stopped with an error: {e}"),
+                    Err(_) => eprintln!("an actor thread panicked"),
+                }
+            }
+        }
+    }
+}
+
+/// A learner incarnation id: distinct across restarts of the same run.
+fn incarnation_id() -> u64 {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    t ^ (u64::from(std::process::id()) << 32)
+}
+
 /// Trains `cfg` in one process into `run_dir`, from scratch or from `resume`. Stops at
 /// `total_env_steps` or when `stop` is set (Ctrl-C), writing a checkpoint either way.
 pub fn train(
@@ -144,6 +281,18 @@ pub fn train(
     stop: &Arc<AtomicBool>,
     progress: bool,
 ) -> Result<RunSummary> {
+    train_with(cfg, run_dir, resume, stop, progress, &Transport::Local)
+}
+
+/// [`train`], with the chunks coming over `transport`.
+pub fn train_with(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    resume: Option<Checkpoint>,
+    stop: &Arc<AtomicBool>,
+    progress: bool,
+    transport: &Transport,
+) -> Result<RunSummary> {
     std::fs::create_dir_all(run_dir)
         .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
     let config_toml = cfg.to_toml()?;
@@ -151,6 +300,7 @@ pub fn train(
         .with_context(|| format!("cannot write {}/config.toml", run_dir.display()))?;
     let hash = cfg.hash();
     let env_cfg = Arc::new(cfg.env.clone());
+    let eval_env_cfg = Arc::new(cfg.eval_env()?);
     let layout = Env::new(Arc::clone(&env_cfg), cfg.seed, 0)?
         .layout()
         .clone();
@@ -200,37 +350,78 @@ pub fn train(
     let mut metrics = Metrics::open(run_dir)
         .with_context(|| format!("cannot open metrics in {}", run_dir.display()))?;
     let r = &cfg.rollout;
-    let (sink, mut source, mut board, weights) = transport::local(2 * r.actors);
-    board.publish(Arc::new(ppo.snapshot()?))?;
-
-    // Each resume draws fresh environment streams, so a resumed run does not replay episodes.
-    let env_seed = cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    let actor_stop = Arc::new(AtomicBool::new(false));
-    let mut handles: Vec<JoinHandle<Result<(), RolloutError>>> = Vec::new();
-    for k in 0..r.actors {
-        let env_cfg = Arc::clone(&env_cfg);
-        let mut sink = sink.clone();
-        let mut weights = weights.clone();
-        let stop = Arc::clone(&actor_stop);
-        let (n, steps, sync) = (r.num_envs as u64, r.steps_per_env, r.synchronous);
-        let seed = cfg.seed;
-        let incarnation = state.resumes;
-        let h = std::thread::Builder::new()
-            .name(format!("actor-{k}"))
-            .spawn(move || -> Result<(), RolloutError> {
-                let ku = k as u64;
-                let envs = VecEnv::with_streams(env_cfg, env_seed, ku * n..(ku + 1) * n, 1)
-                    .map_err(|e| RolloutError::Policy(e.to_string()))?;
-                let mut w = RolloutWorker::new(k as u32, incarnation, envs, seed ^ incarnation);
-                match w.run(steps, sync, &mut sink, &mut weights, &stop) {
-                    Err(RolloutError::Closed(_)) => Ok(()),
-                    other => other,
-                }
-            })
-            .context("cannot start an actor thread")?;
-        handles.push(h);
-    }
-    drop(sink);
+    let mut link = match transport {
+        Transport::Local => {
+            let (sink, source, mut board, weights) = transport::local(2 * r.actors);
+            board.publish(Arc::new(ppo.snapshot()?))?;
+            // Each resume draws fresh environment streams, so a resumed run does not replay
+            // episodes.
+            let env_seed = cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let actor_stop = Arc::new(AtomicBool::new(false));
+            let mut handles: Vec<JoinHandle<Result<(), RolloutError>>> = Vec::new();
+            for k in 0..r.actors {
+                let env_cfg = Arc::clone(&env_cfg);
+                let mut sink = sink.clone();
+                let mut weights = weights.clone();
+                let stop = Arc::clone(&actor_stop);
+                let (n, steps) = (r.num_envs as u64, r.steps_per_env);
+                // The bounded in-process channel is the backpressure of asynchronous actors.
+                let per_version = if r.synchronous { 1 } else { usize::MAX };
+                let seed = cfg.seed;
+                let incarnation = state.resumes;
+                let h = std::thread::Builder::new()
+                    .name(format!("actor-{k}"))
+                    .spawn(move || -> Result<(), RolloutError> {
+                        let ku = k as u64;
+                        let envs = VecEnv::with_streams(env_cfg, env_seed, ku * n..(ku + 1) * n, 1)
+                            .map_err(|e| RolloutError::Policy(e.to_string()))?;
+                        let mut w =
+                            RolloutWorker::new(k as u32, incarnation, envs, seed ^ incarnation);
+                        match w.run(steps, per_version, None, &mut sink, &mut weights, &stop) {
+                            Err(RolloutError::Closed(_)) => Ok(()),
+                            other => other,
+                        }
+                    })
+                    .context("cannot start an actor thread")?;
+                handles.push(h);
+            }
+            Link::Local {
+                source,
+                board,
+                handles,
+                actor_stop,
+            }
+        }
+        Transport::Zenoh(net_cfg) => {
+            let session = net_cfg
+                .open(Role::Learner)
+                .context("cannot open the learner's Zenoh session")?;
+            let info = RunInfo {
+                run: cfg.run_name.clone(),
+                env_toml: toml::to_string(&cfg.env).context("cannot encode [env]")?,
+                num_envs: r.num_envs,
+                steps_per_env: r.steps_per_env,
+                synchronous: r.synchronous,
+                max_policy_lag: r.max_policy_lag,
+                seed: cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                config_hash: hash.clone(),
+            };
+            let (source, mut board) = net::learner_link(&session, net_cfg, &info, incarnation_id())
+                .context("cannot set up the learner's Zenoh keys")?;
+            board.publish(Arc::new(ppo.snapshot()?))?;
+            let (connect, listen) = net_cfg.endpoints(Role::Learner);
+            eprintln!(
+                "learner on zenoh ({:?} mode, listen {listen:?}, connect {connect:?}), keys {}/{}/…",
+                net_cfg.mode, net_cfg.prefix, cfg.run_name
+            );
+            Link::Zenoh {
+                source: Box::new(source),
+                board: Box::new(board),
+                live: std::collections::BTreeSet::new(),
+                _session: session,
+            }
+        }
+    };
 
     let bar = progress.then(|| {
         let b = indicatif::ProgressBar::new(cfg.total_env_steps);
@@ -253,6 +444,7 @@ pub fn train(
         ..RunSummary::default()
     };
     let mut dropped = 0u64;
+    let mut by_actor: std::collections::BTreeMap<u32, u64> = std::collections::BTreeMap::new();
     let mut last_ckpt = state.update;
     let result: Result<()> = (|| {
         while state.env_steps < cfg.total_env_steps {
@@ -260,41 +452,67 @@ pub fn train(
                 summary.interrupted = true;
                 break;
             }
-            // One chunk from every actor, none older than max_policy_lag versions.
+            // A batch of `batch_steps` env steps from whichever actors deliver, none older
+            // than max_policy_lag versions (local mode: one chunk from every actor thread).
+            let target = cfg.batch_steps();
             let mut chunks: Vec<TrajectoryChunk> = Vec::with_capacity(r.actors);
             let mut lags = Vec::new();
-            while chunks.len() < r.actors {
+            let mut idle_since = Instant::now();
+            while chunks.iter().map(TrajectoryChunk::len).sum::<usize>() < target {
                 if stop.load(Ordering::Relaxed) {
                     break;
                 }
-                if let Some(i) = handles.iter().position(|h| h.is_finished()) {
-                    let why = match handles.swap_remove(i).join() {
-                        Ok(Ok(())) => "it returned early".to_owned(),
-                        Ok(Err(e)) => e.to_string(),
-                        Err(_) => "it panicked".to_owned(),
-                    };
-                    bail!("an actor thread stopped: {why}");
-                }
-                match source.recv(Duration::from_millis(100)) {
+                link.check(&mut chunks)?;
+                match link.source().recv(Duration::from_millis(100)) {
                     Ok(Some(c)) => {
+                        idle_since = Instant::now();
                         if let Err(e) = c.validate() {
                             dropped += 1;
+                            link.source().reject("invalid");
                             eprintln!("dropped a malformed chunk from actor {}: {e}", c.actor);
                             continue;
                         }
-                        let lag = ppo.version.saturating_sub(c.policy_version);
+                        if c.obs_dim != layout.dim || c.action_dim != layout.action_dim {
+                            dropped += 1;
+                            link.source().reject("shape");
+                            eprintln!(
+                                "dropped a chunk of actor {} with obs {} / action {} entries; \
+                                 this run has {} / {}",
+                                c.actor, c.obs_dim, c.action_dim, layout.dim, layout.action_dim
+                            );
+                            continue;
+                        }
+                        if c.policy_version > ppo.version {
+                            // Acted with a previous learner incarnation's newer weights.
+                            dropped += 1;
+                            link.source().reject("future");
+                            continue;
+                        }
+                        let lag = ppo.version - c.policy_version;
                         if lag > r.max_policy_lag {
                             dropped += 1;
+                            link.source().reject("stale");
                             continue;
                         }
                         lags.push(lag);
                         chunks.push(c);
                     }
-                    Ok(None) => {}
+                    Ok(None) => {
+                        if idle_since.elapsed() > Duration::from_secs(10) {
+                            idle_since = Instant::now();
+                            match link.actors() {
+                                Some(n) => eprintln!(
+                                    "waiting for trajectories ({n} actor(s) alive, update {})",
+                                    ppo.version
+                                ),
+                                None => eprintln!("waiting for the actor threads"),
+                            }
+                        }
+                    }
                     Err(TransportClosed(m)) => bail!("transport closed: {m}"),
                 }
             }
-            if chunks.len() < r.actors {
+            if chunks.iter().map(TrajectoryChunk::len).sum::<usize>() < target {
                 summary.interrupted = true;
                 break;
             }
@@ -305,7 +523,10 @@ pub fn train(
             let batch: u64 = chunks.iter().map(|c| c.len() as u64).sum();
             state.env_steps += batch;
             state.update = ppo.version;
-            board.publish(Arc::new(ppo.snapshot()?))?;
+            link.publish(ppo.snapshot()?)?;
+            for c in &chunks {
+                *by_actor.entry(c.actor).or_default() += 1;
+            }
             let eps: Vec<EpisodeStats> = chunks.iter().flat_map(|c| c.episodes.clone()).collect();
             state.episodes += eps.len() as u64;
             let elapsed = start.elapsed().as_secs_f64();
@@ -325,7 +546,27 @@ pub fn train(
                     dropped,
                 )
                 .context("cannot write metrics")?;
+                for (tag, v) in link.source().counters() {
+                    metrics
+                        .scalar(&tag, v, state.env_steps)
+                        .context("cannot write metrics")?;
+                }
+                if let Some(n) = link.actors() {
+                    metrics
+                        .scalar("charts/actors", n as f64, state.env_steps)
+                        .context("cannot write metrics")?;
+                }
             }
+            link.stats(
+                &serde_json::json!({
+                    "version": state.update,
+                    "env_steps": state.env_steps,
+                    "sps": sps,
+                    "episodes": state.episodes,
+                    "chunks_by_actor": by_actor,
+                })
+                .to_string(),
+            );
             if let Some(b) = &bar {
                 b.set_position(state.env_steps.min(cfg.total_env_steps));
                 let (ret, rmse) = summary
@@ -342,7 +583,7 @@ pub fn train(
             if ev.every_updates > 0 && ev.episodes > 0 && state.update % ev.every_updates == 0 {
                 let snap = ppo.snapshot()?;
                 let mut pol = ActingPolicy::from_snapshot(&snap)?;
-                let mut envs = VecEnv::new(Arc::clone(&env_cfg), ev.episodes, ev.seed, 1)?;
+                let mut envs = VecEnv::new(Arc::clone(&eval_env_cfg), ev.episodes, ev.seed, 1)?;
                 let e = evaluate(&mut pol, &mut envs)?;
                 metrics.scalar("eval/payload_rmse", e.mean_rmse, state.env_steps)?;
                 metrics.scalar("eval/payload_rmse_max", e.max_rmse, state.env_steps)?;
@@ -379,15 +620,7 @@ pub fn train(
     })();
 
     // Always: stop the actors, write the final checkpoint, the plot.
-    actor_stop.store(true, Ordering::Relaxed);
-    drop(source);
-    for h in handles {
-        match h.join() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => eprintln!("actor stopped with an error: {e}"),
-            Err(_) => eprintln!("an actor thread panicked"),
-        }
-    }
+    link.shutdown();
     if let Some(b) = &bar {
         b.finish();
     }

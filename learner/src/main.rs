@@ -1,5 +1,5 @@
 //! `roverfly-learner`: trains the RoVerFly policy. `--local` runs actors on threads in the
-//! same process; the distributed mode arrives with the Zenoh transport.
+//! same process; without it the learner serves actor processes over Zenoh.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -19,9 +19,21 @@ static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Cli {
-    /// Run learner and actors in this process (no Zenoh).
+    /// Run learner and actors in this process (no Zenoh). Without it, the learner waits for
+    /// `roverfly-actor` processes over Zenoh.
     #[arg(long)]
     local: bool,
+    /// Zenoh mode, `peer` or `client` (shorthand for `--set net.mode=...`).
+    #[arg(long)]
+    mode: Option<String>,
+    /// Zenoh endpoint to connect to, e.g. `tcp/10.0.0.1:7447` (repeatable; replaces
+    /// `net.connect`).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447` (repeatable; replaces
+    /// `net.listen`).
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
     /// Training configuration (TOML); the embedded configs/default.toml when absent.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -52,15 +64,22 @@ fn run(cli: Cli) -> Result<()> {
         println!("{}", dir.join("learning_curve.png").display());
         return Ok(());
     }
-    if !cli.local {
-        bail!(
-            "the distributed mode comes with the Zenoh transport; run with --local to train in \
-             one process"
-        );
-    }
     let mut sets = cli.set.clone();
     if let Some(s) = cli.seed {
         sets.push(format!("seed={s}"));
+    }
+    if let Some(m) = &cli.mode {
+        sets.push(format!("net.mode=\"{m}\""));
+    }
+    let list = |v: &[String]| {
+        let quoted: Vec<String> = v.iter().map(|e| format!("{e:?}")).collect();
+        format!("[{}]", quoted.join(","))
+    };
+    if !cli.connect.is_empty() {
+        sets.push(format!("net.connect={}", list(&cli.connect)));
+    }
+    if !cli.listen.is_empty() {
+        sets.push(format!("net.listen={}", list(&cli.listen)));
     }
     let (cfg, run_dir, resume) = match &cli.resume {
         Some(dir) => {
@@ -114,7 +133,12 @@ fn run(cli: Cli) -> Result<()> {
         cfg.ppo.minibatch_size
     );
     let progress = !cli.quiet && cfg.log.progress_bar;
-    let s = local::train(&cfg, &run_dir, resume, &stop, progress)?;
+    let transport = if cli.local {
+        local::Transport::Local
+    } else {
+        local::Transport::Zenoh(cfg.net.clone())
+    };
+    let s = local::train_with(&cfg, &run_dir, resume, &stop, progress, &transport)?;
     let last = |v: &[(u64, f64)]| v.last().map_or(f64::NAN, |p| p.1);
     let first = |v: &[(u64, f64)]| v.first().map_or(f64::NAN, |p| p.1);
     println!(

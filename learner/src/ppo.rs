@@ -82,6 +82,10 @@ pub struct PpoConfig {
     pub adam: AdamConfig,
     /// Gradient computation.
     pub backend: Backend,
+    /// Threads the fused backend splits each minibatch over. Two fill a 2-core machine while
+    /// synchronous actors wait for the update; with asynchronous actors or actor processes
+    /// on the same cores, 1 may be faster (BENCHMARKS.md).
+    pub threads: usize,
 }
 
 impl Default for PpoConfig {
@@ -104,6 +108,7 @@ impl Default for PpoConfig {
             value_clip: None,
             adam: AdamConfig::default(),
             backend: Backend::Fused,
+            threads: 2,
         }
     }
 }
@@ -132,6 +137,9 @@ impl PpoConfig {
         pos("ppo.clip", self.clip)?;
         if !(1..=1000).contains(&self.epochs) {
             return Err(E::invalid("ppo.epochs", self.epochs, "1..=1000"));
+        }
+        if !(1..=64).contains(&self.threads) {
+            return Err(E::invalid("ppo.threads", self.threads, "1..=64"));
         }
         if self.minibatch_size == 0 {
             return Err(E::invalid("ppo.minibatch_size", 0, ">= 1"));

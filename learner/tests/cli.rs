@@ -206,9 +206,10 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
         assert!(!o.status.success(), "{set}");
         assert!(text(&o).contains(needle), "{set}: {}", text(&o));
     }
-    let o = run(&["--config", cfg]);
+    // The distributed mode refuses a malformed endpoint before it opens anything.
+    let o = run(&["--config", cfg, "--runs-dir", runs, "--connect", "7447"]);
     assert!(!o.status.success());
-    assert!(text(&o).contains("--local"), "{}", text(&o));
+    assert!(text(&o).contains("net.connect"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&tmp);
 }
 

@@ -362,3 +362,53 @@ fn fused_gradients_equal_candle_autograd() {
         }
     }
 }
+
+/// Splitting a minibatch over threads gives the single-thread gradients (up to float summation
+/// order) and is itself reproducible.
+#[test]
+fn threaded_fused_gradients_equal_single_thread() {
+    use roverfly_learner::fused::FusedNet;
+    let layout = ObsLayout::new(2, 3, 4);
+    let cfg = tiny_cfg();
+    let (_, vars) = ActorCritic::init(&cfg, &layout, 7).expect("init");
+    let params: Vec<Vec<f32>> = vars
+        .iter()
+        .map(|(_, v)| v.flatten_all().and_then(|t| t.to_vec1()).expect("p"))
+        .collect();
+    let b = 401; // three uneven blocks at 3 threads
+    let (x, a) = batch(&layout, b, 77);
+    let old: Vec<f32> = (0..b).map(|i| -3.0 + 0.01 * i as f32).collect();
+    let adv: Vec<f32> = (0..b).map(|i| (i as f32 * 1.3).sin()).collect();
+    let ret: Vec<f32> = (0..b).map(|i| (i as f32 * 0.7).cos()).collect();
+    let oldv: Vec<f32> = (0..b).map(|i| (i as f32 * 0.3).sin()).collect();
+    let fused = FusedNet::new(&cfg, &layout);
+    let run = |threads: usize| {
+        let ppo = PpoConfig {
+            threads,
+            ent_coef: 0.01,
+            value_clip: Some(0.2),
+            ..PpoConfig::default()
+        };
+        fused.loss_and_grads(&params, &x, &a, &old, &adv, &ret, &oldv, 0.2, &ppo)
+    };
+    let (g1, s1) = run(1);
+    let (g3, s3) = run(3);
+    assert_eq!(run(3).0, g3, "3 threads twice");
+    assert!((s1.policy - s3.policy).abs() < 1e-9);
+    assert!((s1.value - s3.value).abs() < 1e-9);
+    assert!((s1.approx_kl - s3.approx_kl).abs() < 1e-9);
+    assert!((s1.clipfrac - s3.clipfrac).abs() < 1e-9);
+    assert_eq!(s1.entropy, s3.entropy);
+    let mut differs = false;
+    for (p1, p3) in g1.iter().zip(&g3) {
+        for (u, v) in p1.iter().zip(p3) {
+            assert!((u - v).abs() <= 1e-6 + 1e-5 * u.abs(), "{u} vs {v}");
+            differs |= u != v;
+        }
+    }
+    // The split really happened: summation order moved at least one float.
+    assert!(
+        differs,
+        "3 threads gave bit-identical gradients: was the batch split at all?"
+    );
+}

@@ -1,0 +1,336 @@
+//! The distributed mode with real processes: a `zenohd` router, a learner and actors in client
+//! mode on loopback (and peer mode without a router). Each test has its own ports, key prefix
+//! and run folder; every wait has a deadline.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use roverfly_tests::{
+    bin, chunks_by_actor, free_port, last_metric, router, scratch, unique_prefix, Observer, Proc,
+};
+use zenoh::Wait as _;
+
+/// A small, fast run: a tiny network, short chunks, asynchronous actors.
+fn write_config(dir: &Path, run: &str, actors: usize) -> std::path::PathBuf {
+    let text = format!(
+        r#"
+run_name = "{run}"
+seed = 11
+total_env_steps = 100_000_000
+
+[rollout]
+num_envs = 8
+actors = {actors}
+steps_per_env = 32
+max_policy_lag = 2
+synchronous = false
+
+[ppo]
+lr = 1e-3
+epochs = 2
+minibatch_size = 256
+threads = 1
+
+[policy]
+history_encoder = [16]
+preview_encoder = [8]
+actor_hidden = [32, 32]
+critic_hidden = [32, 32]
+
+[checkpoint]
+every_updates = 5
+keep = 2
+
+[eval]
+every_updates = 0
+
+[log]
+progress_bar = false
+
+[env]
+profile = "paper"
+episode_steps = 150
+
+[env.task]
+kind = "hover"
+"#
+    );
+    let p = dir.join(format!("{run}.toml"));
+    std::fs::write(&p, text).expect("write config");
+    p
+}
+
+fn learner_args(config: &Path, runs: &Path, prefix: &str, net: &[String]) -> Vec<String> {
+    let mut a = vec![
+        "--config".to_owned(),
+        config.display().to_string(),
+        "--runs-dir".to_owned(),
+        runs.display().to_string(),
+        "--quiet".to_owned(),
+        "--set".to_owned(),
+        format!("net.prefix=\"{prefix}\""),
+    ];
+    a.extend_from_slice(net);
+    a
+}
+
+fn actor_args(run: &str, id: u32, prefix: &str, net: &[String]) -> Vec<String> {
+    let mut a = vec![
+        "run".to_owned(),
+        "--run".to_owned(),
+        run.to_owned(),
+        "--id".to_owned(),
+        id.to_string(),
+        "--report-every".to_owned(),
+        "0.5".to_owned(),
+        "--wait".to_owned(),
+        "60".to_owned(),
+        "--set".to_owned(),
+        format!("net.prefix=\"{prefix}\""),
+    ];
+    a.extend_from_slice(net);
+    a
+}
+
+/// The newest policy version an actor reported.
+fn actor_version(p: &Proc) -> Option<u64> {
+    p.output()
+        .lines()
+        .rev()
+        .find_map(|l| l.split("policy v").nth(1))
+        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|d| d.parse().ok())
+}
+
+fn wait_actor_version(p: &Proc, at_least: u64, timeout: Duration) -> u64 {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(v) = actor_version(p).filter(|&v| v >= at_least) {
+            return v;
+        }
+        if Instant::now() > deadline {
+            panic!(
+                "{} never reported policy v{at_least} or later:\n{}",
+                p.name,
+                p.output()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+const T: Duration = Duration::from_secs(60);
+
+/// Learner + router + two actors; an actor killed mid-run; a late actor; garbage on the
+/// trajectory keys; the learner killed and resumed from its checkpoint while actors run.
+#[test]
+fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
+    let dir = scratch("router");
+    let port = free_port();
+    let prefix = unique_prefix("router");
+    let run = "e2e";
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let net = vec![
+        "--mode".to_owned(),
+        "client".to_owned(),
+        "--connect".to_owned(),
+        ep.clone(),
+    ];
+    let _router = router(&dir, port);
+    let config = write_config(&dir, run, 2);
+    let runs = dir.join("runs");
+    let (learner_bin, actor_bin) = (bin("roverfly-learner"), bin("roverfly-actor"));
+
+    // Actors first: start order does not matter.
+    let a0 = Proc::start(
+        "actor0",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 0, &prefix, &net),
+    );
+    let mut a1 = Proc::start(
+        "actor1",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 1, &prefix, &net),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let mut big = vec![
+        "--set".to_owned(),
+        "net.max_message_bytes=4000000".to_owned(),
+    ];
+    big.extend_from_slice(&net);
+    let mut learner = Proc::start(
+        "learner",
+        &dir,
+        &learner_bin,
+        &learner_args(&config, &runs, &prefix, &big),
+    );
+    let mut obs = Observer::new(&ep, true, &prefix, run);
+
+    // Versions advance and both actors contribute.
+    let (v, rec) = obs.wait_until("both actors contribute", T, |v, rec| {
+        let by = chunks_by_actor(rec);
+        v >= 5 && by.len() == 2 && by.iter().all(|&(_, n)| n > 0)
+    });
+    eprintln!("v{v}: {rec}");
+    // Actors receive each new version.
+    wait_actor_version(&a0, v, T);
+    wait_actor_version(&a1, v, T);
+
+    // Kill an actor: the learner notices, training continues on the other.
+    a1.kill();
+    learner.wait_for("actor 1 (incarnation", 0, T);
+    let (v_kill, _) = obs.wait_until("versions after the kill", T, |_, _| true);
+    let (v_after, _) = obs.wait_until("training continues", T, |v, _| v >= v_kill + 5);
+    assert!(v_after >= v_kill + 5);
+
+    // A late actor has the current weights at once.
+    let (v_now, _) = obs.wait_until("a version", T, |_, _| true);
+    let mut a2 = Proc::start(
+        "actor2",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 2, &prefix, &net),
+    );
+    let line = a2.wait_for("in hand", 0, T);
+    let first: u64 = line
+        .split("policy v")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|d| d.parse().ok())
+        .expect("version in the line");
+    assert!(
+        first >= v_now,
+        "late actor started at v{first}, learner was at v{v_now}: {line}"
+    );
+    let ms: f64 = line
+        .split("in hand ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|d| d.parse().ok())
+        .expect("ms in the line");
+    assert!(ms < 5000.0, "{line}");
+    obs.wait_until("the late actor contributes", T, |_, rec| {
+        chunks_by_actor(rec).iter().any(|&(a, n)| a == 2 && n > 0)
+    });
+
+    // Garbage, truncated and oversized messages on the trajectory keys are refused and
+    // counted; training goes on.
+    let k = obs.keys.traj(999);
+    let mut valid_header = b"RVFT".to_vec();
+    valid_header.extend_from_slice(&1u16.to_le_bytes());
+    for payload in [
+        b"definitely not a chunk".to_vec(),
+        vec![0u8; 3],
+        valid_header.clone(),
+        [valid_header.clone(), vec![0xff; 64]].concat(),
+        vec![7u8; 5_000_000],
+    ] {
+        obs.session
+            .put(k.clone(), payload)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .expect("publish garbage");
+    }
+    let (v_g, _) = obs.wait_until("a version", T, |_, _| true);
+    obs.wait_until("training after garbage", T, |v, _| v >= v_g + 3);
+    let run_dir = runs.join(run);
+    let deadline = Instant::now() + T;
+    loop {
+        let r = last_metric(&run_dir, "wire/rejected").unwrap_or(0.0);
+        let o = last_metric(&run_dir, "wire/rejected_oversized").unwrap_or(0.0);
+        let u = last_metric(&run_dir, "wire/rejected_undecodable").unwrap_or(0.0);
+        let t = last_metric(&run_dir, "wire/rejected_truncated").unwrap_or(0.0);
+        let m = last_metric(&run_dir, "wire/rejected_bad_magic").unwrap_or(0.0);
+        if r >= 5.0 && o >= 1.0 && u >= 2.0 && t >= 1.0 && m >= 1.0 {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "rejections not counted: total {r}, oversized {o}, undecodable {u}, truncated {t}, \
+             magic {m}\n{}",
+            learner.output()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(learner
+        .output()
+        .contains("refused a 5000000-byte trajectory message"));
+
+    // Crash the learner; resume it from its checkpoint; the running actors follow.
+    let v_old = obs.version().expect("a version");
+    learner.kill();
+    let ckpt = std::fs::read_to_string(run_dir.join("checkpoints/latest")).expect("latest");
+    let v_ckpt: u64 = ckpt
+        .trim()
+        .trim_start_matches("update-")
+        .parse()
+        .expect("checkpoint name");
+    eprintln!("learner killed at v{v_old}; latest checkpoint {ckpt}");
+    let mut resume = vec![
+        "--resume".to_owned(),
+        run_dir.display().to_string(),
+        "--quiet".to_owned(),
+        "--set".to_owned(),
+        format!("net.prefix=\"{prefix}\""),
+    ];
+    resume.extend_from_slice(&net);
+    let mut learner2 = Proc::start("learner-resumed", &dir, &learner_bin, &resume);
+    let mut obs2 = Observer::new(&ep, true, &prefix, run);
+    let (v_res, _) = obs2.wait_until("the resumed learner trains", T, |_, _| true);
+    assert!(v_res > v_ckpt, "resumed at v{v_res}, checkpoint v{v_ckpt}");
+    // Past anything the killed learner published, so the actors' versions prove they follow
+    // the new learner.
+    let (v_res2, _) = obs2.wait_until("the resumed learner advances", T, |v, _| v >= v_old + 5);
+    wait_actor_version(&a0, v_res2, T);
+    wait_actor_version(&a2, v_res2, T);
+    learner2.signal("INT");
+    assert!(
+        learner2.wait_exit(T),
+        "learner did not stop cleanly:\n{}",
+        learner2.output()
+    );
+    let out = learner2.output();
+    assert!(out.contains("stopped at update"), "{out}");
+}
+
+/// Peer mode, no router: the learner listens, two actors connect; both contribute.
+#[test]
+fn peer_mode_learner_and_two_actors() {
+    let dir = scratch("peer");
+    let port = free_port();
+    let prefix = unique_prefix("peer");
+    let run = "peer";
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let config = write_config(&dir, run, 2);
+    let runs = dir.join("runs");
+    let learner_net = vec!["--listen".to_owned(), ep.clone()];
+    let actor_net = vec!["--connect".to_owned(), ep.clone()];
+    let _learner = Proc::start(
+        "learner",
+        &dir,
+        &bin("roverfly-learner"),
+        &learner_args(&config, &runs, &prefix, &learner_net),
+    );
+    let actor_bin = bin("roverfly-actor");
+    let a0 = Proc::start(
+        "actor0",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 0, &prefix, &actor_net),
+    );
+    let a1 = Proc::start(
+        "actor1",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 1, &prefix, &actor_net),
+    );
+    let mut obs = Observer::new(&ep, false, &prefix, run);
+    let (v, _) = obs.wait_until("both peers contribute", T, |v, rec| {
+        let by = chunks_by_actor(rec);
+        v >= 5 && by.len() == 2 && by.iter().all(|&(_, n)| n > 0)
+    });
+    wait_actor_version(&a0, v, T);
+    wait_actor_version(&a1, v, T);
+}
