@@ -248,3 +248,14 @@ fn asynchronous_actors_train_with_bounded_policy_lag() {
     );
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// The deployment's configs are valid training configs.
+#[test]
+fn deploy_configs_parse() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let cfg =
+        roverfly_learner::config::TrainConfig::from_file(&root.join("deploy/learner.toml"), &[])
+            .expect("deploy/learner.toml");
+    assert_eq!(cfg.run_name, "cluster");
+    assert_eq!(cfg.net.mode, roverfly_common::net::Mode::Client);
+}

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Starts a router and a learner on LEARNER_HOST and N actors spread over ACTOR_HOSTS, over ssh,
+# with the binaries already installed in BIN_DIR on every host (see deploy/README.md).
+#   deploy/launch.sh LEARNER_HOST "hostA hostB" 4
+# Logs go to ~/roverfly-logs on each host; `deploy/launch.sh stop ...` stops everything.
+set -euo pipefail
+ACTION=start
+if [ "${1:-}" = stop ]; then ACTION=stop; shift; fi
+LEARNER_HOST=${1:?learner host}
+read -r -a ACTOR_HOSTS <<< "${2:?actor hosts}"
+N=${3:-${#ACTOR_HOSTS[@]}}
+BIN_DIR=${BIN_DIR:-/usr/local/bin}
+PORT=${PORT:-7447}
+RUN_DIR=${RUN_DIR:-roverfly-runs}
+ROUTER="tcp/$LEARNER_HOST:$PORT"
+
+if [ "$ACTION" = stop ]; then
+  for h in "${ACTOR_HOSTS[@]}"; do ssh "$h" "pkill -INT -f 'roverfly-actor run' || true"; done
+  ssh "$LEARNER_HOST" "pkill -INT -f roverfly-learner || true; sleep 5; pkill -f zenohd || true"
+  exit 0
+fi
+
+scp deploy/zenohd.json5 deploy/learner.toml "$LEARNER_HOST:"
+ssh "$LEARNER_HOST" "mkdir -p roverfly-logs && nohup $BIN_DIR/zenohd -c zenohd.json5 > roverfly-logs/zenohd.log 2>&1 &"
+ssh "$LEARNER_HOST" "if [ -e $RUN_DIR/cluster/checkpoints/latest ]; then R='--resume $RUN_DIR/cluster'; else R='--config learner.toml --runs-dir $RUN_DIR'; fi; \
+  nohup $BIN_DIR/roverfly-learner \$R --connect $ROUTER --quiet > roverfly-logs/learner.log 2>&1 &"
+for ((k = 0; k < N; k++)); do
+  h=${ACTOR_HOSTS[$((k % ${#ACTOR_HOSTS[@]}))]}
+  scp -q deploy/actor.toml "$h:"
+  ssh "$h" "mkdir -p roverfly-logs && nohup $BIN_DIR/roverfly-actor run --run cluster --id $k \
+    --config actor.toml --connect $ROUTER > roverfly-logs/actor$k.log 2>&1 &"
+  echo "actor $k on $h"
+done
+echo "learner and router on $LEARNER_HOST ($ROUTER); follow it with: ssh $LEARNER_HOST tail -f roverfly-logs/learner.log"

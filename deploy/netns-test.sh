@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# A learner, a zenohd router and two actors as separate "hosts": four Linux network namespaces
+# joined by a bridge that lives in a fifth namespace, so all traffic stays inside them (the
+# root namespace has no route to 10.77.0.0/24). Checks that training progresses across them:
+# both actors join, the learner's policy versions advance, and the actors act with them.
+# Needs root (CAP_NET_ADMIN) and iproute2. Usage: deploy/netns-test.sh [SECONDS]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SECS=${1:-20}
+BIN=target/release
+ZENOHD=${ZENOHD:-target/tools/bin/zenohd}
+TAG=rv$$
+WORK=target/netns-test
+rm -rf "$WORK" && mkdir -p "$WORK"
+HOSTS=(router learner actor0 actor1)
+
+cleanup() {
+  for h in "${HOSTS[@]}"; do ip netns pids "$TAG-$h" 2>/dev/null | xargs -r kill -9 2>/dev/null || true; done
+  for h in "${HOSTS[@]}" sw; do ip netns del "$TAG-$h" 2>/dev/null || true; done
+}
+trap cleanup EXIT
+
+ip netns add "$TAG-sw"
+ip -n "$TAG-sw" link add br0 type bridge
+ip -n "$TAG-sw" link set br0 up
+i=1
+for h in "${HOSTS[@]}"; do
+  ip netns add "$TAG-$h"
+  ip link add "v$TAG$i" type veth peer name eth0 netns "$TAG-$h"
+  ip link set "v$TAG$i" netns "$TAG-sw"
+  ip -n "$TAG-sw" link set "v$TAG$i" master br0 up
+  ip -n "$TAG-$h" addr add "10.77.0.$i/24" dev eth0
+  ip -n "$TAG-$h" link set eth0 up
+  ip -n "$TAG-$h" link set lo up
+  i=$((i + 1))
+done
+ROUTER=tcp/10.77.0.1:7447
+# Isolation: the root namespace holds no address or link of the test network.
+if ip -o addr | grep -q '10\.77\.0\.' || ip -o link | grep -q "v$TAG"; then
+  echo "FAIL: the test network leaks into the root namespace"; exit 1
+fi
+
+cat > "$WORK/run.toml" <<TOML
+run_name = "netns"
+seed = 5
+total_env_steps = 100_000_000
+[rollout]
+num_envs = 8
+actors = 2
+steps_per_env = 32
+synchronous = false
+max_policy_lag = 2
+[ppo]
+epochs = 2
+minibatch_size = 256
+threads = 1
+[policy]
+history_encoder = [16]
+preview_encoder = [8]
+actor_hidden = [32, 32]
+critic_hidden = [32, 32]
+[eval]
+every_updates = 0
+[checkpoint]
+every_updates = 20
+[env]
+profile = "paper"
+episode_steps = 150
+[env.task]
+kind = "hover"
+TOML
+
+ip netns exec "$TAG-router" "$ZENOHD" -l "$ROUTER" --no-multicast-scouting > "$WORK/router.log" 2>&1 &
+NET=(--mode client --connect "$ROUTER")
+ip netns exec "$TAG-learner" "$BIN/roverfly-learner" --config "$WORK/run.toml" --runs-dir "$WORK/runs" \
+  --quiet "${NET[@]}" > "$WORK/learner.log" 2>&1 &
+for a in 0 1; do
+  ip netns exec "$TAG-actor$a" "$BIN/roverfly-actor" run --run netns --id $a --report-every 1 "${NET[@]}" \
+    > "$WORK/actor$a.log" 2>&1 &
+done
+sleep "$SECS"
+
+updates=$(grep -c ',charts/SPS,' "$WORK/runs/netns/metrics.csv" 2>/dev/null || echo 0)
+fail=0
+for a in 0 1; do
+  grep -q "actor $a joined" "$WORK/learner.log" || { echo "FAIL: the learner never saw actor $a"; fail=1; }
+  v=$(grep -o 'policy v[0-9]*' "$WORK/actor$a.log" | tail -1 | tr -dc 0-9)
+  echo "actor $a: acting with policy v${v:-none}"
+  [ "${v:-0}" -ge 5 ] || { echo "FAIL: actor $a did not receive new weights"; fail=1; }
+done
+echo "learner: $updates updates in ${SECS}s across namespaces"
+[ "$updates" -ge 10 ] || { echo "FAIL: training did not progress"; fail=1; }
+if [ $fail -ne 0 ]; then
+  for f in "$WORK"/*.log; do echo "== $f"; tail -n 20 "$f"; done
+  exit 1
+fi
+echo "netns test passed"
