@@ -12,6 +12,11 @@ use zenoh::Wait as _;
 
 /// A small, fast run: a tiny network, short chunks, asynchronous actors.
 fn write_config(dir: &Path, run: &str, actors: usize) -> std::path::PathBuf {
+    write_config_with(dir, run, actors, "[32, 32]")
+}
+
+/// The same with trunk sizes `hidden` (e.g. `[640, 640]` makes 4.4 MB snapshots).
+fn write_config_with(dir: &Path, run: &str, actors: usize, hidden: &str) -> std::path::PathBuf {
     let text = format!(
         r#"
 run_name = "{run}"
@@ -34,8 +39,8 @@ threads = 1
 [policy]
 history_encoder = [16]
 preview_encoder = [8]
-actor_hidden = [32, 32]
-critic_hidden = [32, 32]
+actor_hidden = {hidden}
+critic_hidden = {hidden}
 
 [checkpoint]
 every_updates = 5
@@ -333,4 +338,59 @@ fn peer_mode_learner_and_two_actors() {
     });
     wait_actor_version(&a0, v, T);
     wait_actor_version(&a1, v, T);
+}
+
+/// Multi-megabyte weights and a subscriber that stops reading: an actor frozen (SIGSTOP) past
+/// Zenoh's `wait_before_close` neither stalls the learner for good nor ends up behind; once it
+/// runs again it holds the newest weights.
+#[test]
+fn frozen_actor_with_large_weights_catches_up() {
+    let dir = scratch("frozen");
+    let port = free_port();
+    let prefix = unique_prefix("frozen");
+    let run = "frozen";
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let config = write_config_with(&dir, run, 1, "[640, 640]");
+    let runs = dir.join("runs");
+    let _learner = Proc::start(
+        "learner",
+        &dir,
+        &bin("roverfly-learner"),
+        &learner_args(
+            &config,
+            &runs,
+            &prefix,
+            &["--listen".to_owned(), ep.clone()],
+        ),
+    );
+    let actor_bin = bin("roverfly-actor");
+    let net = vec!["--connect".to_owned(), ep.clone()];
+    let a0 = Proc::start(
+        "actor0",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 0, &prefix, &net),
+    );
+    let a1 = Proc::start(
+        "actor1",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 1, &prefix, &net),
+    );
+    let mut obs = Observer::new(&ep, false, &prefix, run);
+    let (v, _) = obs.wait_until("training with 4 MB weights", T, |v, _| v >= 3);
+    wait_actor_version(&a1, v, T);
+    a1.signal("STOP");
+    let (v_stop, _) = obs.wait_until("a version", T, |_, _| true);
+    std::thread::sleep(Duration::from_secs(7));
+    let (v_during, _) = obs.wait_until("the learner goes on", T, |_, _| true);
+    a1.signal("CONT");
+    assert!(
+        v_during >= v_stop + 3,
+        "the learner stalled behind the frozen actor: v{v_stop} → v{v_during}"
+    );
+    // Both actors end up with the newest weights.
+    let (v_now, _) = obs.wait_until("a version", T, |_, _| true);
+    wait_actor_version(&a1, v_now, T);
+    wait_actor_version(&a0, v_now, T);
 }
