@@ -363,3 +363,70 @@ mod tests {
         assert!(bad.restore().is_none());
     }
 }
+
+/// How the best policy so far was judged: fewer failed evaluation episodes first, then the
+/// lower mean payload RMSE.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BestEval {
+    /// Policy version.
+    pub version: u64,
+    /// Env steps trained on.
+    pub env_steps: u64,
+    /// Evaluation episodes.
+    pub episodes: usize,
+    /// Of which failed (terminated early).
+    pub failures: usize,
+    /// Mean payload RMSE, m.
+    pub mean_rmse: f64,
+    /// Largest episode RMSE, m.
+    pub max_rmse: f64,
+    /// Evaluation seed.
+    pub seed: u64,
+}
+
+impl BestEval {
+    /// Whether `self` beats `other`.
+    pub fn beats(&self, other: &BestEval) -> bool {
+        (self.failures, self.mean_rmse) < (other.failures, other.mean_rmse)
+    }
+}
+
+/// The record of `checkpoints/best/`, if there is one.
+pub fn read_best(run_dir: &Path) -> Option<BestEval> {
+    let text = fs::read(dir(run_dir).join("best").join("eval.json")).ok()?;
+    serde_json::from_slice(&text).ok()
+}
+
+/// Replaces `checkpoints/best/` (policy snapshot and `eval.json`) atomically.
+pub fn write_best(
+    run_dir: &Path,
+    snapshot: &PolicySnapshot,
+    eval: &BestEval,
+) -> Result<PathBuf, CheckpointError> {
+    let root = dir(run_dir);
+    fs::create_dir_all(&root).map_err(io(&root))?;
+    let tmp = root.join("best.tmp");
+    let fin = root.join("best");
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let policy = snapshot
+        .to_bytes()
+        .map_err(|e| corrupt(&tmp, e.to_string()))?;
+    write_synced(&tmp.join("policy.safetensors"), &policy)?;
+    let json = serde_json::to_vec_pretty(eval).map_err(|e| corrupt(&tmp, e.to_string()))?;
+    write_synced(&tmp.join("eval.json"), &json)?;
+    let old = root.join("best.old");
+    if old.exists() {
+        fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    if fin.exists() {
+        fs::rename(&fin, &old).map_err(io(&fin))?;
+    }
+    fs::rename(&tmp, &fin).map_err(io(&fin))?;
+    if old.exists() {
+        fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(fin)
+}

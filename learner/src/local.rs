@@ -446,6 +446,7 @@ pub fn train_with(
     let mut dropped = 0u64;
     let mut by_actor: std::collections::BTreeMap<u32, u64> = std::collections::BTreeMap::new();
     let mut last_ckpt = state.update;
+    let mut best = checkpoint::read_best(run_dir);
     let result: Result<()> = (|| {
         while state.env_steps < cfg.total_env_steps {
             if stop.load(Ordering::Relaxed) {
@@ -602,6 +603,19 @@ pub fn train_with(
                 summary
                     .evals
                     .push((state.env_steps, e.mean_rmse, e.failures, e.episodes));
+                let this = checkpoint::BestEval {
+                    version: state.update,
+                    env_steps: state.env_steps,
+                    episodes: e.episodes,
+                    failures: e.failures,
+                    mean_rmse: e.mean_rmse,
+                    max_rmse: e.max_rmse,
+                    seed: ev.seed,
+                };
+                if best.as_ref().is_none_or(|b| this.beats(b)) {
+                    checkpoint::write_best(run_dir, &snap, &this)?;
+                    best = Some(this);
+                }
             }
             if state.update - last_ckpt >= cfg.checkpoint.every_updates {
                 state.wall_seconds = wall0 + start.elapsed().as_secs_f64();

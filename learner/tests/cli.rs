@@ -117,6 +117,18 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     assert!(check_event_file(&events[0]) > 100);
     let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
     assert_eq!(latest.trim(), "update-00000040");
+    // The best-evaluated policy so far, with its evaluation.
+    let best: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.join("checkpoints/best/eval.json")).expect("best/eval.json"),
+    )
+    .expect("eval.json parses");
+    let v = best["version"].as_u64().expect("version");
+    assert!(v >= 1 && v <= 40, "{best}");
+    let snap = roverfly_common::policy::PolicySnapshot::from_bytes(
+        &std::fs::read(dir.join("checkpoints/best/policy.safetensors")).expect("best policy"),
+    )
+    .expect("best policy parses");
+    assert_eq!(snap.version, v);
 
     // The same run name again is refused rather than overwritten.
     let o = run(&["--local", "--config", cfg, "--runs-dir", runs, "--quiet"]);
