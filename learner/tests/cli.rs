@@ -123,7 +123,7 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     )
     .expect("eval.json parses");
     let v = best["version"].as_u64().expect("version");
-    assert!(v >= 1 && v <= 40, "{best}");
+    assert!((1..=40).contains(&v), "{best}");
     let snap = roverfly_common::policy::PolicySnapshot::from_bytes(
         &std::fs::read(dir.join("checkpoints/best/policy.safetensors")).expect("best policy"),
     )
