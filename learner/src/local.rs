@@ -163,6 +163,8 @@ enum Link {
         source: Box<ZenohChunkSource>,
         board: Box<ZenohWeightSink>,
         live: std::collections::BTreeSet<(u32, u64)>,
+        seen: std::collections::BTreeSet<u32>,
+        seen_incarnations: std::collections::BTreeSet<(u32, u64)>,
         _session: zenoh::Session,
     },
 }
@@ -198,15 +200,32 @@ impl Link {
                     bail!("an actor thread stopped: {why}");
                 }
             }
-            Link::Zenoh { source, live, .. } => {
+            Link::Zenoh {
+                source,
+                live,
+                seen,
+                seen_incarnations,
+                ..
+            } => {
                 for e in source.take_events() {
                     match e {
                         ActorEvent::Joined { actor, incarnation } => {
-                            if live.iter().any(|&(a, _)| a == actor) {
-                                eprintln!("actor {actor} restarted (incarnation {incarnation})");
-                            } else {
-                                eprintln!("actor {actor} joined (incarnation {incarnation})");
+                            if live.contains(&(actor, incarnation)) {
+                                continue;
                             }
+                            if seen.insert(actor) {
+                                eprintln!("actor {actor} joined (incarnation {incarnation})");
+                            } else {
+                                eprintln!(
+                                    "actor {actor} rejoined (incarnation {incarnation}{})",
+                                    if seen_incarnations.contains(&(actor, incarnation)) {
+                                        ", the same process after a link loss"
+                                    } else {
+                                        ", a restarted process"
+                                    }
+                                );
+                            }
+                            seen_incarnations.insert((actor, incarnation));
                             live.insert((actor, incarnation));
                         }
                         ActorEvent::Lost { actor, incarnation } => {
@@ -418,6 +437,8 @@ pub fn train_with(
                 source: Box::new(source),
                 board: Box::new(board),
                 live: std::collections::BTreeSet::new(),
+                seen: std::collections::BTreeSet::new(),
+                seen_incarnations: std::collections::BTreeSet::new(),
                 _session: session,
             }
         }

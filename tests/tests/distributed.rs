@@ -189,6 +189,18 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     let (v_kill, _) = obs.wait_until("versions after the kill", T, |_, _| true);
     let (v_after, _) = obs.wait_until("training continues", T, |v, _| v >= v_kill + 5);
     assert!(v_after >= v_kill + 5);
+    // The same actor id started again is a new incarnation.
+    let skip = learner.output().len();
+    let a1b = Proc::start(
+        "actor1-again",
+        &dir,
+        &actor_bin,
+        &actor_args(run, 1, &prefix, &net),
+    );
+    learner.wait_for("actor 1 rejoined", skip, T);
+    let line = learner.wait_for("actor 1 rejoined", skip, T);
+    assert!(line.contains("a restarted process"), "{line}");
+    wait_actor_version(&a1b, v_after, T);
 
     // A late actor has the current weights at once.
     let (v_now, _) = obs.wait_until("a version", T, |_, _| true);
