@@ -47,16 +47,8 @@ enum Cmd {
         /// `[net]` settings (TOML file with a `[net]` table, as in the learner's config).
         #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
-        /// Zenoh mode, `peer` or `client`.
-        #[arg(long)]
-        mode: Option<String>,
-        /// Zenoh endpoint to connect to (repeatable; default in peer mode: the learner's
-        /// default `tcp/127.0.0.1:7447`).
-        #[arg(long, value_name = "ENDPOINT")]
-        connect: Vec<String>,
-        /// Zenoh endpoint to listen on (repeatable).
-        #[arg(long, value_name = "ENDPOINT")]
-        listen: Vec<String>,
+        #[command(flatten)]
+        net: roverfly_actor::cli::NetArgs,
         /// Override a `[net]` key, e.g. `--set net.lease_ms=2000` (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
@@ -99,14 +91,8 @@ fn main() -> ExitCode {
     }
 }
 
-/// The `[net]` table of `file` (if any) with the command-line changes on top.
-fn net_config(
-    file: Option<&PathBuf>,
-    mode: Option<&str>,
-    connect: &[String],
-    listen: &[String],
-    sets: &[String],
-) -> anyhow::Result<NetConfig> {
+/// The `[net]` table of `file` (if any) with the `net.*` overrides on top.
+fn net_config(file: Option<&PathBuf>, sets: &[String]) -> anyhow::Result<NetConfig> {
     let mut table = match file {
         Some(p) => {
             let text = std::fs::read_to_string(p)
@@ -128,17 +114,6 @@ fn net_config(
         })?;
         config::apply_override(&mut table, s)?;
     }
-    if let Some(m) = mode {
-        table.insert("mode".to_owned(), toml::Value::String(m.to_owned()));
-    }
-    let list =
-        |v: &[String]| toml::Value::Array(v.iter().cloned().map(toml::Value::String).collect());
-    if !connect.is_empty() {
-        table.insert("connect".to_owned(), list(connect));
-    }
-    if !listen.is_empty() {
-        table.insert("listen".to_owned(), list(listen));
-    }
     let mut base = config::to_table(&NetConfig::default())?;
     config::merge(&mut base, table);
     let cfg: NetConfig = config::from_table(base).map_err(|e| anyhow::anyhow!("[net]: {e}"))?;
@@ -154,14 +129,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             envs,
             threads,
             config,
-            mode,
-            connect,
-            listen,
+            net,
             set,
             wait,
             report_every,
         } => {
-            let net = net_config(config.as_ref(), mode.as_deref(), &connect, &listen, &set)?;
+            let mut sets = set;
+            sets.extend(net.overrides());
+            let net = net_config(config.as_ref(), &sets)?;
             let stop = Arc::new(AtomicBool::new(false));
             {
                 let stop = Arc::clone(&stop);

@@ -168,6 +168,26 @@ pub struct TrainConfig {
     pub env: EnvConfig,
 }
 
+/// Prefixes the field (or override) an error names with where it sits.
+fn located(e: ConfigError, at: &str) -> ConfigError {
+    match e {
+        ConfigError::Invalid {
+            field,
+            value,
+            allowed,
+        } => ConfigError::Invalid {
+            field: format!("{at}{field}"),
+            value,
+            allowed,
+        },
+        ConfigError::Override { spec, message } => ConfigError::Override {
+            spec: format!("{at}{spec}"),
+            message,
+        },
+        other => other,
+    }
+}
+
 impl TrainConfig {
     /// Parses TOML `text` (empty: all defaults) with `overrides` on top, and validates.
     pub fn from_toml_str(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
@@ -182,18 +202,8 @@ impl TrainConfig {
                 return Err(ConfigError::invalid("env", other, "a table ([env])"));
             }
         };
-        let env = EnvConfig::from_table_with_overrides(env_table, &[]).map_err(|e| match e {
-            ConfigError::Invalid {
-                field,
-                value,
-                allowed,
-            } => ConfigError::Invalid {
-                field: format!("env.{field}"),
-                value,
-                allowed,
-            },
-            other => other,
-        })?;
+        let env =
+            EnvConfig::from_table_with_overrides(env_table, &[]).map_err(|e| located(e, "env."))?;
         let mut base = config::to_table(&Settings::default())?;
         config::merge(&mut base, table);
         let s: Settings = config::from_table(base)?;
@@ -218,22 +228,8 @@ impl TrainConfig {
     /// The evaluation environment: the training environment with `eval.env` applied.
     pub fn eval_env(&self) -> Result<EnvConfig, ConfigError> {
         let table = config::to_table(&self.env)?;
-        EnvConfig::from_table_with_overrides(table, &self.eval.env).map_err(|e| match e {
-            ConfigError::Invalid {
-                field,
-                value,
-                allowed,
-            } => ConfigError::Invalid {
-                field: format!("eval.env: {field}"),
-                value,
-                allowed,
-            },
-            ConfigError::Override { spec, message } => ConfigError::Override {
-                spec: format!("eval.env: {spec}"),
-                message,
-            },
-            other => other,
-        })
+        EnvConfig::from_table_with_overrides(table, &self.eval.env)
+            .map_err(|e| located(e, "eval.env: "))
     }
 
     /// Reads a file (see [`Self::from_toml_str`]).

@@ -23,17 +23,8 @@ struct Cli {
     /// `roverfly-actor` processes over Zenoh.
     #[arg(long)]
     local: bool,
-    /// Zenoh mode, `peer` or `client` (shorthand for `--set net.mode=...`).
-    #[arg(long)]
-    mode: Option<String>,
-    /// Zenoh endpoint to connect to, e.g. `tcp/10.0.0.1:7447` (repeatable; replaces
-    /// `net.connect`).
-    #[arg(long, value_name = "ENDPOINT")]
-    connect: Vec<String>,
-    /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447` (repeatable; replaces
-    /// `net.listen`).
-    #[arg(long, value_name = "ENDPOINT")]
-    listen: Vec<String>,
+    #[command(flatten)]
+    net: roverfly_actor::cli::NetArgs,
     /// Training configuration (TOML); the embedded configs/default.toml when absent.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -68,19 +59,7 @@ fn run(cli: Cli) -> Result<()> {
     if let Some(s) = cli.seed {
         sets.push(format!("seed={s}"));
     }
-    if let Some(m) = &cli.mode {
-        sets.push(format!("net.mode=\"{m}\""));
-    }
-    let list = |v: &[String]| {
-        let quoted: Vec<String> = v.iter().map(|e| format!("{e:?}")).collect();
-        format!("[{}]", quoted.join(","))
-    };
-    if !cli.connect.is_empty() {
-        sets.push(format!("net.connect={}", list(&cli.connect)));
-    }
-    if !cli.listen.is_empty() {
-        sets.push(format!("net.listen={}", list(&cli.listen)));
-    }
+    sets.extend(cli.net.overrides());
     let (cfg, run_dir, resume) = match &cli.resume {
         Some(dir) => {
             if cli.config.is_some() {
