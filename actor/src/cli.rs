@@ -1,4 +1,4 @@
-//! Command-line options shared by the binaries that open a Zenoh session.
+//! What the binaries share: Zenoh command-line options and the allocator's tuning.
 
 /// Zenoh endpoints and mode; each given option replaces the matching `[net]` key.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -35,4 +35,16 @@ impl NetArgs {
         }
         out
     }
+}
+
+/// Keeps freed memory mapped for a second instead of mimalloc's default 10 ms. The PPO update
+/// frees and reallocates megabyte-sized buffers every ~20 ms minibatch; with the default they
+/// go back to the OS in between and come back as page faults and zeroing (about 4 % of the
+/// end-to-end rate, BENCHMARKS.md). Call first thing in `main`.
+pub fn tune_allocator() {
+    // `mi_option_purge_delay` is entry 15 of `mi_option_e` in the mimalloc v2 and v3 headers
+    // that libmimalloc-sys 0.1.49 bundles; the crate names no constant for it.
+    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    // SAFETY: sets a plain integer option; mimalloc reads it when it next decides to purge.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 1000) };
 }
