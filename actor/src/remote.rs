@@ -1,5 +1,5 @@
 //! An actor process of a distributed run: finds the learner of a run over Zenoh, builds the
-//! run's environments from the learner's [`RunInfo`], and streams trajectory chunks to it
+//! run's environments from the learner's [`RunInfo`](roverfly_common::wire::RunInfo), and streams trajectory chunks to it
 //! with the newest weights it holds.
 
 use std::sync::atomic::{AtomicBool, Ordering};
