@@ -15,8 +15,11 @@ rm -rf "$WORK" && mkdir -p "$WORK"
 HOSTS=(router learner actor0 actor1)
 
 cleanup() {
-  for h in "${HOSTS[@]}"; do ip netns pids "$TAG-$h" 2>/dev/null | xargs -r kill -9 2>/dev/null || true; done
-  for h in "${HOSTS[@]}" sw; do ip netns del "$TAG-$h" 2>/dev/null || true; done
+  {
+    for h in "${HOSTS[@]}"; do ip netns pids "$TAG-$h" | xargs -r kill -9 || true; done
+    wait || true
+    for h in "${HOSTS[@]}" sw; do ip netns del "$TAG-$h" || true; done
+  } 2>/dev/null
 }
 trap cleanup EXIT
 
