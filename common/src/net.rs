@@ -780,14 +780,10 @@ pub struct ZenohWeightSink {
 }
 
 impl ZenohWeightSink {
-    /// Publishes a progress record on the stats key (best effort).
+    /// Publishes a progress record on the stats key (best effort: a lost record is replaced
+    /// by the next).
     pub fn publish_stats(&self, json: &str) {
-        // Progress is advisory: a lost record is replaced by the next.
-        let _ = self.publisher_stats_put(json);
-    }
-
-    fn publisher_stats_put(&self, json: &str) -> zenoh::Result<()> {
-        self.stats.put(json.as_bytes().to_vec()).wait()
+        let _ = self.stats.put(json.as_bytes().to_vec()).wait();
     }
 
     /// This learner's incarnation.

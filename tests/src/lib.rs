@@ -251,7 +251,6 @@ pub fn router(dir: &Path, port: u16) -> Proc {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    let _ = &mut p;
     p
 }
 
@@ -292,7 +291,6 @@ pub fn last_metric(run_dir: &Path, tag: &str) -> Option<f64> {
 /// Watches a run over Zenoh as an outside process would: the learner's progress records.
 #[derive(Debug)]
 pub struct Observer {
-    _session: zenoh::Session,
     sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     /// The newest progress record.
     pub last: Option<String>,
@@ -325,7 +323,6 @@ impl Observer {
             .wait()
             .expect("subscribe to stats");
         Observer {
-            _session: session.clone(),
             sub,
             last: None,
             session,

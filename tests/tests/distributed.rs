@@ -197,7 +197,6 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
         &actor_bin,
         &actor_args(run, 1, &prefix, &net),
     );
-    learner.wait_for("actor 1 rejoined", skip, T);
     let line = learner.wait_for("actor 1 rejoined", skip, T);
     assert!(line.contains("a restarted process"), "{line}");
     wait_actor_version(&a1b, v_after, T);
