@@ -1,5 +1,11 @@
 //! What the binaries share: Zenoh command-line options and the allocator's tuning.
 
+use std::path::PathBuf;
+
+use anyhow::Context;
+use roverfly_common::config;
+use roverfly_common::net::NetConfig;
+
 /// Zenoh endpoints and mode; each given option replaces the matching `[net]` key.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct NetArgs {
@@ -35,6 +41,37 @@ impl NetArgs {
         }
         out
     }
+}
+
+/// The `[net]` table of `file` (if any) with the `net.*` overrides on top (actors and
+/// evaluators: the run decides everything else).
+pub fn net_config(file: Option<&PathBuf>, sets: &[String]) -> anyhow::Result<NetConfig> {
+    let mut table = match file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            let mut t = config::parse_table(&text).with_context(|| p.display().to_string())?;
+            match t.remove("net") {
+                Some(toml::Value::Table(n)) => n,
+                Some(_) => anyhow::bail!("{}: `net` is not a table", p.display()),
+                None => toml::Table::new(),
+            }
+        }
+        None => toml::Table::new(),
+    };
+    for s in sets {
+        let s = s.strip_prefix("net.").ok_or_else(|| {
+            anyhow::anyhow!(
+                "--set {s}: an actor only takes `net.*` keys (the run decides the rest)"
+            )
+        })?;
+        config::apply_override(&mut table, s)?;
+    }
+    let mut base = config::to_table(&NetConfig::default())?;
+    config::merge(&mut base, table);
+    let cfg: NetConfig = config::from_table(base).map_err(|e| anyhow::anyhow!("[net]: {e}"))?;
+    cfg.validate()?;
+    Ok(cfg)
 }
 
 /// Keeps freed memory mapped for a second instead of mimalloc's default 10 ms. The PPO update

@@ -10,8 +10,6 @@ use std::time::Duration;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use roverfly_actor::{demo, remote};
-use roverfly_common::config;
-use roverfly_common::net::NetConfig;
 use roverfly_common::sim::Params;
 
 #[global_allocator]
@@ -92,36 +90,6 @@ fn main() -> ExitCode {
     }
 }
 
-/// The `[net]` table of `file` (if any) with the `net.*` overrides on top.
-fn net_config(file: Option<&PathBuf>, sets: &[String]) -> anyhow::Result<NetConfig> {
-    let mut table = match file {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read {}", p.display()))?;
-            let mut t = config::parse_table(&text).with_context(|| p.display().to_string())?;
-            match t.remove("net") {
-                Some(toml::Value::Table(n)) => n,
-                Some(_) => anyhow::bail!("{}: `net` is not a table", p.display()),
-                None => toml::Table::new(),
-            }
-        }
-        None => toml::Table::new(),
-    };
-    for s in sets {
-        let s = s.strip_prefix("net.").ok_or_else(|| {
-            anyhow::anyhow!(
-                "--set {s}: an actor only takes `net.*` keys (the run decides the rest)"
-            )
-        })?;
-        config::apply_override(&mut table, s)?;
-    }
-    let mut base = config::to_table(&NetConfig::default())?;
-    config::merge(&mut base, table);
-    let cfg: NetConfig = config::from_table(base).map_err(|e| anyhow::anyhow!("[net]: {e}"))?;
-    cfg.validate()?;
-    Ok(cfg)
-}
-
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Cmd::Run {
@@ -137,7 +105,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let mut sets = set;
             sets.extend(net.overrides());
-            let net = net_config(config.as_ref(), &sets)?;
+            let net = roverfly_actor::cli::net_config(config.as_ref(), &sets)?;
             let stop = Arc::new(AtomicBool::new(false));
             {
                 let stop = Arc::clone(&stop);

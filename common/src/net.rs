@@ -869,6 +869,33 @@ pub fn learner_link(
             .wait()
             .map_err(zerr("subscribe to actor liveliness"))?
     };
+    let board = weight_board(session, cfg, info, incarnation)?;
+    Ok((
+        ZenohChunkSource {
+            inbox,
+            events,
+            run: info.run.clone(),
+            max_bytes: cfg.max_message_bytes,
+            next_seq: HashMap::new(),
+            counters: WireCounters::default(),
+            log_budget: 20,
+            _sub: sub,
+            _alive: alive,
+        },
+        board,
+    ))
+}
+
+/// The learner's publishing side of run `info.run` alone: the weights publisher, the
+/// latest-weights and run-info queryables, the stats publisher and the learner's token. A
+/// `--local --publish` learner uses it so evaluators can follow a one-process run.
+pub fn weight_board(
+    session: &Session,
+    cfg: &NetConfig,
+    info: &RunInfo,
+    incarnation: u64,
+) -> Result<ZenohWeightSink, NetError> {
+    let keys = cfg.keys(&info.run)?;
     let publisher = session
         .declare_publisher(keys.weights())
         .congestion_control(CongestionControl::Block)
@@ -914,27 +941,14 @@ pub fn learner_link(
         .declare_token(keys.alive_learner())
         .wait()
         .map_err(zerr("declare the learner's liveliness token"))?;
-    Ok((
-        ZenohChunkSource {
-            inbox,
-            events,
-            run: info.run.clone(),
-            max_bytes: cfg.max_message_bytes,
-            next_seq: HashMap::new(),
-            counters: WireCounters::default(),
-            log_budget: 20,
-            _sub: sub,
-            _alive: alive,
-        },
-        ZenohWeightSink {
-            publisher,
-            stats,
-            latest,
-            run: info.run.clone(),
-            learner: incarnation,
-            _queryable: queryable,
-            _info: info_q,
-            _token: token,
-        },
-    ))
+    Ok(ZenohWeightSink {
+        publisher,
+        stats,
+        latest,
+        run: info.run.clone(),
+        learner: incarnation,
+        _queryable: queryable,
+        _info: info_q,
+        _token: token,
+    })
 }

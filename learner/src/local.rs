@@ -146,9 +146,28 @@ fn log_update(
 pub enum Transport {
     /// Actor threads in this process (`rollout.actors` of them).
     Local,
+    /// Actor threads in this process, with the weights, progress records and run info also
+    /// served over Zenoh (as a distributed learner serves them), so evaluators can follow
+    /// the run (`roverfly-eval follow`). Trajectories stay in-process.
+    LocalPublished(NetConfig),
     /// Actor processes over Zenoh (any number; the batch is `rollout.actors × num_envs ×
     /// steps_per_env` env steps from whoever delivers).
     Zenoh(NetConfig),
+}
+
+/// What actors and evaluators learn about the run from the learner.
+fn run_info(cfg: &TrainConfig, state: &TrainState, hash: &str) -> Result<RunInfo> {
+    let r = &cfg.rollout;
+    Ok(RunInfo {
+        run: cfg.run_name.clone(),
+        env_toml: toml::to_string(&cfg.env).context("cannot encode [env]")?,
+        num_envs: r.num_envs,
+        steps_per_env: r.steps_per_env,
+        synchronous: r.synchronous,
+        max_policy_lag: r.max_policy_lag,
+        seed: cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        config_hash: hash.to_owned(),
+    })
 }
 
 /// The learner's link to its actors.
@@ -158,6 +177,8 @@ enum Link {
         board: LocalWeightSink,
         handles: Vec<JoinHandle<Result<(), RolloutError>>>,
         actor_stop: Arc<AtomicBool>,
+        /// The Zenoh side of [`Transport::LocalPublished`].
+        mirror: Option<(Box<ZenohWeightSink>, zenoh::Session)>,
     },
     Zenoh {
         source: Box<ZenohChunkSource>,
@@ -180,7 +201,12 @@ impl Link {
     fn publish(&mut self, snap: PolicySnapshot) -> Result<()> {
         let snap = Arc::new(snap);
         match self {
-            Link::Local { board, .. } => board.publish(snap)?,
+            Link::Local { board, mirror, .. } => {
+                if let Some((m, _)) = mirror {
+                    m.publish(Arc::clone(&snap))?;
+                }
+                board.publish(snap)?;
+            }
             Link::Zenoh { board, .. } => board.publish(snap)?,
         }
         Ok(())
@@ -257,8 +283,13 @@ impl Link {
     }
 
     fn stats(&self, json: &str) {
-        if let Link::Zenoh { board, .. } = self {
-            board.publish_stats(json);
+        match self {
+            Link::Zenoh { board, .. } => board.publish_stats(json),
+            Link::Local {
+                mirror: Some((m, _)),
+                ..
+            } => m.publish_stats(json),
+            Link::Local { .. } => {}
         }
     }
 
@@ -370,9 +401,28 @@ pub fn train_with(
         .with_context(|| format!("cannot open metrics in {}", run_dir.display()))?;
     let r = &cfg.rollout;
     let mut link = match transport {
-        Transport::Local => {
+        Transport::Local | Transport::LocalPublished(_) => {
             let (sink, source, mut board, weights) = transport::local(2 * r.actors);
-            board.publish(Arc::new(ppo.snapshot()?))?;
+            let first = Arc::new(ppo.snapshot()?);
+            board.publish(Arc::clone(&first))?;
+            let mirror = match transport {
+                Transport::LocalPublished(net_cfg) => {
+                    let session = net_cfg
+                        .open(Role::Learner)
+                        .context("cannot open the learner's Zenoh session")?;
+                    let info = run_info(cfg, &state, &hash)?;
+                    let mut m = net::weight_board(&session, net_cfg, &info, incarnation_id())
+                        .context("cannot set up the learner's Zenoh keys")?;
+                    m.publish(first)?;
+                    let (connect, listen) = net_cfg.endpoints(Role::Learner);
+                    eprintln!(
+                        "publishing weights on zenoh ({:?} mode, listen {listen:?}, connect {connect:?}), keys {}/{}/…",
+                        net_cfg.mode, net_cfg.prefix, cfg.run_name
+                    );
+                    Some((Box::new(m), session))
+                }
+                _ => None,
+            };
             // Each resume draws fresh environment streams, so a resumed run does not replay
             // episodes.
             let env_seed = cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -409,22 +459,14 @@ pub fn train_with(
                 board,
                 handles,
                 actor_stop,
+                mirror,
             }
         }
         Transport::Zenoh(net_cfg) => {
             let session = net_cfg
                 .open(Role::Learner)
                 .context("cannot open the learner's Zenoh session")?;
-            let info = RunInfo {
-                run: cfg.run_name.clone(),
-                env_toml: toml::to_string(&cfg.env).context("cannot encode [env]")?,
-                num_envs: r.num_envs,
-                steps_per_env: r.steps_per_env,
-                synchronous: r.synchronous,
-                max_policy_lag: r.max_policy_lag,
-                seed: cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15),
-                config_hash: hash.clone(),
-            };
+            let info = run_info(cfg, &state, &hash)?;
             let (source, mut board) = net::learner_link(&session, net_cfg, &info, incarnation_id())
                 .context("cannot set up the learner's Zenoh keys")?;
             board.publish(Arc::new(ppo.snapshot()?))?;

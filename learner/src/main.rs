@@ -23,6 +23,11 @@ struct Cli {
     /// `roverfly-actor` processes over Zenoh.
     #[arg(long)]
     local: bool,
+    /// With `--local`: also serve the weights, progress and run info over Zenoh (the `[net]`
+    /// settings and the endpoint options below), so `roverfly-eval follow` can evaluate the
+    /// run while it trains.
+    #[arg(long, requires = "local")]
+    publish: bool,
     #[command(flatten)]
     net: roverfly_actor::cli::NetArgs,
     /// Training configuration (TOML); the embedded configs/default.toml when absent.
@@ -112,7 +117,9 @@ fn run(cli: Cli) -> Result<()> {
         cfg.ppo.minibatch_size
     );
     let progress = !cli.quiet && cfg.log.progress_bar;
-    let transport = if cli.local {
+    let transport = if cli.local && cli.publish {
+        local::Transport::LocalPublished(cfg.net.clone())
+    } else if cli.local {
         local::Transport::Local
     } else {
         local::Transport::Zenoh(cfg.net.clone())

@@ -34,6 +34,8 @@ pub fn bin(name: &str) -> PathBuf {
                 "roverfly-learner",
                 "-p",
                 "roverfly-actor",
+                "-p",
+                "roverfly-eval",
                 "--bins",
             ])
             .status()

@@ -427,6 +427,17 @@ impl Env {
         self.point_at(i)
     }
 
+    /// The reference point the reward, the termination checks and the payload RMSE of the
+    /// current step use (the reference profile's one-step lag included).
+    pub fn current_reference(&self) -> ReferencePoint {
+        self.point_at(self.current_index())
+    }
+
+    /// The true payload position error x_P − x_P^d against [`Self::current_reference`], m.
+    pub fn payload_error(&self) -> Vector3<f64> {
+        self.sim.state().payload_pos_world - self.current_reference().x_p
+    }
+
     /// An action that holds hover for this episode's total mass at zero rates (CTBR), or the
     /// thrust vector of that weight (tvec): a neutral action for tests and baselines.
     pub fn hover_action(&self) -> Vec<f32> {

@@ -1,0 +1,20 @@
+//! The RoVerFly evaluator: flies a policy (a checkpoint, a live run followed over Zenoh, or
+//! an ONNX file such as the published reference policy) through the paper's evaluation
+//! protocol and writes JSON, CSV, PNG plots and a Markdown report beside the paper's figures.
+//!
+//! - [`policy`]: where a policy comes from, and the environment it flies in.
+//! - [`onnx`]: the ONNX reader and interpreter.
+//! - [`runner`]: batched, multi-threaded episodes with the traces the metrics need.
+//! - [`metrics`]: RMSE, settling time, steady-state error, natural period.
+//! - [`protocol`]: the suites (tracking, impulses, hover, the (m_P, l) grid).
+//! - [`report`] and [`plot`]: the outputs.
+//! - [`follow`]: evaluating a live run's versions as they are published.
+
+pub mod follow;
+pub mod metrics;
+pub mod onnx;
+pub mod plot;
+pub mod policy;
+pub mod protocol;
+pub mod report;
+pub mod runner;

@@ -1,0 +1,391 @@
+//! `roverfly-eval`: evaluates RoVerFly policies with the paper's protocol.
+//!
+//! - `roverfly-eval run SOURCE`: a run folder (latest checkpoint, or `--best`), a checkpoint
+//!   folder, a `policy.safetensors` snapshot, or an `.onnx` policy (flown in the
+//!   reference-compatible profile).
+//! - `roverfly-eval ablation SOURCE...`: the history ablation table over policies trained
+//!   with different H.
+//! - `roverfly-eval follow --run NAME`: evaluates a live run's versions over Zenoh.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{ensure, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use roverfly_common::config;
+use roverfly_common::env::EnvConfig;
+use roverfly_eval::follow::{self, FollowOptions};
+use roverfly_eval::policy::{self, LoadedPolicy};
+use roverfly_eval::protocol::{self, ProtocolConfig};
+use roverfly_eval::{report, runner};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "roverfly-eval",
+    version,
+    about = "Evaluate RoVerFly policies with the paper's protocol"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+/// The protocol's size and seeds.
+#[derive(Args, Debug, Clone)]
+struct ProtocolArgs {
+    /// Suites to run, comma-separated: tracking, impulses, hover, grid (default: all for
+    /// `run`, tracking for `ablation` and `follow`).
+    #[arg(long, value_delimiter = ',')]
+    suites: Vec<String>,
+    /// Seed of the evaluation episodes (must differ from the training seeds).
+    #[arg(long, default_value_t = 9_000_001)]
+    seed: u64,
+    /// Episodes per condition for tracking, impulses and hover (default 16; 4 for `follow`).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Episodes per (m_P, l) grid cell, for each of tracking and hover.
+    #[arg(long, default_value_t = 4)]
+    grid_episodes: usize,
+    /// Grid payload masses, kg.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.05, 0.1, 0.15, 0.2])]
+    grid_mass: Vec<f64>,
+    /// Grid cable lengths, m.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.25, 0.5, 0.75, 1.0])]
+    grid_length: Vec<f64>,
+    /// Hover episode length, s.
+    #[arg(long, default_value_t = 10.0)]
+    hover_seconds: f64,
+    /// Tracking episode length, s (default: the environment's, 30 s).
+    #[arg(long)]
+    tracking_seconds: Option<f64>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Change the evaluation environment, `env.KEY=VALUE`; with `follow`, also the Zenoh
+    /// session, `net.KEY=VALUE` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl ProtocolArgs {
+    fn protocol(&self, default_suites: &[&str], default_episodes: usize) -> Result<ProtocolConfig> {
+        let suites: Vec<String> = if self.suites.is_empty() {
+            default_suites.iter().map(|s| (*s).to_owned()).collect()
+        } else {
+            self.suites.clone()
+        };
+        for s in &suites {
+            ensure!(
+                ["tracking", "impulses", "hover", "grid"].contains(&s.as_str()),
+                "unknown suite `{s}`; the suites are tracking, impulses, hover, grid"
+            );
+        }
+        let has = |n: &str| suites.iter().any(|s| s == n);
+        let mut p = ProtocolConfig {
+            seed: self.seed,
+            episodes: self.episodes.unwrap_or(default_episodes),
+            tracking: has("tracking"),
+            impulses: has("impulses"),
+            hover: has("hover"),
+            grid: has("grid"),
+            grid_mass: self.grid_mass.clone(),
+            grid_length: self.grid_length.clone(),
+            grid_episodes: self.grid_episodes,
+            hover_seconds: self.hover_seconds,
+            tracking_seconds: self.tracking_seconds,
+            ..ProtocolConfig::default()
+        };
+        if let Some(t) = self.threads {
+            p.threads = t;
+        }
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// The `env.*` settings (without the prefix) and the `net.*` ones (with it); anything
+    /// else is refused, and `net.*` only where `net_ok`.
+    fn split_sets(&self, net_ok: bool) -> Result<(Vec<String>, Vec<String>)> {
+        let (mut env, mut net) = (Vec::new(), Vec::new());
+        for s in &self.sets {
+            if let Some(rest) = s.strip_prefix("env.") {
+                env.push(rest.to_owned());
+            } else if net_ok && s.starts_with("net.") {
+                net.push(s.clone());
+            } else {
+                anyhow::bail!(
+                    "--set {s}: the evaluator takes env.* keys{}",
+                    if net_ok { " and net.* keys" } else { "" }
+                );
+            }
+        }
+        Ok((env, net))
+    }
+
+    fn apply_env(&self, mut policy: LoadedPolicy) -> Result<LoadedPolicy> {
+        let (sets, _) = self.split_sets(false)?;
+        if sets.is_empty() {
+            return Ok(policy);
+        }
+        policy.env = with_env_sets(&policy.env, &sets)?;
+        // The layout must still be the policy's.
+        roverfly_common::env::Env::new(std::sync::Arc::new(policy.env.clone()), 0, 0)
+            .map(|e| e.obs_dim())
+            .ok()
+            .filter(|&d| d == policy.provenance.obs_dim)
+            .with_context(|| "--set changed the observation the policy reads".to_owned())?;
+        Ok(policy)
+    }
+}
+
+fn with_env_sets(env: &EnvConfig, sets: &[String]) -> Result<EnvConfig> {
+    EnvConfig::from_table_with_overrides(config::to_table(env)?, sets).context("--set")
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Evaluate one policy: the paper's tracking, impulse, hover and grid suites.
+    Run {
+        /// Run folder, checkpoint folder, policy.safetensors, or an .onnx file.
+        source: PathBuf,
+        /// Take the run's `checkpoints/best/` instead of its latest checkpoint.
+        #[arg(long)]
+        best: bool,
+        /// Output folder (default: `<run>/eval/<name>` for runs, `eval/<name>` otherwise).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        protocol: ProtocolArgs,
+    },
+    /// The history ablation: the tracking suites for policies trained with different H.
+    Ablation {
+        /// Run folders (or any sources `run` takes), one per H.
+        #[arg(required = true)]
+        sources: Vec<PathBuf>,
+        /// Take each run's `checkpoints/best/`.
+        #[arg(long)]
+        best: bool,
+        /// Output folder.
+        #[arg(long, default_value = "eval/ablation")]
+        out: PathBuf,
+        #[command(flatten)]
+        protocol: ProtocolArgs,
+    },
+    /// Follow a live run over Zenoh and evaluate its new versions as they appear.
+    Follow {
+        /// The run's name (the learner's `run_name`).
+        #[arg(long)]
+        run: String,
+        /// Evaluate every k-th version (a version at least k after the last evaluated one).
+        #[arg(long, default_value_t = 1)]
+        every: u64,
+        /// Stop after this many evaluations.
+        #[arg(long)]
+        max_evals: Option<usize>,
+        /// Stop when no new version arrives for this many seconds.
+        #[arg(long)]
+        idle_exit: Option<f64>,
+        /// Seconds to wait for the learner at the start.
+        #[arg(long, default_value_t = 60.0)]
+        wait: f64,
+        /// Keep every version's full report (`versions/vN/`), not only the latest.
+        #[arg(long)]
+        keep_reports: bool,
+        /// Output folder.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// A TOML file whose `[net]` table configures the session.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        net: roverfly_actor::cli::NetArgs,
+        #[command(flatten)]
+        protocol: ProtocolArgs,
+    },
+}
+
+fn bar(total: usize, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(total as u64);
+    if let Ok(style) = ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:40.cyan/blue}] {pos}/{len} episodes  {per_sec}  eta {eta}",
+    ) {
+        b.set_style(style.progress_chars("=> "));
+    }
+    b
+}
+
+fn default_out(source: &std::path::Path, best: bool) -> PathBuf {
+    let name = source
+        .file_name()
+        .map_or_else(|| "policy".to_owned(), |n| n.to_string_lossy().into_owned());
+    let name = if best { format!("{name}-best") } else { name };
+    if source.join("config.toml").exists() && source.join("checkpoints").is_dir() {
+        source
+            .join("eval")
+            .join(if best { "best" } else { "latest" })
+    } else {
+        PathBuf::from("eval").join(name.trim_end_matches(".onnx"))
+    }
+}
+
+fn evaluate_one(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    quiet: bool,
+) -> Result<protocol::Evaluation> {
+    let stop = runner::interrupt_flag();
+    let b = bar(p.total_episodes(), quiet);
+    b.set_message(policy.provenance.source.clone());
+    let ev = protocol::evaluate(policy, p, &|n| b.inc(n as u64), &stop)?;
+    b.finish_and_clear();
+    Ok(ev)
+}
+
+fn print_summary(ev: &protocol::Evaluation) {
+    for s in ev.tracking.iter().chain(&ev.hover) {
+        let hover = s
+            .settled
+            .map(|n| {
+                format!(
+                    ", settled {n}/{}, T_s {} s, T_s/T_n {}, e_ss {} cm",
+                    s.episodes,
+                    s.settling_time
+                        .map_or_else(|| "n/a".into(), |v| format!("{v:.2}")),
+                    s.settling_ratio
+                        .map_or_else(|| "n/a".into(), |v| format!("{v:.2}")),
+                    s.steady_state_error
+                        .map_or_else(|| "n/a".into(), |v| format!("{:.2}", v * 100.0)),
+                )
+            })
+            .unwrap_or_default();
+        println!(
+            "{:<22} RMSE {:.2} cm (x {:.2}, y {:.2}, z {:.2}), {}/{} completed{hover}",
+            s.suite,
+            s.rmse * 100.0,
+            s.rmse_axes[0] * 100.0,
+            s.rmse_axes[1] * 100.0,
+            s.rmse_axes[2] * 100.0,
+            s.completed,
+            s.episodes
+        );
+    }
+}
+
+fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Cmd::Run {
+            source,
+            best,
+            out,
+            protocol,
+        } => {
+            let p = protocol.protocol(&["tracking", "impulses", "hover", "grid"], 16)?;
+            let policy = protocol.apply_env(policy::from_path(&source, best)?)?;
+            let ev = evaluate_one(&policy, &p, protocol.quiet)?;
+            let out = out.unwrap_or_else(|| default_out(&source, best));
+            let md = report::write_evaluation(&out, &policy.provenance, &ev, &command_line())?;
+            print_summary(&ev);
+            println!("report: {}", md.display());
+        }
+        Cmd::Ablation {
+            sources,
+            best,
+            out,
+            protocol,
+        } => {
+            let p = protocol.protocol(&["tracking"], 16)?;
+            let mut evals = Vec::new();
+            for s in &sources {
+                let policy = protocol.apply_env(policy::from_path(s, best)?)?;
+                let ev = evaluate_one(&policy, &p, protocol.quiet)?;
+                println!("{} (H = {}):", s.display(), policy.provenance.history);
+                print_summary(&ev);
+                let name = s
+                    .file_name()
+                    .map_or_else(|| "policy".to_owned(), |n| n.to_string_lossy().into_owned());
+                report::write_evaluation(
+                    &out.join(name),
+                    &policy.provenance,
+                    &ev,
+                    &command_line(),
+                )?;
+                evals.push((policy.provenance, ev));
+            }
+            let md = report::write_ablation(&out, &evals, &command_line())?;
+            println!("ablation: {}", md.display());
+        }
+        Cmd::Follow {
+            run,
+            every,
+            max_evals,
+            idle_exit,
+            wait,
+            keep_reports,
+            out,
+            config,
+            net,
+            protocol,
+        } => {
+            let (env_sets, net_sets) = protocol.split_sets(true)?;
+            let mut sets = net.overrides();
+            sets.extend(net_sets);
+            let net = roverfly_actor::cli::net_config(config.as_ref(), &sets)?;
+            let p = protocol.protocol(&["tracking"], 4)?;
+            let opts = FollowOptions {
+                out: out.unwrap_or_else(|| PathBuf::from("eval").join(format!("follow-{run}"))),
+                run,
+                net,
+                every,
+                max_evals,
+                idle_exit: idle_exit.map(Duration::from_secs_f64),
+                wait: Duration::from_secs_f64(wait),
+                protocol: p,
+                keep_reports,
+                env_sets,
+            };
+            let stop = runner::interrupt_flag();
+            let points = follow::follow(&opts, &stop, &|m| eprintln!("{m}"))?;
+            println!(
+                "evaluated {} versions; curve: {}",
+                points.len(),
+                opts.out.join("eval_curve.png").display()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    roverfly_actor::cli::tune_allocator();
+    // The evaluator runs episodes on all cores itself; candle's own pool would oversubscribe.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,528 @@
+//! The paper's evaluation protocol ("Tasks and Evaluation Protocol" and the results
+//! sections): tracking at the two ends of the payload domain, with and without impulse
+//! disturbances; hover stabilisation (settling time, T_s/T_n, steady-state error); the
+//! (m_P, l) grid; failure statistics.
+//!
+//! Every episode is stream `s` of one seed; each suite takes the next block of streams, and
+//! the report lists the blocks, so any figure can be rerun episode by episode.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::{ensure, Result};
+use roverfly_common::env::{EnvConfig, EpisodeEnd, EpisodeOverrides, TaskKind};
+use serde::Serialize;
+
+use crate::metrics;
+use crate::policy::LoadedPolicy;
+use crate::runner::{run_episodes, EpisodeResult, EpisodeSpec, Trace};
+
+/// The paper's settling band ε, m.
+pub const SETTLING_EPS: f64 = 0.01;
+/// The paper's settling window τ, s.
+pub const SETTLING_TAU: f64 = 0.5;
+/// The steady-state window, s.
+pub const STEADY_WINDOW: f64 = 0.5;
+
+/// A payload condition: pinned mass and cable length.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Condition {
+    /// Name in files and tables.
+    pub name: &'static str,
+    /// Payload mass m_P, kg.
+    pub mass: f64,
+    /// Cable length l, m.
+    pub length: f64,
+}
+
+/// The paper's two ends of the domain.
+pub const CONDITIONS: [Condition; 2] = [
+    Condition {
+        name: "no_payload",
+        mass: 0.0,
+        length: 0.0,
+    },
+    Condition {
+        name: "payload",
+        mass: 0.2,
+        length: 1.0,
+    },
+];
+
+/// Which suites to run and how large.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ProtocolConfig {
+    /// Seed of every evaluation episode (streams are allocated per suite).
+    pub seed: u64,
+    /// Tracking and hover episodes per condition.
+    pub episodes: usize,
+    /// Tracking at the two conditions.
+    pub tracking: bool,
+    /// Tracking at the two conditions under impulse disturbances.
+    pub impulses: bool,
+    /// Hover stabilisation at the two conditions.
+    pub hover: bool,
+    /// The (m_P, l) grid.
+    pub grid: bool,
+    /// Grid payload masses, kg.
+    pub grid_mass: Vec<f64>,
+    /// Grid cable lengths, m.
+    pub grid_length: Vec<f64>,
+    /// Episodes per grid cell (each of tracking and hover).
+    pub grid_episodes: usize,
+    /// Length of a hover episode, s.
+    pub hover_seconds: f64,
+    /// Length of a tracking episode, s (`None`: the environment's own).
+    pub tracking_seconds: Option<f64>,
+    /// Episodes with position traces kept for the plots, per condition.
+    pub traces: usize,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+impl Default for ProtocolConfig {
+    fn default() -> Self {
+        Self {
+            seed: 9_000_001,
+            episodes: 16,
+            tracking: true,
+            impulses: true,
+            hover: true,
+            grid: true,
+            grid_mass: vec![0.0, 0.05, 0.1, 0.15, 0.2],
+            grid_length: vec![0.0, 0.25, 0.5, 0.75, 1.0],
+            grid_episodes: 4,
+            hover_seconds: 10.0,
+            tracking_seconds: None,
+            traces: 1,
+            threads: std::thread::available_parallelism().map_or(1, usize::from),
+        }
+    }
+}
+
+impl ProtocolConfig {
+    /// Episodes the configuration runs (for the progress bar).
+    pub fn total_episodes(&self) -> usize {
+        let per = self.episodes * CONDITIONS.len();
+        let cells = self.grid_mass.len() * self.grid_length.len() * self.grid_episodes * 2;
+        usize::from(self.tracking) * per
+            + usize::from(self.impulses) * per
+            + usize::from(self.hover) * per
+            + usize::from(self.grid) * cells
+    }
+
+    /// Refuses empty or out-of-domain settings.
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.episodes > 0, "episodes must be at least 1");
+        ensure!(
+            self.hover_seconds >= 2.0 * SETTLING_TAU,
+            "hover_seconds must be at least {} s",
+            2.0 * SETTLING_TAU
+        );
+        if let Some(s) = self.tracking_seconds {
+            ensure!(s > 0.0, "tracking_seconds must be positive");
+        }
+        if self.grid {
+            ensure!(
+                !self.grid_mass.is_empty()
+                    && !self.grid_length.is_empty()
+                    && self.grid_episodes > 0,
+                "the grid needs masses, lengths and episodes"
+            );
+            for &m in &self.grid_mass {
+                ensure!(
+                    (0.0..=10.0).contains(&m),
+                    "grid payload mass {m} kg is out of range"
+                );
+            }
+            for &l in &self.grid_length {
+                ensure!(
+                    (0.0..=10.0).contains(&l),
+                    "grid cable length {l} m is out of range"
+                );
+            }
+        }
+        ensure!(self.threads > 0, "threads must be at least 1");
+        Ok(())
+    }
+}
+
+/// One episode in a table.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeRow {
+    /// Suite.
+    pub suite: String,
+    /// Seed.
+    pub seed: u64,
+    /// Stream.
+    pub stream: u64,
+    /// m_P, kg.
+    pub mass: f64,
+    /// l, m.
+    pub length: f64,
+    /// Policy steps flown.
+    pub steps: u32,
+    /// How it ended (`truncated` is the time limit: a completed episode).
+    pub end: String,
+    /// Return.
+    pub episode_return: f64,
+    /// Per-axis payload RMSE, m.
+    pub rmse_axes: [f64; 3],
+    /// Total payload RMSE, m.
+    pub rmse: f64,
+    /// Settling time T_s, s (hover episodes that settle).
+    pub settling_time: Option<f64>,
+    /// T_n, s (hover episodes).
+    pub natural_period: Option<f64>,
+    /// T_s / T_n (hover episodes with a cable that settle).
+    pub settling_ratio: Option<f64>,
+    /// Steady-state error over the last 0.5 s, m (hover episodes).
+    pub steady_state_error: Option<f64>,
+}
+
+/// A group of episodes summarised.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// Suite name.
+    pub suite: String,
+    /// m_P, kg.
+    pub mass: f64,
+    /// l, m.
+    pub length: f64,
+    /// Seed.
+    pub seed: u64,
+    /// First stream; the episodes are streams `first_stream ..  first_stream + episodes`.
+    pub first_stream: u64,
+    /// Episodes.
+    pub episodes: usize,
+    /// Completed (reached the time limit).
+    pub completed: usize,
+    /// Early terminations by cause.
+    pub failures: BTreeMap<String, usize>,
+    /// Mean over all episodes of the per-axis RMSE, m.
+    pub rmse_axes: [f64; 3],
+    /// Mean over all episodes of the total RMSE, m.
+    pub rmse: f64,
+    /// Its sample standard deviation, m.
+    pub rmse_std: f64,
+    /// Mean total RMSE of the completed episodes, m (`None`: none completed).
+    pub rmse_completed: Option<f64>,
+    /// Largest episode RMSE, m.
+    pub rmse_max: f64,
+    /// Hover: episodes that settled.
+    pub settled: Option<usize>,
+    /// Hover: mean T_s of the settled episodes, s.
+    pub settling_time: Option<f64>,
+    /// Hover: T_n, s.
+    pub natural_period: Option<f64>,
+    /// Hover: mean T_s / T_n of the settled episodes.
+    pub settling_ratio: Option<f64>,
+    /// Hover: median T_s / T_n of the settled episodes.
+    pub settling_ratio_median: Option<f64>,
+    /// Hover: mean steady-state error, m.
+    pub steady_state_error: Option<f64>,
+}
+
+/// An episode's position trace and per-axis error, for plots.
+#[derive(Debug, Clone, Serialize)]
+pub struct TraceRecord {
+    /// Suite.
+    pub suite: String,
+    /// Stream.
+    pub stream: u64,
+    /// m_P, kg.
+    pub mass: f64,
+    /// l, m.
+    pub length: f64,
+    /// Positions.
+    pub trace: Trace,
+    /// Per-axis error, m.
+    pub error_axes: Vec<[f64; 3]>,
+}
+
+/// Everything one policy's evaluation produced.
+#[derive(Debug, Clone, Serialize)]
+pub struct Evaluation {
+    /// The settings.
+    pub protocol: ProtocolConfig,
+    /// Tracking summaries (clean and with impulses).
+    pub tracking: Vec<Summary>,
+    /// Hover summaries.
+    pub hover: Vec<Summary>,
+    /// Grid tracking cells.
+    pub grid_tracking: Vec<Summary>,
+    /// Grid hover cells.
+    pub grid_hover: Vec<Summary>,
+    /// Every episode.
+    pub episodes: Vec<EpisodeRow>,
+    /// Traces for the plots.
+    #[serde(skip)]
+    pub traces: Vec<TraceRecord>,
+    /// Early terminations by cause over all episodes.
+    pub failures: BTreeMap<String, usize>,
+}
+
+struct Batch {
+    suite: String,
+    mass: f64,
+    length: f64,
+    hover: bool,
+    first: u64,
+    specs: Vec<EpisodeSpec>,
+}
+
+fn end_name(e: &EpisodeEnd) -> String {
+    match e {
+        EpisodeEnd::Truncated => "truncated".to_owned(),
+        EpisodeEnd::Terminated(c) => c.name().to_owned(),
+    }
+}
+
+fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64) -> EpisodeRow {
+    let s = &r.stats;
+    let (ts, tn, ratio, ess) = if hover {
+        let ts = metrics::settling_time(&r.error, dt, SETTLING_EPS, SETTLING_TAU);
+        let tn = metrics::natural_period(s.cable_length, r.gravity);
+        (
+            ts,
+            Some(tn),
+            metrics::normalized_settling(ts, s.cable_length, r.gravity),
+            metrics::steady_state_error(&r.error, dt, STEADY_WINDOW),
+        )
+    } else {
+        (None, None, None, None)
+    };
+    EpisodeRow {
+        suite: suite.to_owned(),
+        seed: r.seed,
+        stream: r.stream,
+        mass: s.payload_mass,
+        length: s.cable_length,
+        steps: s.length,
+        end: end_name(&s.end),
+        episode_return: s.episode_return,
+        rmse_axes: s.payload_rmse_axes,
+        rmse: s.payload_rmse,
+        settling_time: ts,
+        natural_period: tn,
+        settling_ratio: ratio,
+        steady_state_error: ess,
+    }
+}
+
+fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
+    let n = rows.len().max(1) as f64;
+    let mut failures = BTreeMap::new();
+    for r in rows.iter().filter(|r| r.end != "truncated") {
+        *failures.entry(r.end.clone()).or_insert(0) += 1;
+    }
+    let rmse: Vec<f64> = rows.iter().map(|r| r.rmse).collect();
+    let completed: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.end == "truncated")
+        .map(|r| r.rmse)
+        .collect();
+    let mut axes = [0.0; 3];
+    for r in rows {
+        for (a, x) in axes.iter_mut().zip(r.rmse_axes) {
+            *a += x / n;
+        }
+    }
+    let (mean, std) = metrics::mean_std(&rmse).unwrap_or((f64::NAN, f64::NAN));
+    let settled: Vec<f64> = rows.iter().filter_map(|r| r.settling_time).collect();
+    let ratios: Vec<f64> = rows.iter().filter_map(|r| r.settling_ratio).collect();
+    let ess: Vec<f64> = rows.iter().filter_map(|r| r.steady_state_error).collect();
+    let mean_of = |v: &[f64]| metrics::mean_std(v).map(|m| m.0);
+    Summary {
+        suite: b.suite.clone(),
+        mass: b.mass,
+        length: b.length,
+        seed: rows.first().map_or(0, |r| r.seed),
+        first_stream: b.first,
+        episodes: rows.len(),
+        completed: completed.len(),
+        failures,
+        rmse_axes: axes,
+        rmse: mean,
+        rmse_std: std,
+        rmse_completed: mean_of(&completed),
+        rmse_max: rmse.iter().copied().fold(0.0, f64::max),
+        settled: b.hover.then_some(settled.len()),
+        settling_time: mean_of(&settled),
+        natural_period: rows.first().and_then(|r| r.natural_period),
+        settling_ratio: mean_of(&ratios),
+        settling_ratio_median: metrics::median(&ratios),
+        steady_state_error: mean_of(&ess),
+    }
+}
+
+/// The tracking, impulse and hover environments derived from the policy's.
+fn variants(base: &EnvConfig, p: &ProtocolConfig) -> Result<(EnvConfig, EnvConfig, EnvConfig)> {
+    let dt = base.policy_dt();
+    let mut tracking = base.clone();
+    tracking.task.kind = TaskKind::Tracking;
+    tracking.disturbances.enabled = false;
+    if let Some(s) = p.tracking_seconds {
+        tracking.episode_steps = (s / dt).round().max(1.0) as u32;
+    }
+    let mut impulses = tracking.clone();
+    impulses.disturbances.enabled = true;
+    let mut hover = base.clone();
+    hover.task.kind = TaskKind::Hover;
+    hover.disturbances.enabled = false;
+    hover.episode_steps = (p.hover_seconds / dt).round() as u32;
+    // The paper's hover protocol perturbs quadrotor and payload together (no cable tilt).
+    hover.initial.cable_tilt = 0.0;
+    for e in [&tracking, &impulses, &hover] {
+        e.validate()?;
+    }
+    Ok((tracking, impulses, hover))
+}
+
+/// Runs the protocol for `policy`; `progress` gets the episodes finished.
+pub fn evaluate(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    progress: &(dyn Fn(usize) + Sync),
+    stop: &AtomicBool,
+) -> Result<Evaluation> {
+    p.validate()?;
+    ensure!(
+        !policy.provenance.training_seeds.contains(&p.seed),
+        "evaluation seed {} is one the policy trained or was selected with ({:?}); pick another \
+         with --seed",
+        p.seed,
+        policy.provenance.training_seeds
+    );
+    let (tracking, impulses, hover) = variants(&policy.env, p)?;
+    let (tracking, impulses, hover) = (Arc::new(tracking), Arc::new(impulses), Arc::new(hover));
+    let mut next_stream = 0u64;
+    let mut batches: Vec<Batch> = Vec::new();
+    let mut add =
+        |suite: String, env: &Arc<EnvConfig>, mass: f64, length: f64, n: usize, traces: usize| {
+            let first = next_stream;
+            let specs = (0..n)
+                .map(|k| EpisodeSpec {
+                    env: Arc::clone(env),
+                    seed: p.seed,
+                    stream: first + k as u64,
+                    overrides: EpisodeOverrides {
+                        payload_mass: Some(mass),
+                        cable_length: Some(length),
+                        trajectory: None,
+                    },
+                    trace: k < traces,
+                })
+                .collect();
+            next_stream += n as u64;
+            batches.push(Batch {
+                suite,
+                mass,
+                length,
+                hover: env.task.kind == TaskKind::Hover,
+                first,
+                specs,
+            });
+        };
+    for c in CONDITIONS {
+        if p.tracking {
+            add(
+                format!("tracking/{}", c.name),
+                &tracking,
+                c.mass,
+                c.length,
+                p.episodes,
+                p.traces,
+            );
+        }
+        if p.impulses {
+            add(
+                format!("impulses/{}", c.name),
+                &impulses,
+                c.mass,
+                c.length,
+                p.episodes,
+                p.traces,
+            );
+        }
+        if p.hover {
+            add(
+                format!("hover/{}", c.name),
+                &hover,
+                c.mass,
+                c.length,
+                p.episodes,
+                p.traces.max(3),
+            );
+        }
+    }
+    if p.grid {
+        for &m in &p.grid_mass {
+            for &l in &p.grid_length {
+                add(
+                    format!("grid_tracking/m{m}_l{l}"),
+                    &tracking,
+                    m,
+                    l,
+                    p.grid_episodes,
+                    0,
+                );
+                add(
+                    format!("grid_hover/m{m}_l{l}"),
+                    &hover,
+                    m,
+                    l,
+                    p.grid_episodes,
+                    0,
+                );
+            }
+        }
+    }
+    // One run over every episode keeps all threads busy until the end.
+    let specs: Vec<EpisodeSpec> = batches
+        .iter()
+        .flat_map(|b| b.specs.iter().cloned())
+        .collect();
+    let results = run_episodes(&policy.factory, &specs, p.threads, progress, stop)?;
+    let dt = policy.env.policy_dt();
+    let mut ev = Evaluation {
+        protocol: p.clone(),
+        tracking: Vec::new(),
+        hover: Vec::new(),
+        grid_tracking: Vec::new(),
+        grid_hover: Vec::new(),
+        episodes: Vec::new(),
+        traces: Vec::new(),
+        failures: BTreeMap::new(),
+    };
+    let mut it = results.into_iter();
+    for b in &batches {
+        let rs: Vec<EpisodeResult> = it.by_ref().take(b.specs.len()).collect();
+        let rows: Vec<EpisodeRow> = rs.iter().map(|r| row(&b.suite, r, b.hover, dt)).collect();
+        for (r, spec) in rs.into_iter().zip(&b.specs) {
+            if let (true, Some(t)) = (spec.trace, r.trace) {
+                ev.traces.push(TraceRecord {
+                    suite: b.suite.clone(),
+                    stream: r.stream,
+                    mass: r.stats.payload_mass,
+                    length: r.stats.cable_length,
+                    trace: t,
+                    error_axes: r.error_axes,
+                });
+            }
+        }
+        let s = summarise(b, &rows);
+        for (k, v) in &s.failures {
+            *ev.failures.entry(k.clone()).or_insert(0) += v;
+        }
+        match b.suite.split('/').next() {
+            Some("tracking" | "impulses") => ev.tracking.push(s),
+            Some("hover") => ev.hover.push(s),
+            Some("grid_tracking") => ev.grid_tracking.push(s),
+            _ => ev.grid_hover.push(s),
+        }
+        ev.episodes.extend(rows);
+    }
+    Ok(ev)
+}

@@ -1,0 +1,228 @@
+//! Flies batches of evaluation episodes on all cores and records what the metrics need.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use roverfly_common::env::{Env, EnvConfig, EpisodeOverrides, EpisodeStats};
+
+use crate::policy::PolicyFactory;
+
+/// One evaluation episode: environment, generator stream and pinned draws.
+#[derive(Debug, Clone)]
+pub struct EpisodeSpec {
+    /// The environment.
+    pub env: Arc<EnvConfig>,
+    /// Generator seed.
+    pub seed: u64,
+    /// Stream of the seed (the episode's identity together with the seed).
+    pub stream: u64,
+    /// Pinned payload mass and cable length.
+    pub overrides: EpisodeOverrides,
+    /// Keep the payload and reference positions of every step.
+    pub trace: bool,
+}
+
+/// Positions over an episode (sample 0 is the initial state).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct Trace {
+    /// Sample spacing, s.
+    pub dt: f64,
+    /// Payload position x_P, m.
+    pub payload: Vec<[f64; 3]>,
+    /// Reference x_P^d, m.
+    pub reference: Vec<[f64; 3]>,
+}
+
+/// What one episode produced.
+#[derive(Debug, Clone)]
+pub struct EpisodeResult {
+    /// The environment's summary (RMSE, end, return, m_P, l).
+    pub stats: EpisodeStats,
+    /// ‖x_P − x_P^d‖ at every sample (sample 0 is the initial state), m.
+    pub error: Vec<f64>,
+    /// Per-axis payload error at every sample, m.
+    pub error_axes: Vec<[f64; 3]>,
+    /// Positions, when asked for.
+    pub trace: Option<Trace>,
+    /// The episode's seed and stream.
+    pub seed: u64,
+    /// Stream.
+    pub stream: u64,
+    /// Gravity of the episode, m/s² (for T_n).
+    pub gravity: f64,
+}
+
+/// Runs `specs` with policies from `factory` over `threads` worker threads, calling
+/// `progress` with the number of episodes done. The results are in `specs` order and are
+/// bitwise the same for any `threads`.
+pub fn run_episodes(
+    factory: &PolicyFactory,
+    specs: &[EpisodeSpec],
+    threads: usize,
+    progress: &(dyn Fn(usize) + Sync),
+    stop: &AtomicBool,
+) -> Result<Vec<EpisodeResult>> {
+    if specs.is_empty() {
+        return Ok(Vec::new());
+    }
+    // Fixed batches of consecutive episodes, taken by the threads from a shared counter: the
+    // batches (and so every floating-point operation) are the same for any thread count.
+    let batches: Vec<&[EpisodeSpec]> = specs.chunks(BATCH).collect();
+    let threads = threads.clamp(1, batches.len());
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<Result<Vec<(usize, Vec<EpisodeResult>)>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| -> Result<Vec<(usize, Vec<EpisodeResult>)>> {
+                    let mut policy = factory()?;
+                    let mut done = Vec::new();
+                    loop {
+                        let b = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(batch) = batches.get(b) else {
+                            return Ok(done);
+                        };
+                        done.push((b, run_batch(policy.as_mut(), batch, progress, stop)?));
+                    }
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+            })
+            .collect()
+    });
+    let mut out: Vec<Option<Vec<EpisodeResult>>> = vec![None; batches.len()];
+    for r in results {
+        for (b, e) in r? {
+            out[b] = Some(e);
+        }
+    }
+    let mut all = Vec::with_capacity(specs.len());
+    for (b, e) in out.into_iter().enumerate() {
+        all.extend(e.with_context(|| format!("batch {b} produced no result"))?);
+    }
+    Ok(all)
+}
+
+/// Episodes stepped together by one thread (one batched policy forward per step).
+const BATCH: usize = 16;
+
+struct Live {
+    env: Env,
+    obs: Vec<f32>,
+    result: Option<EpisodeStats>,
+    error: Vec<f64>,
+    axes: Vec<[f64; 3]>,
+    trace: Option<Trace>,
+}
+
+impl Live {
+    fn record(&mut self) {
+        let e = self.env.payload_error();
+        self.error.push(e.norm());
+        self.axes.push([e.x, e.y, e.z]);
+        if let Some(t) = &mut self.trace {
+            let p = self.env.sim().state().payload_pos_world;
+            let r = self.env.current_reference().x_p;
+            t.payload.push([p.x, p.y, p.z]);
+            t.reference.push([r.x, r.y, r.z]);
+        }
+    }
+}
+
+fn run_batch(
+    policy: &mut dyn crate::policy::EvalPolicy,
+    batch: &[EpisodeSpec],
+    progress: &(dyn Fn(usize) + Sync),
+    stop: &AtomicBool,
+) -> Result<Vec<EpisodeResult>> {
+    let mut live = Vec::with_capacity(batch.len());
+    for s in batch {
+        let mut env = Env::new(Arc::clone(&s.env), s.seed, s.stream)
+            .context("invalid evaluation environment")?;
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset_with(&s.overrides, &mut obs)?;
+        let cap = s.env.episode_steps as usize + 1;
+        let mut l = Live {
+            obs,
+            result: None,
+            error: Vec::with_capacity(cap),
+            axes: Vec::with_capacity(cap),
+            trace: s.trace.then(|| Trace {
+                dt: s.env.policy_dt(),
+                ..Trace::default()
+            }),
+            env,
+        };
+        l.record();
+        live.push(l);
+    }
+    let act_dim = live.first().map_or(0, |l| l.env.action_dim());
+    let mut obs = Vec::new();
+    let mut actions = Vec::new();
+    let mut active: Vec<usize> = (0..live.len()).collect();
+    while !active.is_empty() {
+        if stop.load(Ordering::Relaxed) {
+            anyhow::bail!("interrupted");
+        }
+        obs.clear();
+        for &i in &active {
+            obs.extend_from_slice(&live[i].obs);
+        }
+        policy.act(&obs, active.len(), &mut actions)?;
+        anyhow::ensure!(
+            actions.len() == active.len() * act_dim,
+            "the policy returned {} values for {} actions of {act_dim}",
+            actions.len(),
+            active.len()
+        );
+        for (k, &i) in active.iter().enumerate() {
+            let l = &mut live[i];
+            let a = &actions[k * act_dim..(k + 1) * act_dim];
+            let mut o = std::mem::take(&mut l.obs);
+            let step = l.env.step(a, &mut o)?;
+            l.obs = o;
+            l.record();
+            if let Some(f) = step.finished {
+                l.result = Some(f);
+            }
+        }
+        let before = active.len();
+        active.retain(|&i| live[i].result.is_none());
+        if active.len() < before {
+            progress(before - active.len());
+        }
+    }
+    live.into_iter()
+        .zip(batch)
+        .map(|(l, s)| {
+            let gravity = l.env.episode().params.gravity;
+            let stats = l.result.context("an episode did not finish")?;
+            Ok(EpisodeResult {
+                stats,
+                error: l.error,
+                error_axes: l.axes,
+                trace: l.trace,
+                seed: s.seed,
+                stream: s.stream,
+                gravity,
+            })
+        })
+        .collect()
+}
+
+/// A stop flag set by Ctrl-C (installed once; later calls return the same flag).
+pub fn interrupt_flag() -> Arc<AtomicBool> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    Arc::clone(FLAG.get_or_init(|| {
+        let f = Arc::new(AtomicBool::new(false));
+        let g = Arc::clone(&f);
+        // Without a handler (another one is installed) Ctrl-C just ends the process.
+        let _ = ctrlc::set_handler(move || g.store(true, Ordering::Relaxed));
+        f
+    }))
+}
