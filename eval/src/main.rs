@@ -60,6 +60,12 @@ struct ProtocolArgs {
     /// Hover episode length, s.
     #[arg(long, default_value_t = 10.0)]
     hover_seconds: f64,
+    /// Settling band ε, m (the paper's 0.01).
+    #[arg(long, default_value_t = protocol::SETTLING_EPS)]
+    settling_eps: f64,
+    /// Settling window τ, s (the paper's 0.5).
+    #[arg(long, default_value_t = protocol::SETTLING_TAU)]
+    settling_tau: f64,
     /// Tracking episode length, s (default: the environment's, 30 s).
     #[arg(long)]
     tracking_seconds: Option<f64>,
@@ -100,6 +106,8 @@ impl ProtocolArgs {
             grid_length: self.grid_length.clone(),
             grid_episodes: self.grid_episodes,
             hover_seconds: self.hover_seconds,
+            settling_eps: self.settling_eps,
+            settling_tau: self.settling_tau,
             tracking_seconds: self.tracking_seconds,
             ..ProtocolConfig::default()
         };

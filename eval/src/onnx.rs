@@ -639,6 +639,20 @@ fn binary(a: &Tensor, b: &Tensor, f: impl Fn(f64, f64) -> f64) -> Result<Tensor,
                 .collect();
             Ok(Tensor::i64(shape, v))
         }
+        (Data::F32(x), Data::F32(y)) if a.shape == b.shape => Ok(Tensor::f32(
+            shape,
+            x.iter()
+                .zip(y)
+                .map(|(&p, &q)| f(f64::from(p), f64::from(q)) as f32)
+                .collect(),
+        )),
+        (Data::F32(x), Data::F32(y)) if y.len() == 1 => {
+            let q = f64::from(y[0]);
+            Ok(Tensor::f32(
+                shape,
+                x.iter().map(|&p| f(f64::from(p), q) as f32).collect(),
+            ))
+        }
         _ => {
             let (x, y) = (a.to_f64(), b.to_f64());
             let v = (0..n)
@@ -672,16 +686,25 @@ fn matmul2(
     n: usize,
     trans_b: bool,
 ) -> Vec<f64> {
+    // Rows of A and columns of B as contiguous vectors, then plain dot products.
+    let rows: Vec<f64> = if trans_a {
+        (0..m * k)
+            .map(|x| f64::from(a[(x % k) * m + x / k]))
+            .collect()
+    } else {
+        a.iter().map(|&x| f64::from(x)).collect()
+    };
+    let cols: Vec<f64> = if trans_b {
+        b.iter().map(|&x| f64::from(x)).collect()
+    } else {
+        (0..n * k)
+            .map(|x| f64::from(b[(x % k) * n + x / k]))
+            .collect()
+    };
     let mut out = vec![0.0f64; m * n];
-    for i in 0..m {
-        for j in 0..n {
-            let mut s = 0.0f64;
-            for p in 0..k {
-                let x = if trans_a { a[p * m + i] } else { a[i * k + p] };
-                let y = if trans_b { b[j * k + p] } else { b[p * n + j] };
-                s += f64::from(x) * f64::from(y);
-            }
-            out[i * n + j] = s;
+    for (i, row) in rows.chunks_exact(k.max(1)).enumerate().take(m) {
+        for (j, col) in cols.chunks_exact(k.max(1)).enumerate().take(n) {
+            out[i * n + j] = row.iter().zip(col).map(|(x, y)| x * y).sum();
         }
     }
     out

@@ -73,6 +73,10 @@ pub struct ProtocolConfig {
     pub grid_episodes: usize,
     /// Length of a hover episode, s.
     pub hover_seconds: f64,
+    /// Settling band ε, m (the paper: 0.01).
+    pub settling_eps: f64,
+    /// Settling window τ, s (the paper: 0.5).
+    pub settling_tau: f64,
     /// Length of a tracking episode, s (`None`: the environment's own).
     pub tracking_seconds: Option<f64>,
     /// Episodes with position traces kept for the plots, per condition.
@@ -94,6 +98,8 @@ impl Default for ProtocolConfig {
             grid_length: vec![0.0, 0.25, 0.5, 0.75, 1.0],
             grid_episodes: 4,
             hover_seconds: 10.0,
+            settling_eps: SETTLING_EPS,
+            settling_tau: SETTLING_TAU,
             tracking_seconds: None,
             traces: 1,
             threads: std::thread::available_parallelism().map_or(1, usize::from),
@@ -116,9 +122,13 @@ impl ProtocolConfig {
     pub fn validate(&self) -> Result<()> {
         ensure!(self.episodes > 0, "episodes must be at least 1");
         ensure!(
-            self.hover_seconds >= 2.0 * SETTLING_TAU,
-            "hover_seconds must be at least {} s",
-            2.0 * SETTLING_TAU
+            self.settling_eps > 0.0 && self.settling_tau > 0.0,
+            "the settling band and window must be positive"
+        );
+        ensure!(
+            self.hover_seconds >= 2.0 * self.settling_tau,
+            "hover_seconds must be at least twice the settling window ({} s)",
+            2.0 * self.settling_tau
         );
         if let Some(s) = self.tracking_seconds {
             ensure!(s > 0.0, "tracking_seconds must be positive");
@@ -279,10 +289,10 @@ fn end_name(e: &EpisodeEnd) -> String {
     }
 }
 
-fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64) -> EpisodeRow {
+fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64, p: &ProtocolConfig) -> EpisodeRow {
     let s = &r.stats;
     let (ts, tn, ratio, ess) = if hover {
-        let ts = metrics::settling_time(&r.error, dt, SETTLING_EPS, SETTLING_TAU);
+        let ts = metrics::settling_time(&r.error, dt, p.settling_eps, p.settling_tau);
         let tn = metrics::natural_period(s.cable_length, r.gravity);
         (
             ts,
@@ -499,7 +509,10 @@ pub fn evaluate(
     let mut it = results.into_iter();
     for b in &batches {
         let rs: Vec<EpisodeResult> = it.by_ref().take(b.specs.len()).collect();
-        let rows: Vec<EpisodeRow> = rs.iter().map(|r| row(&b.suite, r, b.hover, dt)).collect();
+        let rows: Vec<EpisodeRow> = rs
+            .iter()
+            .map(|r| row(&b.suite, r, b.hover, dt, p))
+            .collect();
         for (r, spec) in rs.into_iter().zip(&b.specs) {
             if let (true, Some(t)) = (spec.trace, r.trace) {
                 ev.traces.push(TraceRecord {

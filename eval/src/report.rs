@@ -425,9 +425,11 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
         let _ = writeln!(s, "## Hover stabilisation\n");
         let _ = writeln!(
             s,
-            "From the initial perturbation; T_s = first t with |e| <= {} m over [t, t + {} s]; e_ss = mean |e| over the last 0.5 s; \
-             T_n = 2 pi sqrt(l/g) (undefined without a cable).\n",
-            SETTLING_EPS, SETTLING_TAU
+            "From the initial perturbation; T_s = first t with |e| <= {} m over [t, t + {} s]{}; e_ss = mean |e| over the last 0.5 s; \
+             T_n = 2 pi sqrt(l/g) with the episode's effective cable (none without a payload, so T_s/T_n is n/a there).\n",
+            p.settling_eps,
+            p.settling_tau,
+            if (p.settling_eps, p.settling_tau) == (SETTLING_EPS, SETTLING_TAU) { " (the paper's)" } else { " (the paper uses 0.01 m, 0.5 s)" }
         );
         let _ = writeln!(s, "| suite | streams | settled | T_s [s] | T_n [s] | T_s/T_n mean | median | e_ss [cm] | failures |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
@@ -458,7 +460,8 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
         let _ = writeln!(s, "## The (m_P, l) grid\n");
         let _ = writeln!(
             s,
-            "{} tracking and {} hover episodes per cell.\n",
+            "{} tracking and {} hover episodes per cell. Without a payload (m_P = 0) there is no cable to swing, whatever l \
+             says: that row flies the bare quadrotor, and its T_s/T_n is n/a.\n",
             p.grid_episodes, p.grid_episodes
         );
         for (title, cells, f) in [

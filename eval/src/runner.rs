@@ -71,10 +71,10 @@ pub fn run_episodes(
     let batches: Vec<&[EpisodeSpec]> = specs.chunks(BATCH).collect();
     let threads = threads.clamp(1, batches.len());
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<Result<Vec<(usize, Vec<EpisodeResult>)>>> = std::thread::scope(|scope| {
+    let results: Vec<Result<Vec<Done>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
             .map(|_| {
-                scope.spawn(|| -> Result<Vec<(usize, Vec<EpisodeResult>)>> {
+                scope.spawn(|| -> Result<Vec<Done>> {
                     let mut policy = factory()?;
                     let mut done = Vec::new();
                     loop {
@@ -107,6 +107,9 @@ pub fn run_episodes(
     }
     Ok(all)
 }
+
+/// A finished batch: its index and its episodes.
+type Done = (usize, Vec<EpisodeResult>);
 
 /// Episodes stepped together by one thread (one batched policy forward per step).
 const BATCH: usize = 16;

@@ -1,0 +1,88 @@
+//! The episode runner against the environment's own bookkeeping, with the published
+//! reference policy flying in the reference profile.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use roverfly_common::env::EpisodeOverrides;
+use roverfly_eval::metrics;
+use roverfly_eval::policy;
+use roverfly_eval::runner::{run_episodes, EpisodeSpec};
+
+fn reference_policy() -> policy::LoadedPolicy {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/payload_tvec_filter_11.onnx");
+    policy::from_path(&p, false).expect("the reference policy")
+}
+
+fn specs(p: &policy::LoadedPolicy, n: usize, seconds: f64) -> Vec<EpisodeSpec> {
+    let mut env = p.env.clone();
+    env.episode_steps = (seconds / env.policy_dt()).round() as u32;
+    let env = Arc::new(env);
+    (0..n)
+        .map(|k| EpisodeSpec {
+            env: Arc::clone(&env),
+            seed: 4242,
+            stream: k as u64,
+            overrides: EpisodeOverrides {
+                payload_mass: Some(0.1 * (k % 3) as f64),
+                cable_length: Some(0.5 * (k % 3) as f64),
+                trajectory: None,
+            },
+            trace: true,
+        })
+        .collect()
+}
+
+#[test]
+fn error_series_reproduce_the_environments_rmse_and_traces() {
+    let p = reference_policy();
+    let specs = specs(&p, 5, 3.0);
+    let stop = AtomicBool::new(false);
+    let rs = run_episodes(&p.factory, &specs, 2, &|_| {}, &stop).expect("runs");
+    assert_eq!(rs.len(), 5);
+    for (k, r) in rs.iter().enumerate() {
+        assert_eq!(r.stream, k as u64);
+        assert!((r.stats.payload_mass - 0.1 * (k % 3) as f64).abs() < 1e-12);
+        let n = r.stats.length as usize;
+        // Sample 0 is the initial state; then one sample per step.
+        assert_eq!(r.error.len(), n + 1);
+        assert_eq!(r.error_axes.len(), n + 1);
+        let (axes, total) = metrics::rmse(&r.error_axes[1..]).expect("samples");
+        for i in 0..3 {
+            assert!(
+                (axes[i] - r.stats.payload_rmse_axes[i]).abs() < 1e-9,
+                "{axes:?} vs {:?}",
+                r.stats.payload_rmse_axes
+            );
+        }
+        assert!((total - r.stats.payload_rmse).abs() < 1e-9);
+        let t = r.trace.as_ref().expect("trace");
+        assert_eq!(t.payload.len(), n + 1);
+        for j in 0..=n {
+            let e: f64 = (0..3)
+                .map(|i| (t.payload[j][i] - t.reference[j][i] - r.error_axes[j][i]).abs())
+                .sum();
+            assert!(e < 1e-12, "trace and error disagree at {j}");
+            let norm = r.error_axes[j].iter().map(|x| x * x).sum::<f64>().sqrt();
+            assert!((norm - r.error[j]).abs() < 1e-12);
+        }
+    }
+}
+
+#[test]
+fn episodes_are_bitwise_the_same_for_any_thread_count_and_stop_interrupts() {
+    let p = reference_policy();
+    let specs = specs(&p, 20, 1.0);
+    let stop = AtomicBool::new(false);
+    let one = run_episodes(&p.factory, &specs, 1, &|_| {}, &stop).expect("1 thread");
+    let three = run_episodes(&p.factory, &specs, 3, &|_| {}, &stop).expect("3 threads");
+    for (a, b) in one.iter().zip(&three) {
+        assert_eq!(a.stats, b.stats);
+        assert_eq!(a.error, b.error);
+    }
+    let stop = AtomicBool::new(true);
+    let e = run_episodes(&p.factory, &specs, 2, &|_| {}, &stop).expect_err("stopped");
+    assert!(e.to_string().contains("interrupted"), "{e}");
+}
