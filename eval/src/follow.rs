@@ -16,10 +16,10 @@ use roverfly_common::transport::WeightSource;
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::plot::{self, HLine, Panel, Series, COLORS};
 use crate::policy::{self, Provenance};
 use crate::protocol::{self, ProtocolConfig};
 use crate::report::{self, PAPER_TRACKING};
+use roverfly_common::plot::{self, HLine, Panel, Series, COLORS};
 
 /// What to follow and how often to evaluate.
 #[derive(Debug, Clone)]

@@ -7,13 +7,12 @@
 //! - [`runner`]: batched, multi-threaded episodes with the traces the metrics need.
 //! - [`metrics`]: RMSE, settling time, steady-state error, natural period.
 //! - [`protocol`]: the suites (tracking, impulses, hover, the (m_P, l) grid).
-//! - [`report`] and [`plot`]: the outputs.
+//! - [`report`]: the outputs (plots drawn with `roverfly_common::plot`).
 //! - [`follow`]: evaluating a live run's versions as they are published.
 
 pub mod follow;
 pub mod metrics;
 pub mod onnx;
-pub mod plot;
 pub mod policy;
 pub mod protocol;
 pub mod report;

@@ -8,9 +8,9 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::metrics;
-use crate::plot::{self, HLine, Panel, Series, COLORS};
 use crate::policy::Provenance;
 use crate::protocol::{Evaluation, Summary, CONDITIONS, SETTLING_EPS, SETTLING_TAU};
+use roverfly_common::plot::{self, HLine, Panel, Series, COLORS};
 
 /// The paper's headline tracking RMSE (x, y, z, total), m: no payload, then l = 1 m,
 /// m_P = 0.2 kg ("Results", tracking).

@@ -1,5 +1,5 @@
-//! PNG charts for the report: stacked line panels (trajectories, error traces, learning
-//! curves) and annotated heatmaps. A small raster plotter (RGB canvas, 8×8 bitmap font, the
+//! PNG charts for the evaluation report and the learning curve: stacked line panels
+//! (trajectories, error traces, learning curves) and annotated heatmaps. A small raster plotter (RGB canvas, 8×8 bitmap font, the
 //! `png` encoder) keeps a plotting stack with system fonts out of the build.
 
 use std::io::BufWriter;
