@@ -513,11 +513,48 @@ impl OnnxModel {
 
     /// Runs the graph on `inputs` and returns the graph outputs, in order.
     pub fn run(&self, inputs: &[(&str, Tensor)]) -> Result<Vec<Tensor>, OnnxError> {
+        let all: Vec<usize> = (0..self.outputs.len()).collect();
+        self.run_outputs(inputs, &all)
+    }
+
+    /// Runs only the nodes graph outputs `wanted` (indices into [`Self::outputs`]) depend
+    /// on, and returns those outputs, in `wanted` order.
+    pub fn run_outputs(
+        &self,
+        inputs: &[(&str, Tensor)],
+        wanted: &[usize],
+    ) -> Result<Vec<Tensor>, OnnxError> {
+        let names: Vec<&String> = wanted
+            .iter()
+            .map(|&i| {
+                self.outputs.get(i).ok_or_else(|| OnnxError::Run {
+                    node: format!("output {i}"),
+                    op: "output".to_owned(),
+                    message: format!("the graph has {} outputs", self.outputs.len()),
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        // Nodes needed: walk back from the wanted outputs (nodes are topologically sorted).
+        let mut needed_vals: std::collections::HashSet<&str> =
+            names.iter().map(|s| s.as_str()).collect();
+        let mut needed = vec![false; self.nodes.len()];
+        for (k, n) in self.nodes.iter().enumerate().rev() {
+            if n.output.iter().any(|o| needed_vals.contains(o.as_str())) {
+                needed[k] = true;
+                needed_vals.extend(n.input.iter().map(String::as_str));
+            }
+        }
         let mut vals: HashMap<&str, Tensor> = HashMap::new();
         for (name, t) in inputs {
             vals.insert(name, t.clone());
         }
-        for n in &self.nodes {
+        for n in self
+            .nodes
+            .iter()
+            .zip(&needed)
+            .filter(|(_, &k)| k)
+            .map(|(n, _)| n)
+        {
             let err = |message: String| OnnxError::Run {
                 node: if n.name.is_empty() {
                     n.output.first().cloned().unwrap_or_default()
@@ -546,13 +583,13 @@ impl OnnxModel {
                 .ok_or_else(|| err("no output".to_owned()))?;
             vals.insert(name.as_str(), out);
         }
-        self.outputs
+        names
             .iter()
             .map(|o| {
                 vals.remove(o.as_str())
-                    .or_else(|| self.init.get(o).cloned())
+                    .or_else(|| self.init.get(o.as_str()).cloned())
                     .ok_or_else(|| OnnxError::Run {
-                        node: o.clone(),
+                        node: (*o).clone(),
                         op: "output".to_owned(),
                         message: "graph output never computed".to_owned(),
                     })
@@ -677,6 +714,24 @@ fn unary(a: &Tensor, f: impl Fn(f64) -> f64) -> Result<Tensor, String> {
     }
 }
 
+/// A dot product in f64 with four partial sums (so it vectorises).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
 /// `[m, k] x [k, n]` (or transposed) products, accumulated in f64.
 fn matmul2(
     a: &[f32],
@@ -704,7 +759,7 @@ fn matmul2(
     let mut out = vec![0.0f64; m * n];
     for (i, row) in rows.chunks_exact(k.max(1)).enumerate().take(m) {
         for (j, col) in cols.chunks_exact(k.max(1)).enumerate().take(n) {
-            out[i * n + j] = row.iter().zip(col).map(|(x, y)| x * y).sum();
+            out[i * n + j] = dot(row, col);
         }
     }
     out

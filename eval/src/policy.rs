@@ -69,8 +69,10 @@ impl EvalPolicy for OnnxPolicy {
             obs.len()
         );
         let x = Tensor::f32(vec![n, self.obs_dim], obs.to_vec());
-        let mut outs = self.model.run(&[(self.input.as_str(), x)])?;
-        let y = outs.swap_remove(self.output);
+        let mut outs = self
+            .model
+            .run_outputs(&[(self.input.as_str(), x)], &[self.output])?;
+        let y = outs.swap_remove(0);
         let v = y.as_f32().context("the ONNX action output is not float")?;
         ensure!(
             v.len() == n * self.action_dim,
