@@ -212,24 +212,31 @@ pub fn from_path(path: &Path, best: bool) -> Result<LoadedPolicy> {
             std::fs::read(&file).with_context(|| format!("cannot read `{}`", file.display()))?;
         let s = PolicySnapshot::from_bytes(&bytes)
             .with_context(|| format!("`{}` is not a policy snapshot", file.display()))?;
-        let state = dir.join("state.json");
-        let steps = std::fs::read(&state)
-            .ok()
-            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-            .and_then(|v| v.get("env_steps").and_then(serde_json::Value::as_u64));
+        // A checkpoint folder has state.json, `checkpoints/best/` has eval.json; both name the
+        // env steps.
+        let steps_in = |f: &str| {
+            std::fs::read(dir.join(f))
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+                .and_then(|v| v.get("env_steps").and_then(serde_json::Value::as_u64))
+        };
+        let steps = steps_in("state.json").or_else(|| steps_in("eval.json"));
+        let kind = if dir.join("state.json").exists() {
+            "checkpoint"
+        } else if dir.join("eval.json").exists() {
+            "best"
+        } else {
+            "snapshot"
+        };
         let run = find_run_dir(&dir).with_context(|| {
             format!(
                 "no config.toml next to or above `{}`: the evaluator needs the training configuration",
                 file.display()
             )
         })?;
-        (run, s, steps, "snapshot")
+        (run, s, steps, kind)
     };
-    let cfg_path = if path.join("config.toml").exists() && kind == "snapshot" {
-        path.join("config.toml")
-    } else {
-        run_dir.join("config.toml")
-    };
+    let cfg_path = run_dir.join("config.toml");
     let cfg = TrainConfig::from_file(&cfg_path, &[]).with_context(|| {
         format!(
             "cannot read the training configuration `{}`",

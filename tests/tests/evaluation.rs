@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use roverfly_tests::{bin, free_port, root, scratch, unique_prefix, Proc};
+use roverfly_tests::{bin, free_port, root, scratch, unique_prefix, Observer, Proc};
 
 /// Trains `configs/smoke.toml` into `runs/smoke` (a few seconds) and returns the run folder.
 fn smoke_run(dir: &Path) -> PathBuf {
@@ -278,7 +278,9 @@ fn refuses_bad_sources_and_training_seeds_by_name() {
         "{e}"
     );
     // A snapshot file alone is evaluated with the run's configuration above it.
-    let snap = ck.join("policy.safetensors");
+    std::fs::create_dir_all(run.join("loose")).expect("dir");
+    let snap = run.join("loose").join("policy.safetensors");
+    std::fs::copy(ck.join("policy.safetensors"), &snap).expect("copy");
     let out = dir.join("snap");
     let mut args = vec![
         "run",
@@ -295,6 +297,27 @@ fn refuses_bad_sources_and_training_seeds_by_name() {
             .expect("json");
     assert_eq!(json["policy"]["kind"], "snapshot");
     assert_eq!(json["policy"]["version"].as_u64(), Some(ck_version));
+    // The checkpoint folder itself is a checkpoint, with its env steps.
+    let out = dir.join("ck");
+    let mut args = vec![
+        "run",
+        ck.to_str().expect("utf-8"),
+        "--suites",
+        "tracking",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ];
+    args.extend(SMALL);
+    ok(&eval(&args));
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("results"))
+            .expect("json");
+    assert_eq!(json["policy"]["kind"], "checkpoint");
+    assert_eq!(
+        json["policy"]["env_steps"].as_u64(),
+        Some(ck_version * 1024),
+        "smoke batches are 1024 steps"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -331,6 +354,10 @@ fn follow_evaluates_versions_of_a_live_local_run() {
     let dir = scratch("eval-follow");
     let (mut learner, endpoint, prefix) = publishing_learner(&dir, "follow");
     learner.wait_for("publishing weights on zenoh", 0, Duration::from_secs(60));
+    // Start late: the learner is past version 5 before the evaluator connects.
+    let mut obs = Observer::new(&endpoint, false, &prefix, "smoke");
+    let (late, _) = obs.wait_until("learner version 5", Duration::from_secs(60), |v, _| v >= 5);
+    drop(obs);
     let out = dir.join("follow");
     let started = Instant::now();
     let res = Command::new(bin("roverfly-eval"))
