@@ -405,6 +405,10 @@ fn follow_evaluates_versions_of_a_live_local_run() {
         versions.windows(2).all(|w| w[1] >= w[0] + 2),
         "every 2nd version at least: {versions:?}"
     );
+    assert!(
+        versions[0] >= late,
+        "a late start evaluates the latest at once: {versions:?} vs v{late}"
+    );
     assert!(is_png(&out.join("eval_curve.png")));
     let latest: serde_json::Value = serde_json::from_slice(
         &std::fs::read(out.join("latest/results.json")).expect("latest report"),
