@@ -351,6 +351,78 @@ fn ratio_text(ours: f64, paper: f64) -> String {
     }
 }
 
+/// One sentence per comparison with the paper.
+fn verdicts(ev: &Evaluation) -> Vec<String> {
+    let mut v = Vec::new();
+    for t in ev
+        .tracking
+        .iter()
+        .filter(|t| t.suite.starts_with("tracking/"))
+    {
+        let cond = t.suite.trim_start_matches("tracking/");
+        if let Some(p) = PAPER_TRACKING.iter().find(|p| p.0 == cond) {
+            v.push(format!(
+                "Tracking, {cond} (m_P {} kg, l {} m): total RMSE {} cm against the paper's {} cm: {}; {} of {} episodes completed.",
+                t.mass,
+                t.length,
+                cm(t.rmse),
+                cm(p.2),
+                ratio_text(t.rmse, p.2),
+                t.completed,
+                t.episodes
+            ));
+        }
+    }
+    for t in ev
+        .tracking
+        .iter()
+        .filter(|t| t.suite.starts_with("impulses/"))
+    {
+        let clean = ev
+            .tracking
+            .iter()
+            .find(|c| c.suite == t.suite.replace("impulses/", "tracking/"));
+        v.push(format!(
+            "Under impulses, {}: {} cm{}, {} of {} completed (the paper shows recovery, without a figure).",
+            t.suite.trim_start_matches("impulses/"),
+            cm(t.rmse),
+            clean.map_or_else(String::new, |c| format!(" (clean: {} cm)", cm(c.rmse))),
+            t.completed,
+            t.episodes
+        ));
+    }
+    for h in &ev.hover {
+        let settled = h.settled.unwrap_or(0);
+        let ratio = h.settling_ratio.map_or_else(
+            || "no T_s/T_n (no cable, or nothing settled)".to_owned(),
+            |r| {
+                let (lo, hi) = PAPER_SETTLING_RATIO;
+                let where_ = if r < lo {
+                    "faster than"
+                } else if r <= hi {
+                    "inside"
+                } else {
+                    "slower than"
+                };
+                format!("T_s/T_n {r:.2}, {where_} the paper's {lo}-{hi}")
+            },
+        );
+        v.push(format!(
+            "Hover, {}: {settled} of {} episodes settle within {} m; {ratio}; e_ss {} cm (the paper: close to 0).",
+            h.suite.trim_start_matches("hover/"),
+            h.episodes,
+            ev.protocol.settling_eps,
+            h.steady_state_error.map_or_else(|| "n/a".to_owned(), cm)
+        ));
+    }
+    let n_fail: usize = ev.failures.values().sum();
+    v.push(format!(
+        "{n_fail} of {} episodes ended early (the paper reports no failures).",
+        ev.episodes.len()
+    ));
+    v
+}
+
 fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String]) -> String {
     let p = &ev.protocol;
     let mut s = String::new();
@@ -381,6 +453,11 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
         p.hover_seconds
     );
     let _ = writeln!(s, "- Every figure is in `results.json` and the CSV files; `episodes.csv` has every episode.\n");
+    let _ = writeln!(s, "## Against the paper\n");
+    for line in verdicts(ev) {
+        let _ = writeln!(s, "- {line}");
+    }
+    let _ = writeln!(s);
 
     if !ev.tracking.is_empty() {
         let _ = writeln!(s, "## Tracking unseen references\n");
