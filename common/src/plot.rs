@@ -477,13 +477,13 @@ pub fn heatmap(
                 }
                 None => {
                     c.rect(cx, cy, cx + cw, cy + ch, GREY);
-                    for d in (0..cw + ch).step_by(12) {
-                        c.line(
-                            ((cx + d) as f64, cy as f64),
-                            ((cx + d - ch) as f64, (cy + ch) as f64),
-                            WHITE,
-                            false,
-                        );
+                    // Diagonal hatching, clipped to the cell.
+                    for y in cy..cy + ch {
+                        for x in cx..cx + cw {
+                            if (x - cx + y - cy) % 12 == 0 {
+                                c.set(x, y, WHITE);
+                            }
+                        }
                     }
                     c.rect(cx, cy, cx + cw, cy, GREY);
                     let s = "n/a";

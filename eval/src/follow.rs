@@ -124,7 +124,12 @@ fn write_curve(out: &Path, points: &[CurvePoint]) -> Result<()> {
         serde_json::to_string_pretty(points)?,
     )
     .context("cannot write curve.json")?;
-    let x = |p: &CurvePoint| p.env_steps.map_or(p.version as f64, |s| s as f64);
+    // Env steps when every point has them, else versions for all (one axis, one unit).
+    let uses_steps = points.iter().all(|p| p.env_steps.is_some());
+    let x = |p: &CurvePoint| match (uses_steps, p.env_steps) {
+        (true, Some(s)) => s as f64,
+        _ => p.version as f64,
+    };
     let series: Vec<Series> = suites
         .iter()
         .enumerate()
@@ -143,13 +148,12 @@ fn write_curve(out: &Path, points: &[CurvePoint]) -> Result<()> {
         .collect();
     let hlines = PAPER_TRACKING
         .iter()
-        .filter(|(c, _, _)| suites.iter().any(|s| s.ends_with(c)))
+        .filter(|(c, _, _)| suites.iter().any(|s| s.ends_with(&format!("/{c}"))))
         .map(|(c, _, total)| HLine {
             y: *total,
             label: format!("paper {c}"),
         })
         .collect();
-    let uses_steps = points.iter().all(|p| p.env_steps.is_some());
     plot::line_chart(
         "evaluation payload RMSE while training",
         &[Panel {

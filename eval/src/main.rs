@@ -142,13 +142,25 @@ impl ProtocolArgs {
         if sets.is_empty() {
             return Ok(policy);
         }
-        policy.env = with_env_sets(&policy.env, &sets)?;
-        // The layout must still be the policy's.
-        roverfly_common::env::Env::new(std::sync::Arc::new(policy.env.clone()), 0, 0)
-            .map(|e| e.obs_dim())
-            .ok()
-            .filter(|&d| d == policy.provenance.obs_dim)
-            .with_context(|| "--set changed the observation the policy reads".to_owned())?;
+        let env = with_env_sets(&policy.env, &sets)?;
+        let layout = roverfly_common::env::Env::new(std::sync::Arc::new(env.clone()), 0, 0)
+            .context("--set made the evaluation environment invalid")?
+            .layout()
+            .clone();
+        let before = roverfly_common::env::Env::new(std::sync::Arc::new(policy.env.clone()), 0, 0)?
+            .layout()
+            .clone();
+        ensure!(
+            layout == before,
+            "--set changed the observation the policy reads ({} entries, H = {}, F = {} instead of {}, {}, {})",
+            layout.dim,
+            layout.history,
+            layout.preview,
+            before.dim,
+            before.history,
+            before.preview
+        );
+        policy.env = env;
         Ok(policy)
     }
 }
@@ -289,6 +301,12 @@ fn print_summary(ev: &protocol::Evaluation) {
     }
 }
 
+/// A duration from a command-line number of seconds (finite, not negative).
+fn seconds(s: f64, what: &str) -> Result<Duration> {
+    Duration::try_from_secs_f64(s)
+        .with_context(|| format!("{what} {s}: a number of seconds, 0 or more"))
+}
+
 fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
 }
@@ -359,8 +377,8 @@ fn run(cli: Cli) -> Result<()> {
                 net,
                 every,
                 max_evals,
-                idle_exit: idle_exit.map(Duration::from_secs_f64),
-                wait: Duration::from_secs_f64(wait),
+                idle_exit: idle_exit.map(|s| seconds(s, "--idle-exit")).transpose()?,
+                wait: seconds(wait, "--wait")?,
                 protocol: p,
                 keep_reports,
                 env_sets,

@@ -27,7 +27,7 @@ pub fn rmse(errors: &[[f64; 3]]) -> Option<([f64; 3], f64)> {
 /// τ).
 pub fn settling_time(error: &[f64], dt: f64, eps: f64, tau: f64) -> Option<f64> {
     // Samples in a window of length τ starting at sample k: k ..= k + w.
-    let w = (tau / dt - 1e-9).ceil().max(0.0) as usize;
+    let w = (tau / dt + 1e-9).floor().max(0.0) as usize;
     if error.len() <= w {
         return None;
     }

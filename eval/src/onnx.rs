@@ -291,10 +291,29 @@ impl Tensor {
             Data::F32(_) => Err("expected an int64 tensor".to_owned()),
         }
     }
+}
 
-    fn len(&self) -> usize {
-        self.shape.iter().product()
-    }
+/// Most elements one tensor may hold (1 GiB of float32): larger shapes are refused.
+pub const MAX_ELEMENTS: usize = 1 << 28;
+
+/// The element count of `shape`, refusing overflow and anything over [`MAX_ELEMENTS`].
+fn elements(shape: &[usize]) -> Result<usize, String> {
+    shape
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .filter(|&n| n <= MAX_ELEMENTS)
+        .ok_or_else(|| format!("shape {shape:?} is larger than {MAX_ELEMENTS} elements"))
+}
+
+/// Dimensions from an int64 shape tensor, refusing negatives and oversized shapes.
+fn dims_of(t: &Tensor) -> Result<Vec<usize>, String> {
+    let shape: Vec<usize> = t
+        .ints()?
+        .iter()
+        .map(|&d| usize::try_from(d).map_err(|_| format!("dimension {d}")))
+        .collect::<Result<_, _>>()?;
+    elements(&shape)?;
+    Ok(shape)
 }
 
 fn tensor_from_proto(t: &proto::TensorProto) -> Result<Tensor, String> {
@@ -306,7 +325,7 @@ fn tensor_from_proto(t: &proto::TensorProto) -> Result<Tensor, String> {
         .iter()
         .map(|&d| usize::try_from(d).map_err(|_| format!("tensor `{}` dim {d}", t.name)))
         .collect::<Result<_, _>>()?;
-    let n: usize = shape.iter().product();
+    let n = elements(&shape).map_err(|e| format!("tensor `{}`: {e}", t.name))?;
     let raw = &t.raw_data;
     let out = match t.data_type {
         1 => {
@@ -664,7 +683,7 @@ fn broadcast_index(k: usize, out: &[usize], shape: &[usize]) -> usize {
 
 fn binary(a: &Tensor, b: &Tensor, f: impl Fn(f64, f64) -> f64) -> Result<Tensor, String> {
     let shape = broadcast_shape(&a.shape, &b.shape)?;
-    let n: usize = shape.iter().product();
+    let n = elements(&shape)?;
     match (&a.data, &b.data) {
         (Data::I64(x), Data::I64(y)) => {
             let v = (0..n)
@@ -789,6 +808,7 @@ fn resolve_shape(spec: &[i64], input: &[usize], allow_zero: bool) -> Result<Vec<
             _ => return Err(format!("bad shape {spec:?}")),
         }
     }
+    elements(&out)?;
     if let Some(i) = infer {
         let rest: usize = out.iter().product();
         if rest == 0 || total % rest != 0 {
@@ -822,22 +842,23 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
             }
         }
         "Constant" => {
-            let at = attr(n, "value").ok_or("Constant without a `value` tensor")?;
-            if let Some(t) = &at.t {
+            if let Some(t) = attr(n, "value").and_then(|a| a.t.as_ref()) {
                 tensor_from_proto(t)?
-            } else if attr(n, "value_float").is_some() {
-                Tensor::f32(Vec::new(), vec![attr_f(n, "value_float", 0.0)])
+            } else if let Some(a) = attr(n, "value_float") {
+                Tensor::f32(Vec::new(), vec![a.f])
+            } else if let Some(a) = attr(n, "value_floats") {
+                Tensor::f32(vec![a.floats.len()], a.floats.clone())
+            } else if let Some(a) = attr(n, "value_int") {
+                Tensor::i64(Vec::new(), vec![a.i])
+            } else if let Some(a) = attr(n, "value_ints") {
+                Tensor::i64(vec![a.ints.len()], a.ints.clone())
             } else {
-                return Err("Constant without a tensor value".to_owned());
+                return Err("Constant without a tensor, float(s) or int(s) value".to_owned());
             }
         }
         "ConstantOfShape" => {
-            let shape: Vec<usize> = a()?
-                .ints()?
-                .iter()
-                .map(|&d| usize::try_from(d).map_err(|_| format!("dim {d}")))
-                .collect::<Result<_, _>>()?;
-            let len: usize = shape.iter().product();
+            let shape = dims_of(a()?)?;
+            let len = elements(&shape)?;
             let value = match attr(n, "value").and_then(|v| v.t.as_ref()) {
                 Some(t) => tensor_from_proto(t)?,
                 None => Tensor::f32(vec![1], vec![0.0]),
@@ -861,10 +882,15 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
             if axis < 0 {
                 axis += r;
             }
-            let axis = usize::try_from(axis).map_err(|_| "bad axis".to_owned())?;
-            let outer: usize = t.shape[..axis.min(t.shape.len())].iter().product();
+            if !(0..=r).contains(&axis) {
+                return Err(format!("axis {} for rank {r}", attr_i(n, "axis", 1)));
+            }
+            let axis = axis as usize;
             Tensor {
-                shape: vec![outer, t.len() / outer.max(1)],
+                shape: vec![
+                    t.shape[..axis].iter().product(),
+                    t.shape[axis..].iter().product(),
+                ],
                 data: t.data.clone(),
             }
         }
@@ -879,13 +905,9 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
         }
         "Expand" => {
             let t = a()?;
-            let spec: Vec<usize> = b()?
-                .ints()?
-                .iter()
-                .map(|&d| usize::try_from(d).map_err(|_| format!("dim {d}")))
-                .collect::<Result<_, _>>()?;
+            let spec = dims_of(b()?)?;
             let shape = broadcast_shape(&t.shape, &spec)?;
-            let len: usize = shape.iter().product();
+            let len = elements(&shape)?;
             match &t.data {
                 Data::F32(v) => Tensor::f32(
                     shape.clone(),
@@ -907,7 +929,10 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
         "Div" => binary(a()?, b()?, |x, y| x / y)?,
         "Pow" => binary(a()?, b()?, f64::powf)?,
         "Neg" => match &a()?.data {
-            Data::I64(v) => Tensor::i64(a()?.shape.clone(), v.iter().map(|x| -x).collect()),
+            Data::I64(v) => Tensor::i64(
+                a()?.shape.clone(),
+                v.iter().map(|x| x.wrapping_neg()).collect(),
+            ),
             Data::F32(_) => unary(a()?, |x| -x)?,
         },
         "Exp" => unary(a()?, f64::exp)?,
@@ -947,7 +972,12 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
             let c = args.get(2).copied().flatten();
             let cv = c.map(|c| (c.to_f64(), c.shape.clone()));
             if let Some((_, cs)) = &cv {
-                broadcast_shape(&out_shape, cs)?;
+                // C broadcasts to (M, N) one way only.
+                if cs.len() > 2 || broadcast_shape(&out_shape, cs)? != out_shape {
+                    return Err(format!(
+                        "Gemm bias of shape {cs:?} does not broadcast to {out_shape:?}"
+                    ));
+                }
             }
             let v = (0..m * nn)
                 .map(|i| {
@@ -986,6 +1016,9 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
                 None => attr(n, "axes").map(|a| a.ints.clone()).unwrap_or_default(),
             };
             let keep = attr_i(n, "keepdims", 1) != 0;
+            if axes.is_empty() && attr_i(n, "noop_with_empty_axes", 0) != 0 {
+                return Ok(t.clone());
+            }
             let mut axes: Vec<usize> = if axes.is_empty() {
                 (0..r).collect()
             } else {
@@ -1166,6 +1199,53 @@ mod tests {
             .run(&[("x", Tensor::f32(vec![1], vec![1.0]))])
             .expect_err("undefined input");
         assert!(e.to_string().contains("`nope`"), "{e}");
+    }
+
+    #[test]
+    fn spec_corners_flatten_reduce_noop_gemm_bias_and_huge_shapes() {
+        let t = Tensor::f32(vec![0, 5], Vec::new());
+        let mut f = node("Flatten", &["x"], "y");
+        assert_eq!(
+            eval_node(&f, &[Some(&t)]).expect("flatten").shape,
+            vec![0, 5]
+        );
+        f.attribute.push(proto::AttributeProto {
+            name: "axis".to_owned(),
+            i: 3,
+            r#type: 2,
+            ..Default::default()
+        });
+        assert!(eval_node(&f, &[Some(&t)]).is_err(), "axis > rank");
+        let x = Tensor::f32(vec![2, 2], vec![1.0, 2.0, 3.0, 4.0]);
+        let mut r = node("ReduceSum", &["x"], "y");
+        r.attribute.push(proto::AttributeProto {
+            name: "noop_with_empty_axes".to_owned(),
+            i: 1,
+            r#type: 2,
+            ..Default::default()
+        });
+        assert_eq!(eval_node(&r, &[Some(&x)]).expect("noop"), x);
+        let w = Tensor::f32(vec![2, 2], vec![1.0, 0.0, 0.0, 1.0]);
+        let c = Tensor::f32(vec![1, 2, 2], vec![0.0; 4]);
+        let g = node("Gemm", &["x", "w", "c"], "y");
+        assert!(
+            eval_node(&g, &[Some(&x), Some(&w), Some(&c)]).is_err(),
+            "rank-3 bias"
+        );
+        let huge = Tensor::i64(vec![3], vec![1 << 40, 1 << 40, 2]);
+        let e = eval_node(&node("ConstantOfShape", &["s"], "y"), &[Some(&huge)]).expect_err("huge");
+        assert!(e.contains("larger than"), "{e}");
+        let mut k = node("Constant", &[], "y");
+        k.attribute.push(proto::AttributeProto {
+            name: "value_ints".to_owned(),
+            ints: vec![-1, 3],
+            r#type: 7,
+            ..Default::default()
+        });
+        assert_eq!(
+            eval_node(&k, &[]).expect("ints"),
+            Tensor::i64(vec![2], vec![-1, 3])
+        );
     }
 
     #[test]

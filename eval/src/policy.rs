@@ -317,11 +317,12 @@ pub fn from_onnx(path: &Path) -> Result<LoadedPolicy> {
         obs_dim,
         action_dim,
     };
-    // Fail now on a model that does not run: one zero observation.
+    // Fail now on a model that does not run, or not on batches (the evaluator batches
+    // episodes): two zero observations.
     let mut probe = policy.clone();
     let mut out = Vec::new();
     probe
-        .act(&vec![0.0; obs_dim], 1, &mut out)
+        .act(&vec![0.0; 2 * obs_dim], 2, &mut out)
         .with_context(|| {
             format!(
                 "`{}` does not run on a {obs_dim}-entry observation",

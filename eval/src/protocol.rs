@@ -120,7 +120,10 @@ impl ProtocolConfig {
 
     /// Refuses empty or out-of-domain settings.
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.episodes > 0, "episodes must be at least 1");
+        ensure!(
+            (1..=MAX_EPISODES).contains(&self.episodes),
+            "episodes must be 1 to {MAX_EPISODES}"
+        );
         ensure!(
             self.settling_eps > 0.0 && self.settling_tau > 0.0,
             "the settling band and window must be positive"
@@ -220,7 +223,7 @@ pub struct Summary {
     pub rmse_completed: Option<f64>,
     /// Largest episode RMSE, m.
     pub rmse_max: f64,
-    /// Hover: episodes that settled.
+    /// Hover: completed episodes that settled.
     pub settled: Option<usize>,
     /// Hover: mean T_s of the settled episodes, s.
     pub settling_time: Option<f64>,
@@ -273,6 +276,39 @@ pub struct Evaluation {
     pub failures: BTreeMap<String, usize>,
 }
 
+/// Most episodes per suite (the stream blocks are this far apart).
+pub const MAX_EPISODES: usize = 100_000;
+
+#[derive(Debug, Clone, Copy)]
+enum Block {
+    Tracking,
+    Hover,
+    GridTracking,
+    GridHover,
+}
+
+/// First stream of a suite's block: `(kind, index)` picks one of many disjoint blocks of
+/// [`MAX_EPISODES`] streams. Impulse tracking shares the clean tracking block (the same
+/// references and draws, with impulses on top).
+fn stream_base(kind: Block, index: usize) -> u64 {
+    let kind = match kind {
+        Block::Tracking => 0u64,
+        Block::Hover => 1,
+        Block::GridTracking => 2,
+        Block::GridHover => 3,
+    };
+    // Up to 2^20 indices per kind.
+    ((kind << 20) | (index as u64 & 0xF_FFFF)) * MAX_EPISODES as u64
+}
+
+/// A grid cell's index from its (m_P, l) in units of 1 g and 1 mm (so the same cell gets the
+/// same streams in any grid).
+fn grid_cell(mass: f64, length: f64) -> usize {
+    let g = (mass * 1000.0).round() as usize;
+    let mm = (length * 1000.0).round() as usize;
+    ((g & 0x3FF) << 10) | (mm & 0x3FF)
+}
+
 struct Batch {
     suite: String,
     mass: f64,
@@ -291,17 +327,19 @@ fn end_name(e: &EpisodeEnd) -> String {
 
 fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64, p: &ProtocolConfig) -> EpisodeRow {
     let s = &r.stats;
-    let (ts, tn, ratio, ess) = if hover {
+    // T_n belongs to the episode; the settling figures only to completed ones (a crash after
+    // settling is not a settling).
+    let tn =
+        Some(metrics::natural_period(s.cable_length, r.gravity)).filter(|t| hover && *t > 1e-9);
+    let (ts, ratio, ess) = if hover && s.end == EpisodeEnd::Truncated {
         let ts = metrics::settling_time(&r.error, dt, p.settling_eps, p.settling_tau);
-        let tn = metrics::natural_period(s.cable_length, r.gravity);
         (
             ts,
-            Some(tn),
             metrics::normalized_settling(ts, s.cable_length, r.gravity),
             metrics::steady_state_error(&r.error, dt, STEADY_WINDOW),
         )
     } else {
-        (None, None, None, None)
+        (None, None, None)
     };
     EpisodeRow {
         suite: suite.to_owned(),
@@ -407,41 +445,47 @@ pub fn evaluate(
     );
     let (tracking, impulses, hover) = variants(&policy.env, p)?;
     let (tracking, impulses, hover) = (Arc::new(tracking), Arc::new(impulses), Arc::new(hover));
-    let mut next_stream = 0u64;
     let mut batches: Vec<Batch> = Vec::new();
-    let mut add =
-        |suite: String, env: &Arc<EnvConfig>, mass: f64, length: f64, n: usize, traces: usize| {
-            let first = next_stream;
-            let specs = (0..n)
-                .map(|k| EpisodeSpec {
-                    env: Arc::clone(env),
-                    seed: p.seed,
-                    stream: first + k as u64,
-                    overrides: EpisodeOverrides {
-                        payload_mass: Some(mass),
-                        cable_length: Some(length),
-                        trajectory: None,
-                    },
-                    trace: k < traces,
-                })
-                .collect();
-            next_stream += n as u64;
-            batches.push(Batch {
-                suite,
-                mass,
-                length,
-                hover: env.task.kind == TaskKind::Hover,
-                first,
-                specs,
-            });
-        };
-    for c in CONDITIONS {
+    let mut add = |suite: String,
+                   first: u64,
+                   env: &Arc<EnvConfig>,
+                   (mass, length): (f64, f64),
+                   n: usize,
+                   traces: usize| {
+        let group = batches.len();
+        let specs = (0..n)
+            .map(|k| EpisodeSpec {
+                env: Arc::clone(env),
+                seed: p.seed,
+                stream: first + k as u64,
+                overrides: EpisodeOverrides {
+                    payload_mass: Some(mass),
+                    cable_length: Some(length),
+                    trajectory: None,
+                },
+                trace: k < traces,
+                group,
+            })
+            .collect();
+        batches.push(Batch {
+            suite,
+            mass,
+            length,
+            hover: env.task.kind == TaskKind::Hover,
+            first,
+            specs,
+        });
+    };
+    // Fixed stream blocks per suite (see `stream_base`), so a suite's episodes do not depend
+    // on which other suites run.
+    for (ci, c) in CONDITIONS.into_iter().enumerate() {
+        let track = stream_base(Block::Tracking, ci);
         if p.tracking {
             add(
                 format!("tracking/{}", c.name),
+                track,
                 &tracking,
-                c.mass,
-                c.length,
+                (c.mass, c.length),
                 p.episodes,
                 p.traces,
             );
@@ -449,19 +493,20 @@ pub fn evaluate(
         if p.impulses {
             add(
                 format!("impulses/{}", c.name),
+                track,
                 &impulses,
-                c.mass,
-                c.length,
+                (c.mass, c.length),
                 p.episodes,
                 p.traces,
             );
         }
         if p.hover {
+            let first = stream_base(Block::Hover, ci);
             add(
                 format!("hover/{}", c.name),
+                first,
                 &hover,
-                c.mass,
-                c.length,
+                (c.mass, c.length),
                 p.episodes,
                 p.traces.max(3),
             );
@@ -470,19 +515,20 @@ pub fn evaluate(
     if p.grid {
         for &m in &p.grid_mass {
             for &l in &p.grid_length {
+                let cell = grid_cell(m, l);
                 add(
                     format!("grid_tracking/m{m}_l{l}"),
+                    stream_base(Block::GridTracking, cell),
                     &tracking,
-                    m,
-                    l,
+                    (m, l),
                     p.grid_episodes,
                     0,
                 );
                 add(
                     format!("grid_hover/m{m}_l{l}"),
+                    stream_base(Block::GridHover, cell),
                     &hover,
-                    m,
-                    l,
+                    (m, l),
                     p.grid_episodes,
                     0,
                 );

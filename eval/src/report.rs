@@ -278,11 +278,11 @@ fn plots(dir: &Path, ev: &Evaluation, label: &str) -> Result<Vec<String>> {
                     .collect(),
                 hlines: vec![
                     HLine {
-                        y: SETTLING_EPS,
+                        y: ev.protocol.settling_eps,
                         label: "+eps".into(),
                     },
                     HLine {
-                        y: -SETTLING_EPS,
+                        y: -ev.protocol.settling_eps,
                         label: "-eps".into(),
                     },
                 ],
@@ -445,8 +445,10 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
     let _ = writeln!(s, "- Generated {} by `{command}`.", now_utc());
     let _ = writeln!(
         s,
-        "- Episodes: seed {} (disjoint from the training seeds {:?}); each suite's streams are listed below, so \
-         `roverfly-eval` with the same seed reruns every episode. Tracking episodes are {}, hover episodes {} s.",
+        "- Episodes: seed {} (disjoint from the training seeds {:?}). Each suite has its own fixed block of streams \
+         (listed below; impulses fly the clean tracking suite's references), so the same suite with the same seed and \
+         episode count gives the same episodes bitwise, whatever else runs. Tracking episodes are {}, hover episodes {} s; \
+         hover figures count completed episodes only.",
         p.seed,
         prov.training_seeds,
         p.tracking_seconds.map_or_else(|| "the environment's length".to_owned(), |t| format!("{t} s")),
@@ -465,19 +467,19 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
             s,
             "Payload RMSE in cm, mean over episodes (total = sqrt(mean ||e||^2), the paper's time-averaged norm).\n"
         );
-        let _ = writeln!(s, "| suite | m_P [kg] | l [m] | streams | completed | x | y | z | total | completed only | paper total | |");
+        let _ = writeln!(s, "| suite | m_P [kg] | l [m] | streams (first + count) | completed | x | y | z | total | completed only | paper total | |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
         for t in &ev.tracking {
             let cond = t.suite.split('/').nth(1).unwrap_or("");
             let paper = PAPER_TRACKING.iter().find(|p| p.0 == cond);
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {}..{} | {}/{} | {} | {} | {} | **{}** ± {} | {} | {} | {} |",
+                "| {} | {} | {} | {} + {} | {}/{} | {} | {} | {} | **{}** ± {} | {} | {} | {} |",
                 t.suite,
                 t.mass,
                 t.length,
                 t.first_stream,
-                t.first_stream + t.episodes as u64,
+                t.episodes,
                 t.completed,
                 t.episodes,
                 cm(t.rmse_axes[0]),
@@ -508,15 +510,15 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
             p.settling_tau,
             if (p.settling_eps, p.settling_tau) == (SETTLING_EPS, SETTLING_TAU) { " (the paper's)" } else { " (the paper uses 0.01 m, 0.5 s)" }
         );
-        let _ = writeln!(s, "| suite | streams | settled | T_s [s] | T_n [s] | T_s/T_n mean | median | e_ss [cm] | failures |");
+        let _ = writeln!(s, "| suite | streams (first + count) | settled (of completed) | T_s [s] | T_n [s] | T_s/T_n mean | median | e_ss [cm] | failures |");
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for h in &ev.hover {
             let _ = writeln!(
                 s,
-                "| {} | {}..{} | {}/{} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} + {} | {}/{} | {} | {} | {} | {} | {} | {} |",
                 h.suite,
                 h.first_stream,
-                h.first_stream + h.episodes as u64,
+                h.episodes,
                 h.settled.unwrap_or(0),
                 h.episodes,
                 opt(h.settling_time, 2),

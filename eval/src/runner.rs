@@ -21,6 +21,9 @@ pub struct EpisodeSpec {
     pub overrides: EpisodeOverrides,
     /// Keep the payload and reference positions of every step.
     pub trace: bool,
+    /// Batches never mix groups (a suite is a group), so a group's results do not depend on
+    /// the other groups run with it.
+    pub group: usize,
 }
 
 /// Positions over an episode (sample 0 is the initial state).
@@ -66,9 +69,20 @@ pub fn run_episodes(
     if specs.is_empty() {
         return Ok(Vec::new());
     }
-    // Fixed batches of consecutive episodes, taken by the threads from a shared counter: the
-    // batches (and so every floating-point operation) are the same for any thread count.
-    let batches: Vec<&[EpisodeSpec]> = specs.chunks(BATCH).collect();
+    // Fixed batches of consecutive episodes of one group, taken by the threads from a shared
+    // counter: the batches (and so every floating-point operation) are the same for any
+    // thread count.
+    let mut batches: Vec<&[EpisodeSpec]> = Vec::new();
+    let mut start = 0;
+    while start < specs.len() {
+        let g = specs[start].group;
+        let end = specs[start..]
+            .iter()
+            .position(|s| s.group != g)
+            .map_or(specs.len(), |k| start + k);
+        batches.extend(specs[start..end].chunks(BATCH));
+        start = end;
+    }
     let threads = threads.clamp(1, batches.len());
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<Result<Vec<Done>>> = std::thread::scope(|scope| {

@@ -31,6 +31,7 @@ fn specs(p: &policy::LoadedPolicy, n: usize, seconds: f64) -> Vec<EpisodeSpec> {
                 trajectory: None,
             },
             trace: true,
+            group: k / 7,
         })
         .collect()
 }

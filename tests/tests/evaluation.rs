@@ -114,13 +114,27 @@ fn evaluates_a_trained_checkpoint_with_the_whole_protocol() {
     let episodes = ev["episodes"].as_array().expect("episodes");
     // 2 conditions x (tracking, impulses, hover) x 2 + 4 cells x 2 x 1.
     assert_eq!(episodes.len(), 20);
+    // Each suite has its own streams, except that impulses fly the clean tracking references.
+    let streams_of = |prefix: &str| -> Vec<u64> {
+        episodes
+            .iter()
+            .filter(|e| e["suite"].as_str().is_some_and(|s| s.starts_with(prefix)))
+            .map(|e| e["stream"].as_u64().expect("stream"))
+            .collect()
+    };
+    assert_eq!(streams_of("tracking/"), streams_of("impulses/"));
     let mut streams: Vec<u64> = episodes
         .iter()
+        .filter(|e| {
+            e["suite"]
+                .as_str()
+                .is_some_and(|s| !s.starts_with("impulses/"))
+        })
         .map(|e| e["stream"].as_u64().expect("stream"))
         .collect();
     streams.sort_unstable();
     streams.dedup();
-    assert_eq!(streams.len(), 20, "every episode has its own stream");
+    assert_eq!(streams.len(), 16, "every other episode has its own stream");
     for s in tracking {
         let rmse = s["rmse"].as_f64().expect("rmse");
         assert!(rmse.is_finite() && rmse > 0.0, "{s}");
@@ -195,6 +209,27 @@ fn evaluates_a_trained_checkpoint_with_the_whole_protocol() {
         csv,
         "episodes differ between 2 threads and 1"
     );
+    // A suite's episodes do not depend on which other suites run.
+    let out4 = dir.join("out4");
+    let mut args = vec![
+        "run",
+        run.to_str().expect("utf-8"),
+        "--suites",
+        "tracking",
+        "--out",
+    ];
+    args.push(out4.to_str().expect("utf-8"));
+    args.extend(SMALL);
+    ok(&eval(&args));
+    let alone = std::fs::read_to_string(out4.join("episodes.csv")).expect("episodes.csv");
+    let tracking_rows = |t: &str| -> Vec<String> {
+        t.lines()
+            .filter(|l| l.starts_with("tracking/"))
+            .map(str::to_owned)
+            .collect()
+    };
+    assert_eq!(tracking_rows(&alone).len(), 4);
+    assert_eq!(tracking_rows(&alone), tracking_rows(&csv));
     // Another seed gives other episodes.
     let out3 = dir.join("out3");
     let mut args = vec![
