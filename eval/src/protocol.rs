@@ -287,18 +287,19 @@ enum Block {
     GridHover,
 }
 
-/// First stream of a suite's block: `(kind, index)` picks one of many disjoint blocks of
-/// [`MAX_EPISODES`] streams. Impulse tracking shares the clean tracking block (the same
-/// references and draws, with impulses on top).
+/// First stream of a suite's block of [`MAX_EPISODES`] streams: tracking condition `c` at
+/// `c · 10⁵`, hover at `10⁶ + c · 10⁵`, grid tracking cell `k` at `10⁷ + k · 10⁵` and grid hover
+/// at `2 · 10¹¹ + k · 10⁵` (cells are below 2²⁰, so the ranges never meet). Impulse tracking
+/// shares the clean tracking block (the same references and draws, with impulses on top).
 fn stream_base(kind: Block, index: usize) -> u64 {
-    let kind = match kind {
-        Block::Tracking => 0u64,
-        Block::Hover => 1,
-        Block::GridTracking => 2,
-        Block::GridHover => 3,
-    };
-    // Up to 2^20 indices per kind.
-    ((kind << 20) | (index as u64 & 0xF_FFFF)) * MAX_EPISODES as u64
+    let block = MAX_EPISODES as u64;
+    let index = index as u64 & 0xF_FFFF;
+    match kind {
+        Block::Tracking => index * block,
+        Block::Hover => 1_000_000 + index * block,
+        Block::GridTracking => 10_000_000 + index * block,
+        Block::GridHover => 200_000_000_000 + index * block,
+    }
 }
 
 /// A grid cell's index from its (m_P, l) in units of 1 g and 1 mm (so the same cell gets the
