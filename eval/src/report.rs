@@ -187,6 +187,12 @@ fn grid_values(
         .collect()
 }
 
+fn file_name(f: &Path) -> String {
+    f.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
 fn plots(dir: &Path, ev: &Evaluation, label: &str) -> Result<Vec<String>> {
     let mut files = Vec::new();
     let io = |f: &Path| format!("cannot write the plot `{}`", f.display());
@@ -240,11 +246,7 @@ fn plots(dir: &Path, ev: &Evaluation, label: &str) -> Result<Vec<String>> {
                 &f,
             )
             .with_context(|| io(&f))?;
-            files.push(
-                f.file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default(),
-            );
+            files.push(file_name(&f));
         }
     }
     // Hover: e_x, e_y, e_z of the traced episodes, one chart per condition.
@@ -299,11 +301,7 @@ fn plots(dir: &Path, ev: &Evaluation, label: &str) -> Result<Vec<String>> {
             &f,
         )
         .with_context(|| io(&f))?;
-        files.push(
-            f.file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default(),
-        );
+        files.push(file_name(&f));
     }
     if !ev.grid_tracking.is_empty() {
         let p = &ev.protocol;
@@ -319,7 +317,7 @@ fn plots(dir: &Path, ev: &Evaluation, label: &str) -> Result<Vec<String>> {
             &f,
         )
         .with_context(|| io(&f))?;
-        files.push("heatmap_rmse.png".into());
+        files.push(file_name(&f));
         let f = dir.join("heatmap_settling.png");
         plot::heatmap(
             &format!("{label}: T_s / T_n, hover"),
@@ -332,7 +330,7 @@ fn plots(dir: &Path, ev: &Evaluation, label: &str) -> Result<Vec<String>> {
             &f,
         )
         .with_context(|| io(&f))?;
-        files.push("heatmap_settling.png".into());
+        files.push(file_name(&f));
     }
     Ok(files)
 }

@@ -49,6 +49,23 @@ fn ok(out: &std::process::Output) -> String {
     text
 }
 
+/// `roverfly-eval COMMAND SOURCES EXTRA --out OUT` at the small protocol size; its output.
+fn eval_small(command: &str, sources: &[&Path], extra: &[&str], out: &Path) -> String {
+    let mut args: Vec<String> = vec![command.to_owned()];
+    args.extend(sources.iter().map(|p| p.display().to_string()));
+    args.extend(extra.iter().map(|s| (*s).to_owned()));
+    args.extend(["--out".to_owned(), out.display().to_string()]);
+    args.extend(SMALL.iter().map(|s| (*s).to_owned()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    ok(&eval(&refs))
+}
+
+/// The `results.json` an evaluation wrote into `out`.
+fn results(out: &Path) -> serde_json::Value {
+    let bytes = std::fs::read(out.join("results.json")).expect("results.json");
+    serde_json::from_slice(&bytes).expect("valid JSON")
+}
+
 fn failed(out: &std::process::Output) -> String {
     let text = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(
@@ -83,25 +100,14 @@ fn evaluates_a_trained_checkpoint_with_the_whole_protocol() {
     let dir = scratch("eval-run");
     let run = smoke_run(&dir);
     let out1 = dir.join("out1");
-    let mut args = vec![
-        "run",
-        run.to_str().expect("utf-8"),
-        "--threads",
-        "2",
-        "--out",
-    ];
-    args.push(out1.to_str().expect("utf-8"));
-    args.extend(SMALL);
-    let text = ok(&eval(&args));
+    let text = eval_small("run", &[&run], &["--threads", "2"], &out1);
     assert!(
         text.contains("tracking/no_payload") && text.contains("hover/payload"),
         "{text}"
     );
 
     // Every figure in JSON, with the seed and the stream blocks.
-    let json: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out1.join("results.json")).expect("results.json"))
-            .expect("valid JSON");
+    let json: serde_json::Value = results(&out1);
     assert_eq!(json["format"], "roverfly-eval/1");
     assert_eq!(json["policy"]["kind"], "checkpoint");
     let ev = &json["evaluation"];
@@ -194,16 +200,7 @@ fn evaluates_a_trained_checkpoint_with_the_whole_protocol() {
 
     // The same seed gives the same episodes, whatever the thread count.
     let out2 = dir.join("out2");
-    let mut args = vec![
-        "run",
-        run.to_str().expect("utf-8"),
-        "--threads",
-        "1",
-        "--out",
-    ];
-    args.push(out2.to_str().expect("utf-8"));
-    args.extend(SMALL);
-    ok(&eval(&args));
+    eval_small("run", &[&run], &["--threads", "1"], &out2);
     assert_eq!(
         std::fs::read_to_string(out2.join("episodes.csv")).expect("episodes.csv"),
         csv,
@@ -211,16 +208,7 @@ fn evaluates_a_trained_checkpoint_with_the_whole_protocol() {
     );
     // A suite's episodes do not depend on which other suites run.
     let out4 = dir.join("out4");
-    let mut args = vec![
-        "run",
-        run.to_str().expect("utf-8"),
-        "--suites",
-        "tracking",
-        "--out",
-    ];
-    args.push(out4.to_str().expect("utf-8"));
-    args.extend(SMALL);
-    ok(&eval(&args));
+    eval_small("run", &[&run], &["--suites", "tracking"], &out4);
     let alone = std::fs::read_to_string(out4.join("episodes.csv")).expect("episodes.csv");
     let tracking_rows = |t: &str| -> Vec<String> {
         t.lines()
@@ -232,34 +220,19 @@ fn evaluates_a_trained_checkpoint_with_the_whole_protocol() {
     assert_eq!(tracking_rows(&alone), tracking_rows(&csv));
     // Another seed gives other episodes.
     let out3 = dir.join("out3");
-    let mut args = vec![
+    eval_small(
         "run",
-        run.to_str().expect("utf-8"),
-        "--seed",
-        "12345",
-        "--suites",
-        "tracking",
-        "--out",
-    ];
-    args.push(out3.to_str().expect("utf-8"));
-    args.extend(SMALL);
-    ok(&eval(&args));
+        &[&run],
+        &["--seed", "12345", "--suites", "tracking"],
+        &out3,
+    );
     let other = std::fs::read_to_string(out3.join("episodes.csv")).expect("episodes.csv");
     assert_eq!(other.lines().count(), 5);
     assert_ne!(other.lines().nth(1), csv.lines().nth(1));
 
     // `--best` and an ablation table over two sources (the same H here).
     let abl = dir.join("abl");
-    let mut args = vec![
-        "ablation",
-        run.to_str().expect("utf-8"),
-        run.to_str().expect("utf-8"),
-        "--best",
-        "--out",
-    ];
-    args.push(abl.to_str().expect("utf-8"));
-    args.extend(SMALL);
-    ok(&eval(&args));
+    eval_small("ablation", &[&run, &run], &["--best"], &abl);
     let table = std::fs::read_to_string(abl.join("ablation.csv")).expect("ablation.csv");
     assert_eq!(table.lines().count(), 5, "{table}");
     assert!(
@@ -317,36 +290,14 @@ fn refuses_bad_sources_and_training_seeds_by_name() {
     let snap = run.join("loose").join("policy.safetensors");
     std::fs::copy(ck.join("policy.safetensors"), &snap).expect("copy");
     let out = dir.join("snap");
-    let mut args = vec![
-        "run",
-        snap.to_str().expect("utf-8"),
-        "--suites",
-        "tracking",
-        "--out",
-        out.to_str().expect("utf-8"),
-    ];
-    args.extend(SMALL);
-    ok(&eval(&args));
-    let json: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("results"))
-            .expect("json");
+    eval_small("run", &[&snap], &["--suites", "tracking"], &out);
+    let json: serde_json::Value = results(&out);
     assert_eq!(json["policy"]["kind"], "snapshot");
     assert_eq!(json["policy"]["version"].as_u64(), Some(ck_version));
     // The checkpoint folder itself is a checkpoint, with its env steps.
     let out = dir.join("ck");
-    let mut args = vec![
-        "run",
-        ck.to_str().expect("utf-8"),
-        "--suites",
-        "tracking",
-        "--out",
-        out.to_str().expect("utf-8"),
-    ];
-    args.extend(SMALL);
-    ok(&eval(&args));
-    let json: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("results"))
-            .expect("json");
+    eval_small("run", &[&ck], &["--suites", "tracking"], &out);
+    let json: serde_json::Value = results(&out);
     assert_eq!(json["policy"]["kind"], "checkpoint");
     assert_eq!(
         json["policy"]["env_steps"].as_u64(),
@@ -445,10 +396,7 @@ fn follow_evaluates_versions_of_a_live_local_run() {
         "a late start evaluates the latest at once: {versions:?} vs v{late}"
     );
     assert!(is_png(&out.join("eval_curve.png")));
-    let latest: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(out.join("latest/results.json")).expect("latest report"),
-    )
-    .expect("json");
+    let latest: serde_json::Value = results(&out.join("latest"));
     assert_eq!(latest["policy"]["kind"], "live");
     assert_eq!(
         latest["policy"]["version"].as_u64(),
