@@ -4,12 +4,14 @@
 //!
 //! - [`policy`]: where a policy comes from, and the environment it flies in.
 //! - [`onnx`]: the ONNX reader and interpreter.
+//! - [`export`]: ONNX export of a snapshot's deterministic policy.
 //! - [`runner`]: batched, multi-threaded episodes with the traces the metrics need.
 //! - [`metrics`]: RMSE, settling time, steady-state error, natural period.
 //! - [`protocol`]: the suites (tracking, impulses, hover, the (m_P, l) grid).
 //! - [`report`]: the outputs (plots drawn with `roverfly_common::plot`).
 //! - [`follow`]: evaluating a live run's versions as they are published.
 
+pub mod export;
 pub mod follow;
 pub mod metrics;
 pub mod onnx;

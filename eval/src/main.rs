@@ -198,6 +198,24 @@ enum Cmd {
         #[command(flatten)]
         protocol: ProtocolArgs,
     },
+    /// Export a policy's deterministic action to ONNX (observation in, action and value out,
+    /// the normaliser folded in as the first operation), and check the written file against
+    /// the Rust forward pass.
+    Export {
+        /// Run folder, checkpoint folder or policy.safetensors.
+        source: PathBuf,
+        /// Take the run's `checkpoints/best/` instead of its latest checkpoint.
+        #[arg(long)]
+        best: bool,
+        /// The .onnx file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write the check's observations with the Rust policy's actions and values as
+        /// JSON (`{"obs_dim", "action_dim", "obs", "action", "value"}`, row-major), for checking
+        /// the file in another runtime (`tests/python/onnxruntime_check.py`).
+        #[arg(long)]
+        check_data: Option<PathBuf>,
+    },
     /// Follow a live run over Zenoh and evaluate its new versions as they appear.
     Follow {
         /// The run's name (the learner's `run_name`).
@@ -353,6 +371,49 @@ fn run(cli: Cli) -> Result<()> {
             }
             let md = report::write_ablation(&out, &evals, &command_line())?;
             println!("ablation: {}", md.display());
+        }
+        Cmd::Export {
+            source,
+            best,
+            out,
+            check_data,
+        } => {
+            ensure!(
+                out.extension().is_some_and(|e| e == "onnx"),
+                "--out `{}`: an .onnx file name",
+                out.display()
+            );
+            let (snapshot, env, provenance) = policy::read_snapshot(&source, best)?;
+            let bytes = roverfly_eval::export::export_file(
+                &snapshot,
+                &env,
+                &provenance.training_seeds,
+                &out,
+            )?;
+            let check = roverfly_eval::export::check_file(&snapshot, &env, &out, 64, 7)?;
+            ensure!(
+                check.max_rel_diff <= 1e-5,
+                "the exported `{}` differs from the Rust policy by {:.2e} (relative to \
+                 max(1, |output|)); 1e-5 allowed",
+                out.display(),
+                check.max_rel_diff
+            );
+            if let Some(path) = &check_data {
+                roverfly_eval::export::write_check_data(&snapshot, &env, path, 64, 7)?;
+            }
+            println!(
+                "{} ({}, version {}, {} observation entries) -> {} ({bytes} bytes); our ONNX \
+                 reader agrees with the Rust policy on {} observations to {:.1e} (largest \
+                 |difference|, {:.1e} relative)",
+                source.display(),
+                provenance.kind,
+                snapshot.version,
+                snapshot.layout.dim,
+                out.display(),
+                check.rows,
+                check.max_abs_diff,
+                check.max_rel_diff
+            );
         }
         Cmd::Follow {
             run,

@@ -3,10 +3,10 @@
 //! operators an exported MLP policy uses.
 //!
 //! The interpreter runs float32 and int64 tensors with numpy broadcasting. Supported
-//! operators: Add, Cast, Constant, ConstantOfShape, Div, Exp, Expand, Flatten, Gemm, Identity,
-//! Log, MatMul, Mul, Neg, Pow, ReduceSum, Relu, Reshape, Shape, Sigmoid, Sqrt, Sub, Tanh. A
-//! model with anything else is refused at load time with the operator named. Matrix products
-//! accumulate in f64.
+//! operators: Add, Cast, Clip, Concat, Constant, ConstantOfShape, Div, Exp, Expand, Flatten,
+//! Gemm, Identity, Log, MatMul, Mul, Neg, Pow, ReduceSum, Relu, Reshape, Shape, Sigmoid, Slice,
+//! Sqrt, Sub, Tanh. A model with anything else is refused at load time with the operator named.
+//! Matrix products accumulate in f64.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -69,6 +69,26 @@ pub mod proto {
         /// Operator sets.
         #[prost(message, repeated, tag = "8")]
         pub opset_import: Vec<OperatorSetIdProto>,
+        /// Producer version.
+        #[prost(string, tag = "3")]
+        pub producer_version: String,
+        /// Documentation.
+        #[prost(string, tag = "6")]
+        pub doc_string: String,
+        /// Named metadata (`roverfly.*` keys for models this project exports).
+        #[prost(message, repeated, tag = "14")]
+        pub metadata_props: Vec<StringStringEntryProto>,
+    }
+
+    /// `StringStringEntryProto`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct StringStringEntryProto {
+        /// Key.
+        #[prost(string, tag = "1")]
+        pub key: String,
+        /// Value.
+        #[prost(string, tag = "2")]
+        pub value: String,
     }
 
     /// `OperatorSetIdProto`.
@@ -391,9 +411,11 @@ fn tensor_from_proto(t: &proto::TensorProto) -> Result<Tensor, String> {
     Ok(out)
 }
 
-const SUPPORTED: [&str; 23] = [
+const SUPPORTED: [&str; 26] = [
     "Add",
     "Cast",
+    "Clip",
+    "Concat",
     "Constant",
     "ConstantOfShape",
     "Div",
@@ -412,6 +434,7 @@ const SUPPORTED: [&str; 23] = [
     "Reshape",
     "Shape",
     "Sigmoid",
+    "Slice",
     "Sqrt",
     "Sub",
     "Tanh",
@@ -431,6 +454,8 @@ pub struct OnnxModel {
     pub producer: String,
     /// Default-domain opset version.
     pub opset: i64,
+    /// The model's metadata properties, in file order.
+    pub metadata: Vec<(String, String)>,
 }
 
 impl OnnxModel {
@@ -517,6 +542,11 @@ impl OnnxModel {
             outputs: g.output.iter().map(|o| o.name.clone()).collect(),
             producer: m.producer_name,
             opset,
+            metadata: m
+                .metadata_props
+                .into_iter()
+                .map(|e| (e.key, e.value))
+                .collect(),
         })
     }
 
@@ -822,6 +852,126 @@ fn resolve_shape(spec: &[i64], input: &[usize], allow_zero: bool) -> Result<Vec<
     Ok(out)
 }
 
+/// Row-major strides of `shape`.
+fn strides(shape: &[usize]) -> Vec<usize> {
+    let mut st = vec![1; shape.len()];
+    for d in (0..shape.len().saturating_sub(1)).rev() {
+        st[d] = st[d + 1] * shape[d + 1];
+    }
+    st
+}
+
+/// Gathers the elements at `index(k)` for every output element `k`, keeping the data type.
+fn gather(t: &Tensor, shape: Vec<usize>, index: impl Fn(usize) -> usize) -> Tensor {
+    let len = shape.iter().product();
+    match &t.data {
+        Data::F32(v) => Tensor::f32(shape, (0..len).map(|k| v[index(k)]).collect()),
+        Data::I64(v) => Tensor::i64(shape, (0..len).map(|k| v[index(k)]).collect()),
+    }
+}
+
+/// `Slice` (opset 10+): starts, ends, optional axes and steps as int64 inputs; positive steps.
+fn slice(t: &Tensor, args: &[Option<&Tensor>]) -> Result<Tensor, String> {
+    let r = t.shape.len() as i64;
+    let starts = arg(args, 1)?.ints()?;
+    let ends = arg(args, 2)?.ints()?;
+    if starts.len() != ends.len() {
+        return Err(format!("{} starts and {} ends", starts.len(), ends.len()));
+    }
+    let axes = match args.get(3).copied().flatten() {
+        Some(a) => a.ints()?,
+        None => (0..starts.len() as i64).collect(),
+    };
+    let steps = match args.get(4).copied().flatten() {
+        Some(s) => s.ints()?,
+        None => vec![1; starts.len()],
+    };
+    if axes.len() != starts.len() || steps.len() != starts.len() {
+        return Err("starts, ends, axes and steps differ in length".to_owned());
+    }
+    let mut lo: Vec<usize> = vec![0; t.shape.len()];
+    let mut step: Vec<usize> = vec![1; t.shape.len()];
+    let mut shape = t.shape.clone();
+    for i in 0..starts.len() {
+        let ax = if axes[i] < 0 { axes[i] + r } else { axes[i] };
+        if !(0..r).contains(&ax) {
+            return Err(format!("axis {} for rank {r}", axes[i]));
+        }
+        let ax = ax as usize;
+        if steps[i] < 1 {
+            return Err(format!(
+                "step {} (only positive steps are supported)",
+                steps[i]
+            ));
+        }
+        let dim = t.shape[ax] as i64;
+        let clamp = |v: i64| (if v < 0 { v + dim } else { v }).clamp(0, dim);
+        let (s, e) = (clamp(starts[i]), clamp(ends[i]));
+        lo[ax] = s as usize;
+        step[ax] = steps[i] as usize;
+        shape[ax] = if e > s {
+            ((e - s + steps[i] - 1) / steps[i]) as usize
+        } else {
+            0
+        };
+    }
+    elements(&shape)?;
+    let (out_st, in_st) = (strides(&shape), strides(&t.shape));
+    Ok(gather(t, shape.clone(), |k| {
+        (0..shape.len())
+            .map(|d| (lo[d] + (k / out_st[d]) % shape[d].max(1) * step[d]) * in_st[d])
+            .sum()
+    }))
+}
+
+/// `Concat` along the `axis` attribute; every input has the same rank, type and other sizes.
+fn concat(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, String> {
+    let parts: Vec<&Tensor> = args.iter().flatten().copied().collect();
+    let first = parts.first().ok_or("Concat without inputs")?;
+    let r = first.shape.len() as i64;
+    let axis = attr_i(n, "axis", 0);
+    let ax = if axis < 0 { axis + r } else { axis };
+    if !(0..r).contains(&ax) {
+        return Err(format!("axis {axis} for rank {r}"));
+    }
+    let ax = ax as usize;
+    let mut shape = first.shape.clone();
+    shape[ax] = 0;
+    for p in &parts {
+        let same_type = matches!(
+            (&p.data, &first.data),
+            (Data::F32(_), Data::F32(_)) | (Data::I64(_), Data::I64(_))
+        );
+        let same_sizes = p.shape.len() == first.shape.len()
+            && (0..p.shape.len()).all(|d| d == ax || p.shape[d] == first.shape[d]);
+        if !(same_type && same_sizes) {
+            return Err(format!(
+                "inputs of shapes {:?} and {:?} do not concatenate on axis {ax}",
+                first.shape, p.shape
+            ));
+        }
+        shape[ax] += p.shape[ax];
+    }
+    let len = elements(&shape)?;
+    let outer: usize = shape[..ax].iter().product();
+    let mut f = Vec::new();
+    let mut i = Vec::new();
+    for o in 0..outer {
+        for p in &parts {
+            let block: usize = p.shape[ax..].iter().product();
+            match &p.data {
+                Data::F32(v) => f.extend_from_slice(&v[o * block..(o + 1) * block]),
+                Data::I64(v) => i.extend_from_slice(&v[o * block..(o + 1) * block]),
+            }
+        }
+    }
+    Ok(match first.data {
+        Data::F32(_) if f.len() == len => Tensor::f32(shape, f),
+        Data::I64(_) if i.len() == len => Tensor::i64(shape, i),
+        _ => return Err("Concat of mixed element types".to_owned()),
+    })
+}
+
 fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, String> {
     let a = || arg(args, 0);
     let b = || arg(args, 1);
@@ -941,6 +1091,37 @@ fn eval_node(n: &proto::NodeProto, args: &[Option<&Tensor>]) -> Result<Tensor, S
         "Tanh" => unary(a()?, f64::tanh)?,
         "Relu" => unary(a()?, |x| x.max(0.0))?,
         "Sigmoid" => unary(a()?, |x| 1.0 / (1.0 + (-x).exp()))?,
+        "Clip" => {
+            // Opset 11+: optional scalar min and max inputs.
+            let bound = |i: usize| -> Result<Option<f64>, String> {
+                match args.get(i).copied().flatten() {
+                    None => Ok(None),
+                    Some(t) => match t.to_f64().as_slice() {
+                        [v] => Ok(Some(*v)),
+                        _ => Err(format!("Clip bound {i} of shape {:?}: a scalar", t.shape)),
+                    },
+                }
+            };
+            let (lo, hi) = (bound(1)?, bound(2)?);
+            let t = a()?;
+            match &t.data {
+                Data::I64(v) => Tensor::i64(
+                    t.shape.clone(),
+                    v.iter()
+                        .map(|&x| {
+                            let x = lo.map_or(x, |l| x.max(l as i64));
+                            hi.map_or(x, |h| x.min(h as i64))
+                        })
+                        .collect(),
+                ),
+                Data::F32(_) => unary(t, |x| {
+                    let x = lo.map_or(x, |l| x.max(l));
+                    hi.map_or(x, |h| x.min(h))
+                })?,
+            }
+        }
+        "Slice" => slice(a()?, args)?,
+        "Concat" => concat(n, args)?,
         "Gemm" => {
             let (x, w) = (a()?, b()?);
             if x.shape.len() != 2 || w.shape.len() != 2 {
@@ -1108,8 +1289,89 @@ mod tests {
                 domain: String::new(),
                 version: 17,
             }],
+            ..Default::default()
         }
         .encode_to_vec()
+    }
+
+    fn ints(name: &str, v: &[i64]) -> proto::TensorProto {
+        proto::TensorProto {
+            dims: vec![v.len() as i64],
+            data_type: 7,
+            name: name.to_owned(),
+            int64_data: v.to_vec(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn slice_concat_and_clip() {
+        // x [2, 5]; y = Concat(Clip(x[:, 3:], -1, 1), x[:, 0:3:2]) on axis 1.
+        let mut cat = node("Concat", &["tail", "head"], "y");
+        cat.attribute.push(proto::AttributeProto {
+            name: "axis".to_owned(),
+            i: -1,
+            r#type: 2,
+            ..Default::default()
+        });
+        let bytes = model(
+            vec![
+                node("Slice", &["x", "s3", "e9", "ax1"], "t"),
+                node("Clip", &["t", "lo", "hi"], "tail"),
+                node("Slice", &["x", "s0", "e3", "ax1", "st2"], "head"),
+                cat,
+            ],
+            vec![
+                ints("s3", &[3]),
+                ints("e9", &[9]),
+                ints("s0", &[0]),
+                ints("e3", &[3]),
+                ints("ax1", &[1]),
+                ints("st2", &[2]),
+                floats("lo", &[], &[-1.0]),
+                floats("hi", &[], &[1.0]),
+            ],
+            "y",
+        );
+        let m = OnnxModel::from_bytes(&bytes, "t").expect("load");
+        let x = Tensor::f32(
+            vec![2, 5],
+            vec![0.0, 1.0, 2.0, 3.0, -0.5, 5.0, 6.0, 7.0, -8.0, 0.25],
+        );
+        let y = m.run(&[("x", x)]).expect("run").remove(0);
+        assert_eq!(y.shape, vec![2, 4]);
+        assert_eq!(
+            y.as_f32().expect("f32"),
+            &[1.0, -0.5, 0.0, 2.0, -1.0, 0.25, 5.0, 7.0]
+        );
+        // Negative starts count from the end; an empty range has size 0.
+        let t = Tensor::f32(vec![1, 4], vec![1.0, 2.0, 3.0, 4.0]);
+        let starts = Tensor::i64(vec![1], vec![-2]);
+        let ends = Tensor::i64(vec![1], vec![100]);
+        let axes = Tensor::i64(vec![1], vec![1]);
+        let out = slice(&t, &[Some(&t), Some(&starts), Some(&ends), Some(&axes)]).expect("ok");
+        assert_eq!(out.as_f32().expect("f32"), &[3.0, 4.0]);
+        let empty = Tensor::i64(vec![1], vec![3]);
+        let out = slice(&t, &[Some(&t), Some(&empty), Some(&empty), Some(&axes)]).expect("ok");
+        assert_eq!(out.shape, vec![1, 0]);
+        // Mismatched sizes and negative steps are refused.
+        let back = Tensor::i64(vec![1], vec![-1]);
+        let err = slice(
+            &t,
+            &[
+                Some(&t),
+                Some(&starts),
+                Some(&ends),
+                Some(&axes),
+                Some(&back),
+            ],
+        )
+        .expect_err("negative step");
+        assert!(err.contains("step"), "{err}");
+        let other = Tensor::f32(vec![2, 3], vec![0.0; 6]);
+        let n = node("Concat", &["a", "b"], "y");
+        let err = concat(&n, &[Some(&t), Some(&other)]).expect_err("sizes differ");
+        assert!(err.contains("concatenate"), "{err}");
     }
 
     fn floats(name: &str, dims: &[i64], v: &[f32]) -> proto::TensorProto {

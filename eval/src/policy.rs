@@ -176,6 +176,14 @@ pub fn from_path(path: &Path, best: bool) -> Result<LoadedPolicy> {
         ensure!(!best, "--best applies to run folders, not ONNX files");
         return from_onnx(path);
     }
+    let (snapshot, env, provenance) = read_snapshot(path, best)?;
+    from_snapshot(snapshot, env, provenance)
+}
+
+/// The snapshot a run folder, checkpoint folder or snapshot file names (see [`from_path`]),
+/// with its evaluation environment (the run's training environment with its `eval.env`
+/// changes) and where it came from.
+pub fn read_snapshot(path: &Path, best: bool) -> Result<(PolicySnapshot, EnvConfig, Provenance)> {
     ensure!(path.exists(), "`{}` does not exist", path.display());
     let (run_dir, snapshot, env_steps, kind) = if path.join("config.toml").exists()
         && path.join("checkpoints").is_dir()
@@ -244,7 +252,7 @@ pub fn from_path(path: &Path, best: bool) -> Result<LoadedPolicy> {
         )
     })?;
     let env = cfg.eval_env()?;
-    from_snapshot(
+    Ok((
         snapshot,
         env,
         Provenance {
@@ -257,7 +265,7 @@ pub fn from_path(path: &Path, best: bool) -> Result<LoadedPolicy> {
             obs_dim: 0,
             config_hash: None,
         },
-    )
+    ))
 }
 
 fn read_best(run: &Path) -> Result<(PolicySnapshot, Option<u64>)> {
@@ -291,7 +299,36 @@ fn find_run_dir(dir: &Path) -> Option<PathBuf> {
 /// reference-compatible environment profile. Its first output must be the action.
 pub fn from_onnx(path: &Path) -> Result<LoadedPolicy> {
     let model = OnnxModel::load(path)?;
-    let env = EnvConfig::preset(Profile::Reference);
+    // A model this project exported names its environment; any other flies in the reference
+    // profile (the published policy's contract).
+    let env = match model
+        .metadata
+        .iter()
+        .find(|(k, _)| k == crate::export::META_ENV_CONFIG)
+    {
+        Some((_, text)) => EnvConfig::from_toml_str(text).with_context(|| {
+            format!(
+                "`{}`: its `{}` metadata is not a valid environment configuration",
+                path.display(),
+                crate::export::META_ENV_CONFIG
+            )
+        })?,
+        None => EnvConfig::preset(Profile::Reference),
+    };
+    let training_seeds: Vec<u64> = match model
+        .metadata
+        .iter()
+        .find(|(k, _)| k == crate::export::META_TRAINING_SEEDS)
+    {
+        Some((_, text)) => serde_json::from_str(text).with_context(|| {
+            format!(
+                "`{}`: its `{}` metadata is not a list of seeds",
+                path.display(),
+                crate::export::META_TRAINING_SEEDS
+            )
+        })?,
+        None => Vec::new(),
+    };
     let e = roverfly_common::env::Env::new(Arc::new(env.clone()), 0, 0)?;
     let (obs_dim, action_dim, history) = (e.obs_dim(), e.action_dim(), e.layout().history);
     let Some((input, dims)) = model.inputs.first().cloned() else {
@@ -306,7 +343,7 @@ pub fn from_onnx(path: &Path) -> Result<LoadedPolicy> {
     if let Some(Some(d)) = dims.last() {
         ensure!(
             *d == obs_dim,
-            "`{}` takes {d} observation entries; the reference profile makes {obs_dim}",
+            "`{}` takes {d} observation entries; its environment makes {obs_dim}",
             path.display()
         );
     }
@@ -335,7 +372,7 @@ pub fn from_onnx(path: &Path) -> Result<LoadedPolicy> {
             kind: "onnx".to_owned(),
             version: None,
             env_steps: None,
-            training_seeds: Vec::new(),
+            training_seeds,
             history,
             obs_dim,
             config_hash: None,

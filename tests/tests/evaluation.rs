@@ -1,6 +1,7 @@
 //! `roverfly-eval` with real processes: the whole protocol on a checkpoint the learner just
-//! wrote, bad sources, following a live `--local --publish` run over Zenoh, and the Python
-//! example reading live snapshots and agreeing with Rust's action.
+//! wrote, bad sources, following a live `--local --publish` run over Zenoh, the Python
+//! example reading live snapshots and agreeing with Rust's action, and ONNX export checked in
+//! onnxruntime.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -10,25 +11,34 @@ use roverfly_tests::{bin, free_port, root, scratch, unique_prefix, Observer, Pro
 
 /// Trains `configs/smoke.toml` into `runs/smoke` (a few seconds) and returns the run folder.
 fn smoke_run(dir: &Path) -> PathBuf {
+    smoke_run_with(dir, "smoke", &[])
+}
+
+/// Trains `configs/smoke.toml` with `--set` overrides `sets` into `runs/<name>`.
+fn smoke_run_with(dir: &Path, name: &str, sets: &[&str]) -> PathBuf {
     let runs = dir.join("runs");
-    let out = Command::new(bin("roverfly-learner"))
-        .current_dir(root())
+    let mut cmd = Command::new(bin("roverfly-learner"));
+    cmd.current_dir(root())
         .args([
             "--local",
             "--config",
             "configs/smoke.toml",
             "--quiet",
+            "--set",
+            &format!("run_name={name}"),
             "--runs-dir",
         ])
-        .arg(&runs)
-        .output()
-        .expect("run the learner");
+        .arg(&runs);
+    for s in sets {
+        cmd.args(["--set", s]);
+    }
+    let out = cmd.output().expect("run the learner");
     assert!(
         out.status.success(),
         "smoke training failed:\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    runs.join("smoke")
+    runs.join(name)
 }
 
 fn eval(args: &[&str]) -> std::process::Output {
@@ -502,5 +512,97 @@ fn python_follows_live_snapshots_and_agrees_with_rust() {
     }
     learner.signal("INT");
     assert!(learner.wait_exit(Duration::from_secs(60)));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `roverfly-eval export` of freshly trained policies (the paper network in the paper profile,
+/// the reference's flat MLP in the reference profile): the written file runs in onnxruntime
+/// (PyPI) with outputs equal to Rust's to 1e-5, and the evaluator flies it in the environment
+/// its metadata names, with the same episodes as the checkpoint it came from.
+#[test]
+fn exported_onnx_policies_run_in_onnxruntime_and_fly_like_their_checkpoints() {
+    let probe = python()
+        .args(["-c", "import onnxruntime, numpy"])
+        .output()
+        .expect("python3");
+    assert!(
+        probe.status.success(),
+        "the export check needs onnxruntime and numpy in target/pylib (bash .ci/test \
+         installs them): {}",
+        String::from_utf8_lossy(&probe.stderr)
+    );
+    let dir = scratch("eval-export");
+    let paper = smoke_run(&dir);
+    let reference = smoke_run_with(
+        &dir,
+        "smoke-ref",
+        &[
+            "env.profile=\"reference\"",
+            "policy.history_encoder=[]",
+            "policy.preview_encoder=[]",
+            "policy.actor_hidden=[64,32]",
+            "policy.critic_hidden=[64,32]",
+        ],
+    );
+    for (run, obs_dim) in [(&paper, None), (&reference, Some(306))] {
+        let onnx = dir.join(format!(
+            "{}.onnx",
+            run.file_name().and_then(|n| n.to_str()).expect("name")
+        ));
+        let data = onnx.with_extension("json");
+        let text = ok(&eval(&[
+            "export",
+            &run.display().to_string(),
+            "--out",
+            &onnx.display().to_string(),
+            "--check-data",
+            &data.display().to_string(),
+        ]));
+        assert!(text.contains("our ONNX reader agrees"), "{text}");
+        if let Some(d) = obs_dim {
+            assert!(text.contains(&format!("{d} observation entries")), "{text}");
+        }
+        let out = python()
+            .arg("tests/python/onnxruntime_check.py")
+            .arg(&onnx)
+            .arg(&data)
+            .arg("1e-5")
+            .output()
+            .expect("run the onnxruntime check");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "onnxruntime disagrees with Rust for {}:\n{stdout}{}",
+            run.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            stdout.contains("max_rel_diff=") && stdout.contains("outputs=action,value"),
+            "{stdout}"
+        );
+        // The exported file flies in its own environment, as its checkpoint does: the same
+        // episodes up to the float rounding of the two forward passes.
+        let (from_ck, from_onnx) = (dir.join("eval-ck"), dir.join("eval-onnx"));
+        let args = ["--suites", "tracking,hover"];
+        eval_small("run", &[run.as_path()], &args, &from_ck);
+        eval_small("run", &[onnx.as_path()], &args, &from_onnx);
+        let (a, b) = (results(&from_ck), results(&from_onnx));
+        assert_eq!(b["policy"]["kind"], "onnx");
+        assert_eq!(a["policy"]["obs_dim"], b["policy"]["obs_dim"]);
+        let (ea, eb) = (
+            a["evaluation"]["episodes"].as_array().expect("episodes"),
+            b["evaluation"]["episodes"].as_array().expect("episodes"),
+        );
+        assert_eq!(ea.len(), eb.len());
+        for (x, y) in ea.iter().zip(eb) {
+            assert_eq!(x["stream"], y["stream"]);
+            assert_eq!(x["steps"], y["steps"], "{x} / {y}");
+            let (rx, ry) = (
+                x["rmse"].as_f64().expect("rmse"),
+                y["rmse"].as_f64().expect("rmse"),
+            );
+            assert!((rx - ry).abs() <= 1e-3 * rx.max(1e-3), "{rx} / {ry}");
+        }
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -360,6 +360,10 @@ impl Default for ObservationConfig {
     }
 }
 
+/// The reference profile's cable natural frequency, rad/s: 0.61 mm of static stretch under the
+/// 0.2 kg payload with the parity randomisation's inertial masses, as in the original.
+pub const REFERENCE_CABLE_NATURAL_FREQUENCY: f64 = 190.0;
+
 /// Largest history length accepted.
 pub const MAX_HISTORY: usize = 64;
 /// Largest preview length accepted.
@@ -527,10 +531,22 @@ impl Default for TerminationConfig {
 }
 
 /// Domain-randomisation ranges (paper, "Domain Randomization"); every draw comes from the
-/// environment's own seeded generator. All of them act on the physics.
+/// environment's own seeded generator. All of them act on the physics, unless
+/// `mujoco_parity` is on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RandomizationConfig {
+    /// Reproduce what the original MuJoCo environment's randomiser effectively did (the
+    /// reference profile): its mass edits changed weights only, because MuJoCo's mass matrix
+    /// and constraint scaling were compiled once and never recomputed, and its centre-of-mass
+    /// and inertia-frame edits never acted, because both bodies were compiled as "same frame".
+    /// On: the drawn quadrotor and payload masses set the weights, while the inertial masses stay
+    /// at the nominal `sim.quad.mass` and `sim.payload.mass` (0.835 kg and 0.1 kg; their sum when
+    /// the payload rides rigidly at the hook), so a free payload falls at `g · m_P / 0.1`; the
+    /// cable's stiffness follows the inertial reduced mass; inertia scaling, inertia tilt and
+    /// centre-of-mass offset are drawn (so every later draw stays where it is) but not applied.
+    /// Off (the paper profile): one mass serves weight and inertia, and every draw acts.
+    pub mujoco_parity: bool,
     /// Quadrotor mass multiplier.
     pub quad_mass_scale: Range,
     /// Per-axis principal-inertia multiplier.
@@ -561,6 +577,7 @@ pub struct RandomizationConfig {
 impl Default for RandomizationConfig {
     fn default() -> Self {
         Self {
+            mujoco_parity: false,
             quad_mass_scale: Range::new(0.9, 1.1),
             inertia_scale: Range::new(0.9, 1.1),
             com_offset: Range::symmetric(0.025),
@@ -582,6 +599,7 @@ impl RandomizationConfig {
     /// from `sim` too).
     pub fn nominal(sim: &Params) -> Self {
         Self {
+            mujoco_parity: false,
             quad_mass_scale: Range::fixed(1.0),
             inertia_scale: Range::fixed(1.0),
             com_offset: Range::fixed(0.0),
@@ -688,8 +706,12 @@ impl EnvConfig {
     pub fn reference() -> Self {
         let mut sim = Params::default();
         sim.rotors.lag_discretisation = LagDiscretisation::BackwardEuler;
-        // MuJoCo's rope limit impacts like a critically damped 50 rad/s spring.
-        sim.cable.natural_frequency = 50.0;
+        // MuJoCo's rope limit holds the 0.2 kg payload with 0.6 mm of static stretch (its
+        // constraint scaling is compiled for 0.835 / 0.1 kg and never recomputed). With the
+        // parity randomisation's fixed inertial reduced mass μ = 0.0893 kg, the stretch is
+        // m_P g / (μ ω_c²): 0.61 mm at 190 rad/s (50 rad/s, MuJoCo's impact time constant,
+        // would stretch 8.8 mm and leave the payload 7 mm low in hover).
+        sim.cable.natural_frequency = REFERENCE_CABLE_NATURAL_FREQUENCY;
         let termination = TerminationConfig {
             ground_contact_window: Some(Range::new(5.0, 35.0)),
             ..TerminationConfig::default()
@@ -725,6 +747,7 @@ impl EnvConfig {
             },
             termination,
             randomization: RandomizationConfig {
+                mujoco_parity: true,
                 ground_push_direction: false,
                 ..RandomizationConfig::default()
             },
@@ -976,6 +999,25 @@ impl EnvConfig {
             .check("randomization.payload_mass", 0.0, 10.0)?;
         d.cable_length
             .check("randomization.cable_length", 0.0, 10.0)?;
+        if d.mujoco_parity {
+            // The nominal masses are the compiled, fixed inertial masses under parity.
+            if !(self.sim.payload.mass > 0.0) {
+                return Err(ConfigError::invalid(
+                    "sim.payload.mass",
+                    self.sim.payload.mass,
+                    "> 0 kg under randomization.mujoco_parity (the nominal payload mass is the \
+                     payload's fixed inertial mass)",
+                ));
+            }
+            if self.sim.quad.inertial_mass.is_some() || self.sim.payload.inertial_mass.is_some() {
+                return Err(ConfigError::invalid(
+                    "sim.quad.inertial_mass / sim.payload.inertial_mass",
+                    "set",
+                    "absent under randomization.mujoco_parity (the parity randomisation sets \
+                     them from the nominal masses)",
+                ));
+            }
+        }
 
         let i = &self.initial;
         non_negative("initial.position", i.position)?;

@@ -41,6 +41,7 @@ pub use config::{
     EnvConfig, InitialStateConfig, InnerLoopState, NoiseConfig, ObservationConfig, Profile,
     RandomizationConfig, Range, RewardConfig, RewardGrouping, RewardTermValues, TaskConfig,
     TaskKind, TerminationConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
+    REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
 pub use observation::{ObsBlock, ObsLayout, ERROR_DIM, REFERENCE_ROW_DIM, STATE_DIM};
 pub use randomization::{sample_episode, Episode, EpisodeOverrides};

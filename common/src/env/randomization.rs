@@ -60,7 +60,12 @@ pub fn sample_episode<R: Rng + ?Sized>(
 ) -> Episode {
     let d = &cfg.randomization;
     let mut p = cfg.sim.clone();
+    let parity = d.mujoco_parity;
 
+    // Under MuJoCo parity the drawn mass is the weight only; the inertial mass stays nominal.
+    if parity {
+        p.quad.inertial_mass = Some(cfg.sim.quad.mass);
+    }
     p.quad.mass *= d.quad_mass_scale.at(rng.random());
     let mut scale = [1.0; 3];
     for k in &mut scale {
@@ -78,10 +83,16 @@ pub fn sample_episode<R: Rng + ?Sized>(
     let half = Matrix3::from_diagonal(&Vector3::from(scale).map(f64::sqrt));
     let scaled = half * p.inertia() * half;
     let j = tilt.matrix() * scaled * tilt.matrix().transpose();
-    p.quad.inertia_diag = [j[(0, 0)], j[(1, 1)], j[(2, 2)]];
-    p.quad.inertia_offdiag = [j[(0, 1)], j[(0, 2)], j[(1, 2)]];
-    for c in &mut p.quad.com_offset_body {
+    let mut com = p.quad.com_offset_body;
+    for c in &mut com {
         *c += d.com_offset.at(rng.random());
+    }
+    // Under MuJoCo parity the inertia, its frame and the centre of mass stay as compiled (the
+    // draws above are still made, so every later draw is the same with parity on or off).
+    if !parity {
+        p.quad.inertia_diag = [j[(0, 0)], j[(1, 1)], j[(2, 2)]];
+        p.quad.inertia_offdiag = [j[(0, 1)], j[(0, 2)], j[(1, 2)]];
+        p.quad.com_offset_body = com;
     }
     for g in &mut p.rotors.thrust_gains {
         *g *= d.thrust_gain_scale.at(rng.random());
@@ -104,6 +115,9 @@ pub fn sample_episode<R: Rng + ?Sized>(
     let length = d.cable_length.at(rng.random());
     p.payload.mass = overrides.payload_mass.unwrap_or(mass);
     p.payload.cable_length = overrides.cable_length.unwrap_or(length);
+    if parity {
+        p.payload.inertial_mass = Some(cfg.sim.payload.mass);
+    }
     let (payload_mass, cable_length) = if p.has_free_payload() {
         (p.payload.mass, p.payload.cable_length)
     } else {

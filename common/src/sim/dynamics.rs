@@ -10,10 +10,15 @@ use super::state::{body_z_from_quaternion, rotation_from_quaternion, State, Stat
 /// Constants derived once from [`Params`], in the form the derivative uses.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Model {
-    pub(crate) gravity: f64,
-    /// Translational mass of the quadrotor body; includes the payload when it is carried rigidly.
+    /// Translational (inertial) mass of the quadrotor body; includes the payload when it is
+    /// carried rigidly.
     pub(crate) mass_quad: f64,
     pub(crate) inv_mass_quad: f64,
+    /// Weight of the quadrotor body (with a rigidly carried payload), N.
+    pub(crate) weight_quad: f64,
+    /// The free payload's acceleration under its weight, m/s² (`g` unless its inertial mass
+    /// differs from its gravitational mass).
+    pub(crate) payload_gravity: f64,
     pub(crate) inertia: Matrix3<f64>,
     pub(crate) inertia_inv: Matrix3<f64>,
     /// The free payload's inverse mass (1/kg) and its cable; `None` for the no-payload
@@ -49,25 +54,36 @@ impl Model {
         // Validated positive definite, so the inverse exists.
         let inertia_inv = inertia.try_inverse().unwrap_or_else(Matrix3::identity);
         let com = Vector3::from(p.quad.com_offset_body);
+        let (quad_inertial, payload_inertial) = (p.quad_inertial_mass(), p.payload_inertial_mass());
         let payload = p.has_free_payload().then(|| {
+            // The cable's stiffness and damping follow the inertial reduced mass, so its
+            // stretch mode keeps its frequency whatever the weights are.
             let cable = Cable::new(
-                p.quad.mass,
-                p.payload.mass,
+                quad_inertial,
+                payload_inertial,
                 p.payload.cable_length,
                 p.cable.natural_frequency,
                 p.cable.damping_ratio,
             );
-            (1.0 / p.payload.mass, cable)
+            (1.0 / payload_inertial, cable)
         });
-        let mass_quad = if payload.is_some() {
-            p.quad.mass
+        let (mass_quad, weight_mass_quad) = if payload.is_some() {
+            (quad_inertial, p.quad.mass)
         } else {
-            p.quad.mass + p.payload.mass
+            (
+                quad_inertial + payload_inertial,
+                p.quad.mass + p.payload.mass,
+            )
+        };
+        let payload_gravity = match p.payload.inertial_mass {
+            Some(m) => p.gravity * p.payload.mass / m,
+            None => p.gravity,
         };
         Self {
-            gravity: p.gravity,
             mass_quad,
             inv_mass_quad: 1.0 / mass_quad,
+            weight_quad: weight_mass_quad * p.gravity,
+            payload_gravity,
             inertia,
             inertia_inv,
             payload,
@@ -177,9 +193,8 @@ fn derivative_full(
         Some(r) => r.column(2).into_owned(),
         None => body_z_from_quaternion(&s.attitude),
     };
-    let mut force = body_z * u.thrust - e3 * (m.mass_quad * m.gravity)
-        + u.force_world
-        + drag(&s.vel_world, m.quad_drag);
+    let mut force =
+        body_z * u.thrust - e3 * m.weight_quad + u.force_world + drag(&s.vel_world, m.quad_drag);
     let mut moment = u.moment_body + u.torque_body;
     let (payload_vel_world, payload_acc_world) = match (&m.payload, cable) {
         (Some((inv_mass_p, _)), Some(c)) => {
@@ -188,8 +203,8 @@ fn derivative_full(
             if let Some(r) = rot {
                 moment -= m.hook_body.cross(&(r.transpose() * pull));
             }
-            let acc =
-                (pull + drag(&s.payload_vel_world, m.payload_drag)) * *inv_mass_p - e3 * m.gravity;
+            let acc = (pull + drag(&s.payload_vel_world, m.payload_drag)) * *inv_mass_p
+                - e3 * m.payload_gravity;
             (s.payload_vel_world, acc)
         }
         // Carried rigidly: overwritten from the hook after the substep.

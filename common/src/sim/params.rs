@@ -41,8 +41,13 @@ pub struct Params {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QuadParams {
-    /// Quadrotor mass, kg.
+    /// Quadrotor mass, kg: its weight is `mass · gravity`, and it is also the inertial mass
+    /// unless `inertial_mass` is set.
     pub mass: f64,
+    /// Inertial (translational) mass, kg, when it differs from `mass`; absent: `mass`. Only
+    /// the MuJoCo-parity randomisation sets it (the original environment changed body masses
+    /// at run time without recomputing MuJoCo's mass matrix, so only the weight changed).
+    pub inertial_mass: Option<f64>,
     /// Diagonal of the inertia tensor about the centre of mass, in the body frame, kg·m².
     pub inertia_diag: [f64; 3],
     /// Products of inertia (I_xy, I_xz, I_yz) about the centre of mass, body frame, kg·m².
@@ -91,10 +96,15 @@ pub struct RotorParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PayloadParams {
-    /// Payload mass, kg.
+    /// Payload mass, kg: its weight is `mass · gravity`, and it is also the inertial mass
+    /// unless `inertial_mass` is set. Zero means no payload.
     pub mass: f64,
     /// Cable rest length, m.
     pub cable_length: f64,
+    /// Inertial mass, kg, when it differs from `mass`; absent: `mass` (see
+    /// [`QuadParams::inertial_mass`]). A free payload then accelerates at
+    /// `g · mass / inertial_mass` under its weight.
+    pub inertial_mass: Option<f64>,
 }
 
 /// Tension-only Kelvin–Voigt cable, parametrised on the reduced mass μ = m_Q m_P/(m_Q + m_P):
@@ -227,6 +237,7 @@ impl Default for QuadParams {
     fn default() -> Self {
         Self {
             mass: 0.835,
+            inertial_mass: None,
             inertia_diag: [4.01e-3, 3.58e-3, 6.36e-3],
             inertia_offdiag: [0.0; 3],
             com_offset_body: [0.0; 3],
@@ -261,6 +272,7 @@ impl Default for PayloadParams {
         Self {
             mass: 0.1,
             cable_length: 1.0,
+            inertial_mass: None,
         }
     }
 }
@@ -379,6 +391,9 @@ impl Params {
         check(self.gravity >= 0.0, "gravity", self.gravity, ">= 0 m/s²")?;
         let q = &self.quad;
         check(q.mass > 0.0, "quad.mass", q.mass, "> 0 kg")?;
+        if let Some(m) = q.inertial_mass {
+            check(m > 0.0, "quad.inertial_mass", m, "> 0 kg")?;
+        }
         check_all(&q.inertia_diag, "quad.inertia_diag", "> 0 kg·m²", |v| {
             v > 0.0
         })?;
@@ -417,6 +432,9 @@ impl Params {
         check(r.tau_down >= 0.0, "rotors.tau_down", r.tau_down, ">= 0 s")?;
         let p = &self.payload;
         check(p.mass >= 0.0, "payload.mass", p.mass, ">= 0 kg")?;
+        if let Some(m) = p.inertial_mass {
+            check(m > 0.0, "payload.inertial_mass", m, "> 0 kg")?;
+        }
         check(
             p.cable_length >= 0.0,
             "payload.cable_length",
@@ -561,6 +579,21 @@ impl Params {
     /// The paper's f̄: the sum of the per-rotor limits, N.
     pub fn max_total_thrust(&self) -> f64 {
         4.0 * self.rotors.max_thrust
+    }
+
+    /// The quadrotor's own inertial mass, kg (`quad.inertial_mass`, else `quad.mass`).
+    pub fn quad_inertial_mass(&self) -> f64 {
+        self.quad.inertial_mass.unwrap_or(self.quad.mass)
+    }
+
+    /// The payload's inertial mass, kg (`payload.inertial_mass`, else `payload.mass`).
+    pub fn payload_inertial_mass(&self) -> f64 {
+        self.payload.inertial_mass.unwrap_or(self.payload.mass)
+    }
+
+    /// The weight the rotors must carry in hover, N: quadrotor and payload (free or rigid).
+    pub fn hover_weight(&self) -> f64 {
+        (self.quad.mass + self.payload.mass) * self.gravity
     }
 
     /// Whether the payload is simulated as a separate body on a cable (false: the no-payload
