@@ -1,4 +1,4 @@
-//! Validation of the actuation chain and disturbances: T11–T17 of physics-validation.md §2,
+//! Validation of the actuation chain and disturbances: T11–T17 of the physics validation suite,
 //! plus the health checks.
 
 mod support;

@@ -1,4 +1,4 @@
-//! Validation of the payload and cable: T1–T7 of physics-validation.md §2.
+//! Validation of the payload and cable: T1–T7 of the physics validation suite (README, Validation).
 
 mod support;
 
@@ -354,7 +354,7 @@ fn t6_energy_conservation_without_damping() {
         (Scheme::Rk4, false, 1e-6),
         (Scheme::SemiImplicitEuler, false, 1e-3),
         (Scheme::Rk4, true, 1e-2),
-        // physics-validation.md proposes 5e-2 J for its (unstated) slack scenario; in this
+        // The suite's design proposed 5e-2 J for its (unstated) slack scenario; in this
         // one, with undamped bounces for 10 s, SIE measures 8.9e-2 J. SIE is first order at
         // each kink and is not the default scheme; RK4 (default) is 8.2e-4 J here.
         (Scheme::SemiImplicitEuler, true, 1e-1),

@@ -1,4 +1,4 @@
-//! Validation of the rigid body on SO(3): T8–T10 of physics-validation.md §2.
+//! Validation of the rigid body on SO(3): T8–T10 of the physics validation suite (README, Validation).
 
 mod support;
 

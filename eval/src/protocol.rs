@@ -178,6 +178,8 @@ pub struct EpisodeRow {
     pub steps: u32,
     /// How it ended (`truncated` is the time limit: a completed episode).
     pub end: String,
+    /// When it ended, s (policy steps flown × the policy step).
+    pub end_time: f64,
     /// Return.
     pub episode_return: f64,
     /// Per-axis payload RMSE, m.
@@ -350,6 +352,7 @@ fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64, p: &ProtocolConfig)
         length: s.cable_length,
         steps: s.length,
         end: end_name(&s.end),
+        end_time: f64::from(s.length) * dt,
         episode_return: s.episode_return,
         rmse_axes: s.payload_rmse_axes,
         rmse: s.payload_rmse,

@@ -137,12 +137,12 @@ fn summaries_csv(rows: &[&Summary]) -> String {
 
 fn episodes_csv(ev: &Evaluation) -> String {
     let mut s = String::from(
-        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error\n",
+        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time\n",
     );
     for e in &ev.episodes {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             e.suite,
             e.seed,
             e.stream,
@@ -159,6 +159,7 @@ fn episodes_csv(ev: &Evaluation) -> String {
             csv_opt(e.natural_period),
             csv_opt(e.settling_ratio),
             csv_opt(e.steady_state_error),
+            e.end_time,
         );
     }
     s
@@ -629,6 +630,7 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
             let _ = writeln!(s, "| {k} | {v} |");
         }
         let _ = writeln!(s, "\nOf {} episodes.\n", ev.episodes.len());
+        failures_by_time(&mut s, ev);
     }
     if !files.is_empty() {
         let _ = writeln!(s, "## Plots\n");
@@ -637,6 +639,55 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
         }
     }
     s
+}
+
+/// Failure times in these bins, s: the first second is where the initial perturbation acts.
+const FAILURE_BINS: [(f64, f64); 4] = [(0.0, 0.5), (0.5, 1.0), (1.0, 5.0), (5.0, f64::INFINITY)];
+
+/// When episodes failed, per suite: counts by time bin and the earliest and latest failure.
+fn failures_by_time(s: &mut String, ev: &Evaluation) {
+    let _ = writeln!(s, "## Failures by time\n");
+    let _ = writeln!(
+        s,
+        "| suite | failed | < 0.5 s | 0.5-1 s | 1-5 s | >= 5 s | earliest [s] | latest [s] |\n|---|---|---|---|---|---|---|---|"
+    );
+    let mut suites: Vec<&str> = Vec::new();
+    for e in &ev.episodes {
+        if !suites.contains(&e.suite.as_str()) {
+            suites.push(&e.suite);
+        }
+    }
+    for suite in suites {
+        let times: Vec<f64> = ev
+            .episodes
+            .iter()
+            .filter(|e| e.suite == suite && e.end != "truncated")
+            .map(|e| e.end_time)
+            .collect();
+        if times.is_empty() {
+            continue;
+        }
+        let bins: Vec<String> = FAILURE_BINS
+            .iter()
+            .map(|(lo, hi)| {
+                times
+                    .iter()
+                    .filter(|t| **t >= *lo && **t < *hi)
+                    .count()
+                    .to_string()
+            })
+            .collect();
+        let lo = times.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = times.iter().copied().fold(0.0, f64::max);
+        let total = ev.episodes.iter().filter(|e| e.suite == suite).count();
+        let _ = writeln!(
+            s,
+            "| {suite} | {}/{total} | {} | {lo:.2} | {hi:.2} |",
+            times.len(),
+            bins.join(" | ")
+        );
+    }
+    let _ = writeln!(s);
 }
 
 /// Writes one policy's evaluation into `dir`: `results.json`, `summary.csv`, `grid.csv`,

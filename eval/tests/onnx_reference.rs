@@ -1,6 +1,6 @@
 //! The ONNX reader and interpreter against the published reference policy's own outputs,
 //! computed once with onnxruntime (`tests/fixtures/reference_onnx_outputs.json`; the model is
-//! a copy of `../shared/reference/payload_tvec_filter_11.onnx`).
+//! the published policy, described in `docs/reference-profile.md`).
 
 use std::path::PathBuf;
 

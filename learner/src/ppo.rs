@@ -90,7 +90,7 @@ pub struct PpoConfig {
 
 impl Default for PpoConfig {
     fn default() -> Self {
-        // The reference code's settings (roverfly-reference.md §7).
+        // The reference code's settings (docs/reference-profile.md).
         Self {
             lr: 1e-4,
             lr_schedule: Schedule::Constant,

@@ -69,7 +69,7 @@ impl Butterworth {
     }
 }
 
-/// The reference code's delay queue (`roverfly-reference.md` §2): four entries of (time
+/// The reference code's delay queue (`docs/reference-profile.md`): four entries of (time
 /// written, action); at each substep the head is popped and used once it is at least `d` old
 /// (then a new `d` is drawn), and used unpopped otherwise.
 #[derive(Debug, Clone, PartialEq)]

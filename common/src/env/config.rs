@@ -2,7 +2,7 @@
 //! termination, randomisation ranges and the simulator parameters, as one TOML document.
 //!
 //! Two presets exist. [`EnvConfig::paper`] (the default) is the paper's problem with the
-//! project's decisions (`roverfly-reference.md`, end): 4-D CTBR, clean 10–30 ms delay, the
+//! project's decisions (`docs/reference-profile.md`): 4-D CTBR, clean 10–30 ms delay, the
 //! paper's reward grouping, physically effective randomisation, correct hover references.
 //! [`EnvConfig::reference`] reproduces what the published `payload_tvec_filter_11.onnx` policy
 //! was trained on: 3-D tvec action, 5 Hz Butterworth filter, the reference delay queue, the
@@ -233,7 +233,7 @@ pub enum InnerLoopState {
     NoisyStale,
 }
 
-/// The reference code's tvec mapping and cascade (`roverfly-reference.md` §2).
+/// The reference code's tvec mapping and cascade (`docs/reference-profile.md`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TvecConfig {
@@ -702,7 +702,7 @@ impl EnvConfig {
         }
     }
 
-    /// What the published reference policy was trained on (`roverfly-reference.md` §2–§6).
+    /// What the published reference policy was trained on (`docs/reference-profile.md`).
     pub fn reference() -> Self {
         let mut sim = Params::default();
         sim.rotors.lag_discretisation = LagDiscretisation::BackwardEuler;

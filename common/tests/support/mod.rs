@@ -1,4 +1,4 @@
-//! Shared set-ups for the physics validation suite (physics-validation.md §2).
+//! Shared set-ups for the physics validation suite (T1–T17).
 #![allow(dead_code, unreachable_pub)]
 
 use nalgebra::Vector3;
