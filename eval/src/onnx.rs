@@ -555,6 +555,14 @@ impl OnnxModel {
         &self.path
     }
 
+    /// The metadata value under `key`, if the model has one.
+    pub fn metadata_value(&self, key: &str) -> Option<&str> {
+        self.metadata
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v.as_str())
+    }
+
     /// An initialiser by name.
     pub fn initializer(&self, name: &str) -> Option<&Tensor> {
         self.init.get(name)

@@ -295,40 +295,37 @@ fn find_run_dir(dir: &Path) -> Option<PathBuf> {
     None
 }
 
-/// The published reference policy (or any ONNX MLP policy with one input) in the
-/// reference-compatible environment profile. Its first output must be the action.
+/// The metadata value under `key`, parsed; `None` when the model has none.
+fn onnx_metadata<T>(
+    model: &OnnxModel,
+    path: &Path,
+    key: &str,
+    parse: impl FnOnce(&str) -> Result<T>,
+) -> Result<Option<T>> {
+    model
+        .metadata_value(key)
+        .map(|text| {
+            parse(text).with_context(|| format!("`{}`: its `{key}` metadata", path.display()))
+        })
+        .transpose()
+}
+
+/// An ONNX policy with one input whose first output is the action: one this project exported
+/// flies in the environment its metadata names, any other (the published reference policy) in
+/// the reference profile.
 pub fn from_onnx(path: &Path) -> Result<LoadedPolicy> {
     let model = OnnxModel::load(path)?;
-    // A model this project exported names its environment; any other flies in the reference
-    // profile (the published policy's contract).
-    let env = match model
-        .metadata
-        .iter()
-        .find(|(k, _)| k == crate::export::META_ENV_CONFIG)
-    {
-        Some((_, text)) => EnvConfig::from_toml_str(text).with_context(|| {
-            format!(
-                "`{}`: its `{}` metadata is not a valid environment configuration",
-                path.display(),
-                crate::export::META_ENV_CONFIG
-            )
-        })?,
-        None => EnvConfig::preset(Profile::Reference),
-    };
-    let training_seeds: Vec<u64> = match model
-        .metadata
-        .iter()
-        .find(|(k, _)| k == crate::export::META_TRAINING_SEEDS)
-    {
-        Some((_, text)) => serde_json::from_str(text).with_context(|| {
-            format!(
-                "`{}`: its `{}` metadata is not a list of seeds",
-                path.display(),
-                crate::export::META_TRAINING_SEEDS
-            )
-        })?,
-        None => Vec::new(),
-    };
+    // A model this project exported names its environment and training seeds; any other flies
+    // in the reference profile (the published policy's contract).
+    let env = onnx_metadata(&model, path, crate::export::META_ENV_CONFIG, |t| {
+        Ok(EnvConfig::from_toml_str(t)?)
+    })?
+    .unwrap_or_else(|| EnvConfig::preset(Profile::Reference));
+    let training_seeds: Vec<u64> =
+        onnx_metadata(&model, path, crate::export::META_TRAINING_SEEDS, |t| {
+            Ok(serde_json::from_str(t)?)
+        })?
+        .unwrap_or_default();
     let e = roverfly_common::env::Env::new(Arc::new(env.clone()), 0, 0)?;
     let (obs_dim, action_dim, history) = (e.obs_dim(), e.action_dim(), e.layout().history);
     let Some((input, dims)) = model.inputs.first().cloned() else {

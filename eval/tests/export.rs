@@ -76,12 +76,7 @@ fn round_trip(cfg: &PolicyConfig, env: &EnvConfig, seed: u64) -> f64 {
     assert_eq!(name, INPUT);
     assert_eq!(dims, &[None, Some(snap.layout.dim)]);
     // The environment travels in the metadata and parses back to the same configuration.
-    let env_text = &model
-        .metadata
-        .iter()
-        .find(|(k, _)| k == META_ENV_CONFIG)
-        .expect("env metadata")
-        .1;
+    let env_text = model.metadata_value(META_ENV_CONFIG).expect("env metadata");
     assert_eq!(&EnvConfig::from_toml_str(env_text).expect("valid"), env);
 
     let obs = export::sample_observations(&snap, env, 40, seed).expect("observations");
@@ -170,4 +165,27 @@ fn a_snapshot_that_does_not_fit_its_configuration_is_refused() {
     snap.normalizer.mean[3] = f64::NAN;
     let err = export::export_model(&snap, &env, &[]).expect_err("NaN normaliser");
     assert!(format!("{err:#}").contains("normaliser"), "{err:#}");
+}
+
+#[test]
+fn a_model_with_a_bad_environment_in_its_metadata_is_refused_by_name() {
+    let env = EnvConfig::paper();
+    let snap = snapshot(&PolicyConfig::default(), &env, 16);
+    let mut model = export::export_model(&snap, &env, &[]).expect("export");
+    for e in &mut model.metadata_props {
+        if e.key == META_ENV_CONFIG {
+            e.value = "episode_steps = -3\n".to_owned();
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("roverfly-export-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("bad.onnx");
+    std::fs::write(&path, model.encode_to_vec()).expect("write");
+    let err = roverfly_eval::policy::from_path(&path, false).expect_err("bad metadata");
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains(META_ENV_CONFIG) && msg.contains("bad.onnx"),
+        "{msg}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -1001,7 +1001,7 @@ impl EnvConfig {
             .check("randomization.cable_length", 0.0, 10.0)?;
         if d.mujoco_parity {
             // The nominal masses are the compiled, fixed inertial masses under parity.
-            if !(self.sim.payload.mass > 0.0) {
+            if self.sim.payload.mass.is_nan() || self.sim.payload.mass <= 0.0 {
                 return Err(ConfigError::invalid(
                     "sim.payload.mass",
                     self.sim.payload.mass,
