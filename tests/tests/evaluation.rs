@@ -430,18 +430,22 @@ fn python() -> Command {
     c
 }
 
-#[test]
-fn python_follows_live_snapshots_and_agrees_with_rust() {
+/// Fails the test unless `modules` import from `target/pylib`.
+fn require_python(modules: &str, who: &str) {
     let probe = python()
-        .args(["-c", "import zenoh, safetensors, numpy"])
+        .args(["-c", &format!("import {modules}")])
         .output()
         .expect("python3");
     assert!(
         probe.status.success(),
-        "the Python example needs eclipse-zenoh, safetensors and numpy in target/pylib \
-         (bash .ci/test installs them): {}",
+        "{who} needs {modules} in target/pylib (bash .ci/test installs them): {}",
         String::from_utf8_lossy(&probe.stderr)
     );
+}
+
+#[test]
+fn python_follows_live_snapshots_and_agrees_with_rust() {
+    require_python("zenoh, safetensors, numpy", "the Python example");
     let dir = scratch("eval-python");
     let (mut learner, endpoint, prefix) = publishing_learner(&dir, "python");
     learner.wait_for("publishing weights on zenoh", 0, Duration::from_secs(60));
@@ -521,16 +525,7 @@ fn python_follows_live_snapshots_and_agrees_with_rust() {
 /// its metadata names, with the same episodes as the checkpoint it came from.
 #[test]
 fn exported_onnx_policies_run_in_onnxruntime_and_fly_like_their_checkpoints() {
-    let probe = python()
-        .args(["-c", "import onnxruntime, numpy"])
-        .output()
-        .expect("python3");
-    assert!(
-        probe.status.success(),
-        "the export check needs onnxruntime and numpy in target/pylib (bash .ci/test \
-         installs them): {}",
-        String::from_utf8_lossy(&probe.stderr)
-    );
+    require_python("onnxruntime, numpy", "the export check");
     let dir = scratch("eval-export");
     let paper = smoke_run(&dir);
     let reference = smoke_run_with(
