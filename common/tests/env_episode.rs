@@ -238,11 +238,16 @@ fn randomised_parameters_stay_in_their_ranges() {
 /// Mean total rotor thrust while a calm episode hovers under the env's hover action for the
 /// given quadrotor mass scale.
 fn hover_thrust(mass_scale: f64, payload: f64) -> f64 {
+    hover_thrust_on(mass_scale, payload, 1.0)
+}
+
+/// [`hover_thrust`] on a cable of `length` m (0: the payload rides rigidly at the hook).
+fn hover_thrust_on(mass_scale: f64, payload: f64, length: f64) -> f64 {
     let mut cfg = EnvConfig::paper();
     cfg.randomization = RandomizationConfig {
         quad_mass_scale: Range::fixed(mass_scale),
         payload_mass: Range::fixed(payload),
-        cable_length: Range::fixed(1.0),
+        cable_length: Range::fixed(length),
         ..RandomizationConfig::nominal(&cfg.sim)
     };
     cfg.task.kind = TaskKind::Hover;
@@ -268,6 +273,12 @@ fn hover_thrust(mass_scale: f64, payload: f64) -> f64 {
         "hover action holds altitude ({z_drift} m/s)"
     );
     sum / 50.0
+}
+
+#[test]
+fn a_payload_carried_rigidly_is_in_the_hover_thrust() {
+    let rigid = hover_thrust_on(1.0, 0.2, 0.0);
+    assert!((rigid - (0.835 + 0.2) * 9.81).abs() < 0.05, "{rigid}");
 }
 
 #[test]

@@ -481,7 +481,8 @@ impl Env {
 
     fn hover_action_vec(&self) -> ActionVec {
         let p = &self.episode.params;
-        let weight = (p.quad.mass + self.episode.payload_mass) * p.gravity;
+        // Quadrotor and payload, free or carried rigidly at the hook.
+        let weight = p.hover_weight();
         match self.cfg.action.kind {
             ActionKind::Ctbr => [
                 ctbr_thrust_action(&self.cfg.sim, weight).clamp(-1.0, 1.0),
@@ -514,8 +515,7 @@ impl Env {
         } else {
             self.hover_action_vec()
         };
-        let weight = (self.episode.params.quad.mass + self.episode.payload_mass)
-            * self.episode.params.gravity;
+        let weight = self.episode.params.hover_weight();
         let start = match cfg.action.kind {
             ActionKind::Ctbr => Command::Ctbr(initial),
             ActionKind::Tvec => Command::RotorThrusts([weight / 4.0; 4]),
