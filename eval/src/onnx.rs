@@ -849,7 +849,7 @@ fn resolve_shape(spec: &[i64], input: &[usize], allow_zero: bool) -> Result<Vec<
     elements(&out)?;
     if let Some(i) = infer {
         let rest: usize = out.iter().product();
-        if rest == 0 || total % rest != 0 {
+        if rest == 0 || !total.is_multiple_of(rest) {
             return Err(format!("cannot reshape {input:?} to {spec:?}"));
         }
         out[i] = total / rest;

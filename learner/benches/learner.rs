@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EnvConfig};
 use roverfly_common::policy::{ActingPolicy, PolicyConfig};
 use roverfly_common::wire::TrajectoryChunk;
-use roverfly_learner::ppo::{Backend, Ppo, PpoConfig};
+use roverfly_learner::ppo::{Backend, Ppo, PpoConfig, Precision};
 
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -49,10 +49,31 @@ fn chunk(d: usize, a: usize, envs: usize, steps: usize) -> TrajectoryChunk {
 
 fn bench(c: &mut Criterion) {
     std::env::set_var("RAYON_NUM_THREADS", "1");
+    // The binaries' allocator setting (a 1 s purge delay).
+    roverfly_actor::cli::tune_allocator();
     let env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
     let layout = env.layout().clone();
     let (d, a) = (layout.dim, layout.action_dim);
     for (name, policy) in nets() {
+        // Useful (unpadded) FLOP of one sample × epoch of the update: forward, weight gradient
+        // and input gradient of every layer but the first of each chain (no observation
+        // gradient). Achieved GFLOP/s = this × the samples × epochs/s below.
+        let shapes = roverfly_common::policy::ActorCritic::parameter_shapes(&policy, &layout);
+        let mut flop = 0usize;
+        for (n, s) in &shapes {
+            if n.ends_with(".weight") {
+                let macs = s[0] * s[1];
+                let first = n.contains(".0.weight") && !n.contains("trunk") && !n.contains(".out.")
+                    || n.contains("trunk.0.weight")
+                        && policy.history_encoder.is_empty()
+                        && policy.preview_encoder.is_empty();
+                flop += 2 * macs * if first { 2 } else { 3 };
+            }
+        }
+        println!(
+            "{name}: {:.3} MFLOP per sample × epoch of the PPO update",
+            flop as f64 / 1e6
+        );
         let ppo = Ppo::new(
             PpoConfig {
                 epochs: 1,
@@ -82,16 +103,32 @@ fn bench(c: &mut Criterion) {
         // One epoch over 2048 samples in minibatches of 1024: samples × epochs per second.
         g.throughput(Throughput::Elements(2048));
         drop(ppo);
-        for backend in [Backend::Fused, Backend::Candle] {
+        let threads: usize = std::env::var("BENCH_PPO_THREADS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1);
+        for (backend, precision) in [
+            (Backend::Fused, Precision::Bf16),
+            (Backend::Fused, Precision::F32),
+            (Backend::Candle, Precision::F32),
+        ] {
             let cfg = PpoConfig {
                 epochs: 1,
                 backend,
+                precision,
+                threads,
                 ..PpoConfig::default()
             };
             let mut ppo = Ppo::new(cfg, &policy, &layout, 1, "bench").expect("ppo");
-            g.bench_function(format!("{backend:?}/2048x1epoch_mb1024"), |b| {
-                b.iter(|| black_box(ppo.update(std::slice::from_ref(&ch), 0.0).expect("update")))
-            });
+            let kernel = ppo.kernel().map_or("f32", |k| k.name());
+            g.bench_function(
+                format!("{backend:?}-{kernel}/2048x1epoch_mb1024_t{threads}"),
+                |b| {
+                    b.iter(|| {
+                        black_box(ppo.update(std::slice::from_ref(&ch), 0.0).expect("update"))
+                    })
+                },
+            );
         }
         g.finish();
     }

@@ -7,8 +7,12 @@
 //! Parameters are host `f32` buffers in [`ActorCritic::parameter_shapes`] order; layer `W` is
 //! `[out, in]` row-major and a layer computes `y = x Wᵀ + b`.
 
+use std::sync::Mutex;
+
 use roverfly_common::env::ObsLayout;
+use roverfly_common::policy::bf16::{Bf16Net, PackedNet, Workspace};
 use roverfly_common::policy::{ActorCritic, PolicyConfig};
+use roverfly_kernels::Kernel;
 
 use crate::ppo::PpoConfig;
 
@@ -112,6 +116,24 @@ pub struct FusedNet {
     critic: Head,
     log_std: usize,
     sizes: Vec<usize>,
+    /// The mixed-precision path, when chosen: the layer plan and one workspace per thread.
+    bf16: Option<Bf16Path>,
+}
+
+#[derive(Debug)]
+struct Bf16Path {
+    net: Bf16Net,
+    /// The packed weights (rewritten every minibatch) and one workspace per thread.
+    workspaces: Mutex<(PackedNet, Vec<Workspace>)>,
+}
+
+impl Clone for Bf16Path {
+    fn clone(&self) -> Self {
+        Self {
+            net: self.net.clone(),
+            workspaces: Mutex::new((PackedNet::default(), Vec::new())),
+        }
+    }
 }
 
 #[inline]
@@ -174,7 +196,25 @@ impl FusedNet {
             critic: head("critic"),
             log_std: shapes.len() - 1,
             sizes: shapes.iter().map(|(_, s)| s.iter().product()).collect(),
+            bf16: None,
         }
+    }
+
+    /// The same network on bf16 products with f32 accumulation, run by `kernel`
+    /// ([`roverfly_common::policy::bf16`]).
+    pub fn bf16(cfg: &PolicyConfig, layout: &ObsLayout, kernel: Kernel) -> Self {
+        Self {
+            bf16: Some(Bf16Path {
+                net: Bf16Net::new(cfg, layout, kernel),
+                workspaces: Mutex::new((PackedNet::default(), Vec::new())),
+            }),
+            ..Self::new(cfg, layout)
+        }
+    }
+
+    /// The bf16 kernel, if this is the mixed-precision path.
+    pub fn kernel(&self) -> Option<Kernel> {
+        self.bf16.as_ref().map(|b| b.net.kernel())
     }
 
     /// Runs `layers` on the `b × layers[0].inp` input view `x` (row stride `ld`, starting at
@@ -416,26 +456,39 @@ impl FusedNet {
         let b = old_log_probs.len();
         // Below a few hundred rows a thread costs more than it saves.
         let parts = cfg.threads.clamp(1, (b / 128).max(1));
-        let (mut grads, mut st) = if parts == 1 {
-            self.partial(
-                p,
-                x,
-                actions,
-                old_log_probs,
-                advantages,
-                returns,
-                old_values,
-                clip,
-                cfg,
-                b,
-            )
-        } else {
-            let (d, a) = (x.len() / b.max(1), self.a);
-            let rows = b.div_ceil(parts);
-            let results: Vec<(Vec<Vec<f32>>, FusedStats)> = std::thread::scope(|scope| {
-                let work = |k: usize| {
-                    let r = k * rows..((k + 1) * rows).min(b);
-                    self.partial(
+        let rows = b.div_ceil(parts);
+        let (d, a) = (x.len() / b.max(1), self.a);
+        let block = |k: usize| k * rows..((k + 1) * rows).min(b);
+        let (mut grads, mut st) = match &self.bf16 {
+            None => split_rows(parts, &mut vec![(); parts], |k, _| {
+                let r = block(k);
+                self.partial(
+                    p,
+                    &x[r.start * d..r.end * d],
+                    &actions[r.start * a..r.end * a],
+                    &old_log_probs[r.clone()],
+                    &advantages[r.clone()],
+                    &returns[r.clone()],
+                    &old_values[r.clone()],
+                    clip,
+                    cfg,
+                    b,
+                )
+            }),
+            Some(path) => {
+                // A poisoned lock only means an earlier update panicked; the buffers are
+                // rewritten before use.
+                let mut guard = path.workspaces.lock().unwrap_or_else(|e| e.into_inner());
+                let (packed, ws) = &mut *guard;
+                path.net.pack_into_threads(p, true, packed, parts);
+                let packed = &*packed;
+                ws.resize_with(parts, Workspace::default);
+                split_rows(parts, ws, |k, w| {
+                    let r = block(k);
+                    self.partial_bf16(
+                        &path.net,
+                        packed,
+                        w,
                         p,
                         &x[r.start * d..r.end * d],
                         &actions[r.start * a..r.end * a],
@@ -447,29 +500,8 @@ impl FusedNet {
                         cfg,
                         b,
                     )
-                };
-                let handles: Vec<_> = (1..parts).map(|k| scope.spawn(move || work(k))).collect();
-                let mut out = vec![work(0)];
-                // A worker cannot panic short of a bug in the arithmetic; re-raise it here.
-                out.extend(
-                    handles
-                        .into_iter()
-                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
-                );
-                out
-            });
-            let mut it = results.into_iter();
-            let (mut g, mut st) = it.next().unwrap_or_default();
-            for (gk, sk) in it {
-                for (acc, part) in g.iter_mut().zip(&gk) {
-                    acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
-                }
-                st.policy += sk.policy;
-                st.value += sk.value;
-                st.approx_kl += sk.approx_kl;
-                st.clipfrac += sk.clipfrac;
+                })
             }
-            (g, st)
         };
         let log_std = &p[self.log_std];
         let ln2pi = (2.0 * std::f64::consts::PI).ln();
@@ -498,81 +530,191 @@ impl FusedNet {
         norm: usize,
     ) -> (Vec<Vec<f32>>, FusedStats) {
         let b = old_log_probs.len();
-        let a = self.a;
         let mut grads: Vec<Vec<f32>> = self.sizes.iter().map(|&n| vec![0.0; n]).collect();
         let (mean, ca) = self.head_forward(p, &self.actor, x, b);
         let (value, cc) = self.head_forward(p, &self.critic, x, b);
-        let log_std = &p[self.log_std];
-        let inv_var: Vec<f64> = log_std
-            .iter()
-            .map(|&s| (-2.0 * f64::from(s)).exp())
-            .collect();
-        let ln2pi = (2.0 * std::f64::consts::PI).ln();
-        let sum_log_std: f64 = log_std.iter().map(|&s| f64::from(s)).sum();
-        let bf = norm as f64;
-        let (lo, hi) = (1.0 - clip, 1.0 + clip);
-        let mut dmean = vec![0.0f32; b * a];
-        let mut dlog_std = vec![0.0f64; a];
-        let mut st = FusedStats::default();
-        for i in 0..b {
-            let mut q = 0.0f64;
-            for j in 0..a {
-                let d = f64::from(actions[i * a + j]) - f64::from(mean[i * a + j]);
-                q += d * d * inv_var[j];
-            }
-            let logp = -0.5 * q - sum_log_std - 0.5 * a as f64 * ln2pi;
-            let log_ratio = logp - f64::from(old_log_probs[i]);
-            let r = log_ratio.exp();
-            let adv = f64::from(advantages[i]);
-            let unclipped = -adv * r;
-            let clipped = -adv * r.clamp(lo, hi);
-            st.policy += unclipped.max(clipped) / bf;
-            st.approx_kl += (r - 1.0 - log_ratio) / bf;
-            if (r - 1.0).abs() > clip {
-                st.clipfrac += 1.0 / bf;
-            }
-            // d max(u, c)/d logp: the unclipped branch carries the gradient when it is the
-            // larger (or they are equal, inside the clip range); the clipped one is constant.
-            let g = if unclipped >= clipped {
-                -adv * r / bf
-            } else {
-                0.0
-            };
-            for j in 0..a {
-                let d = f64::from(actions[i * a + j]) - f64::from(mean[i * a + j]);
-                dmean[i * a + j] = (g * d * inv_var[j]) as f32;
-                dlog_std[j] += g * (d * d * inv_var[j] - 1.0);
-            }
-        }
-        let mut dvalue = vec![0.0f32; b];
-        for i in 0..b {
-            let v = f64::from(value[i]);
-            let ret = f64::from(returns[i]);
-            let (loss, grad) = match cfg.value_clip {
-                None => ((v - ret).powi(2), 2.0 * (v - ret)),
-                Some(c) => {
-                    let ov = f64::from(old_values[i]);
-                    let vc = ov + (v - ov).clamp(-c, c);
-                    let (la, lb) = ((v - ret).powi(2), (vc - ret).powi(2));
-                    if la >= lb {
-                        (la, 2.0 * (v - ret))
-                    } else if (v - ov).abs() < c {
-                        (lb, 2.0 * (vc - ret))
-                    } else {
-                        (lb, 0.0)
-                    }
-                }
-            };
-            st.value += loss / bf;
-            dvalue[i] = (cfg.vf_coef * grad / bf) as f32;
-        }
-        for (g, d) in grads[self.log_std].iter_mut().zip(&dlog_std) {
-            *g = *d as f32;
-        }
+        let (dmean, dvalue, st) = output_grads(
+            &mean,
+            &value,
+            &p[self.log_std],
+            &mut grads[self.log_std],
+            (actions, old_log_probs, advantages, returns, old_values),
+            clip,
+            cfg,
+            norm,
+        );
         self.head_backward(p, &mut grads, &self.actor, &ca, x, b, dmean);
         self.head_backward(p, &mut grads, &self.critic, &cc, x, b, dvalue);
         (grads, st)
     }
+
+    /// [`Self::partial`] on the bf16 path.
+    #[allow(clippy::too_many_arguments)]
+    fn partial_bf16(
+        &self,
+        net: &Bf16Net,
+        packed: &PackedNet,
+        ws: &mut Workspace,
+        p: &[Vec<f32>],
+        x: &[f32],
+        actions: &[f32],
+        old_log_probs: &[f32],
+        advantages: &[f32],
+        returns: &[f32],
+        old_values: &[f32],
+        clip: f64,
+        cfg: &PpoConfig,
+        norm: usize,
+    ) -> (Vec<Vec<f32>>, FusedStats) {
+        let mut grads: Vec<Vec<f32>> = self.sizes.iter().map(|&n| vec![0.0; n]).collect();
+        let (mean, value) = net.forward_train(packed, ws, x);
+        let (dmean, dvalue, st) = output_grads(
+            &mean,
+            &value,
+            &p[self.log_std],
+            &mut grads[self.log_std],
+            (actions, old_log_probs, advantages, returns, old_values),
+            clip,
+            cfg,
+            norm,
+        );
+        net.backward(packed, ws, &dmean, &dvalue, &mut grads);
+        (grads, st)
+    }
+}
+
+/// Runs `work(k, state_k)` for the row blocks `k = 0..parts` (block 0 on this thread, the
+/// others on scoped threads) and sums their gradients and statistics in block order, so a
+/// given thread count always gives the same result.
+fn split_rows<S: Send>(
+    parts: usize,
+    states: &mut [S],
+    work: impl Fn(usize, &mut S) -> (Vec<Vec<f32>>, FusedStats) + Sync,
+) -> (Vec<Vec<f32>>, FusedStats) {
+    let results: Vec<(Vec<Vec<f32>>, FusedStats)> = if parts <= 1 {
+        states.iter_mut().take(1).map(|s| work(0, s)).collect()
+    } else {
+        std::thread::scope(|scope| {
+            let work = &work;
+            let mut it = states.iter_mut().enumerate().take(parts);
+            let first = it.next();
+            let handles: Vec<_> = it.map(|(k, s)| scope.spawn(move || work(k, s))).collect();
+            let mut out: Vec<_> = first.map(|(_, s)| work(0, s)).into_iter().collect();
+            // A worker cannot panic short of a bug in the arithmetic; re-raise it here.
+            out.extend(
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
+            );
+            out
+        })
+    };
+    let mut it = results.into_iter();
+    let (mut g, mut st) = it.next().unwrap_or_default();
+    for (gk, sk) in it {
+        for (acc, part) in g.iter_mut().zip(&gk) {
+            acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+        }
+        st.policy += sk.policy;
+        st.value += sk.value;
+        st.approx_kl += sk.approx_kl;
+        st.clipfrac += sk.clipfrac;
+        st.ratio_dev_mean += sk.ratio_dev_mean;
+        st.ratio_dev_max = st.ratio_dev_max.max(sk.ratio_dev_max);
+    }
+    (g, st)
+}
+
+/// A minibatch's per-sample inputs: actions, behaviour log-probs, advantages, returns and
+/// behaviour values.
+type SampleRows<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [f32], &'a [f32]);
+
+/// The PPO loss of rows of a minibatch of `norm` rows from the network's outputs `mean`
+/// `[b, a]` and `value` `[b]`: its derivatives at the outputs (dmean, dvalue), the
+/// log-std gradient (written into `dlog_std_out`) and the loss statistics, without the
+/// entropy bonus (which does not depend on the rows). Computed in f64.
+#[allow(clippy::too_many_arguments)]
+fn output_grads(
+    mean: &[f32],
+    value: &[f32],
+    log_std: &[f32],
+    dlog_std_out: &mut [f32],
+    (actions, old_log_probs, advantages, returns, old_values): SampleRows<'_>,
+    clip: f64,
+    cfg: &PpoConfig,
+    norm: usize,
+) -> (Vec<f32>, Vec<f32>, FusedStats) {
+    let b = old_log_probs.len();
+    let a = log_std.len();
+    let inv_var: Vec<f64> = log_std
+        .iter()
+        .map(|&s| (-2.0 * f64::from(s)).exp())
+        .collect();
+    let ln2pi = (2.0 * std::f64::consts::PI).ln();
+    let sum_log_std: f64 = log_std.iter().map(|&s| f64::from(s)).sum();
+    let bf = norm as f64;
+    let (lo, hi) = (1.0 - clip, 1.0 + clip);
+    let mut dmean = vec![0.0f32; b * a];
+    let mut dlog_std = vec![0.0f64; a];
+    let mut st = FusedStats::default();
+    for i in 0..b {
+        let mut q = 0.0f64;
+        for j in 0..a {
+            let d = f64::from(actions[i * a + j]) - f64::from(mean[i * a + j]);
+            q += d * d * inv_var[j];
+        }
+        let logp = -0.5 * q - sum_log_std - 0.5 * a as f64 * ln2pi;
+        let log_ratio = logp - f64::from(old_log_probs[i]);
+        let r = log_ratio.exp();
+        let adv = f64::from(advantages[i]);
+        let unclipped = -adv * r;
+        let clipped = -adv * r.clamp(lo, hi);
+        st.policy += unclipped.max(clipped) / bf;
+        st.approx_kl += (r - 1.0 - log_ratio) / bf;
+        if (r - 1.0).abs() > clip {
+            st.clipfrac += 1.0 / bf;
+        }
+        st.ratio_dev_mean += (r - 1.0).abs() / bf;
+        st.ratio_dev_max = st.ratio_dev_max.max((r - 1.0).abs());
+        // d max(u, c)/d logp: the unclipped branch carries the gradient when it is the
+        // larger (or they are equal, inside the clip range); the clipped one is constant.
+        let g = if unclipped >= clipped {
+            -adv * r / bf
+        } else {
+            0.0
+        };
+        for j in 0..a {
+            let d = f64::from(actions[i * a + j]) - f64::from(mean[i * a + j]);
+            dmean[i * a + j] = (g * d * inv_var[j]) as f32;
+            dlog_std[j] += g * (d * d * inv_var[j] - 1.0);
+        }
+    }
+    let mut dvalue = vec![0.0f32; b];
+    for i in 0..b {
+        let v = f64::from(value[i]);
+        let ret = f64::from(returns[i]);
+        let (loss, grad) = match cfg.value_clip {
+            None => ((v - ret).powi(2), 2.0 * (v - ret)),
+            Some(c) => {
+                let ov = f64::from(old_values[i]);
+                let vc = ov + (v - ov).clamp(-c, c);
+                let (la, lb) = ((v - ret).powi(2), (vc - ret).powi(2));
+                if la >= lb {
+                    (la, 2.0 * (v - ret))
+                } else if (v - ov).abs() < c {
+                    (lb, 2.0 * (vc - ret))
+                } else {
+                    (lb, 0.0)
+                }
+            }
+        };
+        st.value += loss / bf;
+        dvalue[i] = (cfg.vf_coef * grad / bf) as f32;
+    }
+    for (g, d) in dlog_std_out.iter_mut().zip(&dlog_std) {
+        *g = *d as f32;
+    }
+    (dmean, dvalue, st)
 }
 
 /// A head's activations.
@@ -597,4 +739,8 @@ pub struct FusedStats {
     pub approx_kl: f64,
     /// Clipped fraction.
     pub clipfrac: f64,
+    /// Mean |ratio − 1| over the minibatch.
+    pub ratio_dev_mean: f64,
+    /// Largest |ratio − 1| in the minibatch.
+    pub ratio_dev_max: f64,
 }

@@ -82,6 +82,9 @@ fn log_update(
     m.scalar("losses/explained_variance", st.explained_variance, step)?;
     m.scalar("losses/grad_norm", st.grad_norm, step)?;
     m.scalar("losses/epochs", st.epochs as f64, step)?;
+    m.scalar("losses/first_ratio_dev_mean", st.first_ratio_dev.0, step)?;
+    m.scalar("losses/first_ratio_dev_max", st.first_ratio_dev.1, step)?;
+    m.scalar("losses/skipped_steps", st.skipped_steps as f64, step)?;
     if let Some((ret, len, rmse)) = episode_means(eps) {
         m.scalar("charts/episodic_return", ret, step)?;
         m.scalar("charts/episodic_length", len, step)?;
@@ -599,7 +602,7 @@ pub fn train_with(
                 summary.returns.push((state.env_steps, ret));
                 summary.rmse.push((state.env_steps, rmse));
             }
-            if state.update % cfg.log.every_updates == 0 {
+            if state.update.is_multiple_of(cfg.log.every_updates) {
                 log_update(
                     &mut metrics,
                     state.env_steps,
@@ -644,7 +647,10 @@ pub fn train_with(
                 ));
             }
             let ev = &cfg.eval;
-            if ev.every_updates > 0 && ev.episodes > 0 && state.update % ev.every_updates == 0 {
+            if ev.every_updates > 0
+                && ev.episodes > 0
+                && state.update.is_multiple_of(ev.every_updates)
+            {
                 let snap = ppo.snapshot()?;
                 let mut pol = ActingPolicy::from_snapshot(&snap)?;
                 let mut envs = VecEnv::new(Arc::clone(&eval_env_cfg), ev.episodes, ev.seed, 1)?;

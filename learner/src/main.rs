@@ -105,8 +105,17 @@ fn run(cli: Cli) -> Result<()> {
         })
         .context("cannot install the Ctrl-C handler")?;
     }
+    let arithmetic = match (cfg.ppo.backend, cfg.ppo.precision) {
+        (roverfly_learner::ppo::Backend::Fused, roverfly_learner::ppo::Precision::Bf16) => format!(
+            "bf16 on {}",
+            roverfly_kernels::Kernel::detect()
+                .map_err(|e| anyhow::anyhow!(e))?
+                .name()
+        ),
+        _ => "f32".to_owned(),
+    };
     eprintln!(
-        "run {}: {} env steps, batch {} ({} actor(s) × {} envs × {} steps), {} epochs × minibatch {}",
+        "run {}: {} env steps, batch {} ({} actor(s) × {} envs × {} steps), {} epochs × minibatch {}, {arithmetic}",
         run_dir.display(),
         cfg.total_env_steps,
         cfg.batch_steps(),

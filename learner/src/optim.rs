@@ -54,27 +54,93 @@ impl Adam {
 
     /// One step: `params[i] -= lr · m̂ / (√v̂ + ε)` (+ decoupled decay) for gradients `grads`.
     pub fn update(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], lr: f64) {
+        self.update_threads(params, grads, lr, 1);
+    }
+
+    /// [`Self::update`] with the parameter tensors split over `threads` threads (the update
+    /// is elementwise, so the result is the same at any thread count).
+    pub fn update_threads(
+        &mut self,
+        params: &mut [Vec<f32>],
+        grads: &[Vec<f32>],
+        lr: f64,
+        threads: usize,
+    ) {
         self.step += 1;
         let c = self.config;
         let t = self.step as i32;
         let bc1 = 1.0 - c.beta1.powi(t);
         let bc2 = 1.0 - c.beta2.powi(t);
-        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
-        let step = (lr / bc1) as f32;
-        let sq = bc2.sqrt() as f32;
-        let eps = c.eps as f32;
-        let decay = (lr * c.weight_decay) as f32;
-        for (((p, g), m), v) in params
+        let k = StepConsts {
+            b1: c.beta1 as f32,
+            b2: c.beta2 as f32,
+            step: (lr / bc1) as f32,
+            sq: bc2.sqrt() as f32,
+            eps: c.eps as f32,
+            decay: (lr * c.weight_decay) as f32,
+        };
+        let mut work: Vec<_> = params
             .iter_mut()
             .zip(grads)
-            .zip(&mut self.m)
-            .zip(&mut self.v)
-        {
-            for i in 0..p.len() {
-                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                p[i] -= step * m[i] / (v[i].sqrt() / sq + eps) + decay * p[i];
+            .zip(self.m.iter_mut().zip(self.v.iter_mut()))
+            .map(|((p, g), (m, v))| (p, g, m, v))
+            .collect();
+        let total: usize = work.iter().map(|w| w.0.len()).sum();
+        // Below ~100 k parameters a thread costs more than it saves.
+        let threads = threads.clamp(1, (total / 100_000).max(1));
+        if threads == 1 {
+            work.into_iter()
+                .for_each(|(p, g, m, v)| k.apply(p, g, m, v));
+            return;
+        }
+        // Tensors into `threads` groups of about equal size, in order.
+        let mut groups: Vec<Vec<_>> = (0..threads).map(|_| Vec::new()).collect();
+        let mut acc = 0usize;
+        for w in work.drain(..) {
+            let gi = (acc * threads / total.max(1)).min(threads - 1);
+            acc += w.0.len();
+            groups[gi].push(w);
+        }
+        std::thread::scope(|s| {
+            let mut it = groups.into_iter();
+            let first = it.next();
+            for g in it {
+                s.spawn(move || g.into_iter().for_each(|(p, gr, m, v)| k.apply(p, gr, m, v)));
             }
+            if let Some(g) = first {
+                g.into_iter().for_each(|(p, gr, m, v)| k.apply(p, gr, m, v));
+            }
+        });
+    }
+}
+
+/// The per-step constants of Adam.
+#[derive(Debug, Clone, Copy)]
+struct StepConsts {
+    b1: f32,
+    b2: f32,
+    step: f32,
+    sq: f32,
+    eps: f32,
+    decay: f32,
+}
+
+impl StepConsts {
+    fn apply(self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let Self {
+            b1,
+            b2,
+            step,
+            sq,
+            eps,
+            decay,
+        } = self;
+        // Zipped iterators (no bounds checks) let the compiler vectorise this; the arithmetic
+        // and its order are the same for every element.
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= step * *m / (v.sqrt() / sq + eps) + decay * *p;
         }
     }
 }

@@ -46,6 +46,13 @@ pub enum Backend {
     Candle,
 }
 
+/// The arithmetic of the fused backend's matrix products (the Candle backend is always f32):
+/// `f32`, or `bf16` operands with f32 accumulation, f32 master weights and Adam state (AMX
+/// tiles where the CPU has them, else AVX-512-BF16, else a portable emulation with the same
+/// rounding; `ROVERFLY_BF16_KERNEL` forces one: `amx`, `avx512bf16`, `portable`). Snapshots
+/// carry it, and actors act in it.
+pub use roverfly_common::policy::Precision;
+
 /// PPO hyper-parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -82,6 +89,8 @@ pub struct PpoConfig {
     pub adam: AdamConfig,
     /// Gradient computation.
     pub backend: Backend,
+    /// Arithmetic of the fused backend's products (the Candle backend is always f32).
+    pub precision: Precision,
     /// Threads the fused backend splits each minibatch over. Two fill a 2-core machine while
     /// synchronous actors wait for the update; with asynchronous actors or actor processes
     /// on the same cores, 1 may be faster (BENCHMARKS.md).
@@ -108,6 +117,7 @@ impl Default for PpoConfig {
             value_clip: None,
             adam: AdamConfig::default(),
             backend: Backend::Fused,
+            precision: Precision::F32,
             threads: 2,
         }
     }
@@ -132,6 +142,13 @@ impl PpoConfig {
             }
         };
         pos("ppo.lr", self.lr)?;
+        if self.precision == Precision::Bf16 && self.backend != Backend::Fused {
+            return Err(E::invalid(
+                "ppo.precision",
+                "bf16",
+                "f32 with ppo.backend = \"candle\" (bf16 runs on the fused backend)",
+            ));
+        }
         unit("ppo.gamma", self.gamma)?;
         unit("ppo.gae_lambda", self.gae_lambda)?;
         pos("ppo.clip", self.clip)?;
@@ -194,6 +211,12 @@ pub struct UpdateStats {
     pub samples: usize,
     /// Mean behaviour-policy standard deviation.
     pub std: f64,
+    /// Mean and largest |ratio − 1| of the first minibatch of the first epoch, where the
+    /// policy still equals the behaviour policy: rounding only, if actors and learner compute
+    /// the same forward pass (fused backend).
+    pub first_ratio_dev: (f64, f64),
+    /// Minibatches whose gradient was not finite: their optimiser step was skipped.
+    pub skipped_steps: usize,
 }
 
 /// One minibatch's losses, as tensors (for backward) and numbers.
@@ -279,9 +302,12 @@ pub struct Ppo {
     /// Hyper-parameters.
     pub cfg: PpoConfig,
     layout: ObsLayout,
+    /// The Candle network and its variables: the Candle backend's autograd runs on them, and
+    /// they mirror `params` only under that backend.
     net: ActorCritic,
     vars: Vec<(String, Var)>,
-    /// Host copy of the parameters (the optimiser's), in parameter order.
+    /// The parameters' one home (the optimiser's buffers, named as in the snapshot by
+    /// [`ActorCritic::parameter_shapes`]), in parameter order.
     params: Vec<Vec<f32>>,
     fused: FusedNet,
     /// Optimiser state.
@@ -316,9 +342,16 @@ impl Ppo {
             .iter()
             .map(|(_, v)| host(v.as_tensor()))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        let fused = match cfg.precision {
+            Precision::F32 => FusedNet::new(policy, layout),
+            Precision::Bf16 => {
+                let kernel = roverfly_kernels::Kernel::detect().map_err(candle_core::Error::Msg)?;
+                FusedNet::bf16(policy, layout, kernel)
+            }
+        };
         Ok(Self {
             params,
-            fused: FusedNet::new(policy, layout),
+            fused,
             opt,
             normalizer: Normalizer::new(layout.dim, policy.obs_clip),
             cfg,
@@ -331,14 +364,9 @@ impl Ppo {
         })
     }
 
-    /// The network.
-    pub fn net(&self) -> &ActorCritic {
-        &self.net
-    }
-
-    /// Named trainable variables, in parameter order.
-    pub fn vars(&self) -> &[(String, Var)] {
-        &self.vars
+    /// The bf16 kernel the update runs on (`None` for f32).
+    pub fn kernel(&self) -> Option<roverfly_kernels::Kernel> {
+        self.fused.kernel()
     }
 
     /// The minibatch-shuffling generator (part of a checkpoint).
@@ -363,15 +391,29 @@ impl Ppo {
         Ok(())
     }
 
-    /// The current weights and normaliser as a snapshot.
+    /// The current weights and normaliser as a snapshot, straight from the host parameters
+    /// (the optimiser's buffers, which the Candle variables only mirror for the Candle
+    /// backend).
     pub fn snapshot(&self) -> candle_core::Result<PolicySnapshot> {
-        PolicySnapshot::capture(
-            &self.net,
-            &self.layout,
-            &self.normalizer,
-            self.version,
-            &self.config_hash,
-        )
+        let shapes = ActorCritic::parameter_shapes(self.net.config(), &self.layout);
+        let params = shapes
+            .into_iter()
+            .zip(&self.params)
+            .map(|((name, shape), data)| (name, shape, data.clone()))
+            .collect();
+        Ok(PolicySnapshot {
+            version: self.version,
+            policy: self.net.config().clone(),
+            layout: self.layout.clone(),
+            config_hash: self.config_hash.clone(),
+            params,
+            normalizer: self.normalizer.clone(),
+            precision: if self.cfg.backend == Backend::Fused {
+                self.cfg.precision
+            } else {
+                Precision::F32
+            },
+        })
     }
 
     /// Loads weights, normaliser and version from a snapshot (resume).
@@ -482,8 +524,19 @@ impl Ppo {
                             clip,
                             &cfg,
                         );
-                        st.grad_norm += clip_grad_norm(&mut g, cfg.max_grad_norm);
-                        self.opt.update(&mut self.params, &g, lr);
+                        if steps == 0 {
+                            st.first_ratio_dev = (fs.ratio_dev_mean, fs.ratio_dev_max);
+                        }
+                        let norm = clip_grad_norm(&mut g, cfg.max_grad_norm);
+                        if norm.is_finite() {
+                            st.grad_norm += norm;
+                            self.opt
+                                .update_threads(&mut self.params, &g, lr, cfg.threads);
+                        } else {
+                            // A non-finite gradient (overflow, or a non-finite input) would
+                            // poison every weight through Adam's moments: skip the step.
+                            st.skipped_steps += 1;
+                        }
                         (fs.policy, fs.value, fs.entropy, fs.approx_kl, fs.clipfrac)
                     }
                     Backend::Candle => {
@@ -506,9 +559,14 @@ impl Ppo {
                                 None => vec![0.0; v.elem_count()],
                             });
                         }
-                        st.grad_norm += clip_grad_norm(&mut g, cfg.max_grad_norm);
-                        self.opt.update(&mut self.params, &g, lr);
-                        self.sync_vars()?;
+                        let norm = clip_grad_norm(&mut g, cfg.max_grad_norm);
+                        if norm.is_finite() {
+                            st.grad_norm += norm;
+                            self.opt.update(&mut self.params, &g, lr);
+                            self.sync_vars()?;
+                        } else {
+                            st.skipped_steps += 1;
+                        }
                         (l.policy, l.value, l.entropy, l.approx_kl, l.clipfrac)
                     }
                 };
@@ -525,9 +583,6 @@ impl Ppo {
             if cfg.target_kl.is_some_and(|k| st.approx_kl > 1.5 * k) {
                 break 'epochs;
             }
-        }
-        if cfg.backend == Backend::Fused {
-            self.sync_vars()?;
         }
         let k = steps.max(1) as f64;
         st.policy_loss /= k;
@@ -555,7 +610,7 @@ impl Ppo {
         } else {
             f64::NAN
         };
-        let ls = host(self.net.log_std())?;
+        let ls = self.params.last().map_or(&[][..], Vec::as_slice);
         st.std = ls.iter().map(|&x| f64::from(x).exp()).sum::<f64>() / ls.len().max(1) as f64;
         self.normalizer.update(&obs);
         self.version += 1;

@@ -271,3 +271,87 @@ fn deploy_configs_parse() {
     assert_eq!(cfg.run_name, "cluster");
     assert_eq!(cfg.net.mode, roverfly_common::net::Mode::Client);
 }
+
+/// The bf16 learner on every kernel this CPU runs, each forced through
+/// `ROVERFLY_BF16_KERNEL` (the fallbacks run here as they would on a CPU without AMX): the
+/// smoke run trains, names its kernel, records the precision in its checkpoint, and its
+/// actors act on the same arithmetic (the first minibatch's ratio is 1 to rounding). A kernel
+/// the CPU lacks or an unknown name is refused by name.
+#[test]
+fn bf16_learner_trains_on_every_kernel_and_refuses_a_bad_one() {
+    use roverfly_kernels::Kernel;
+    let tmp = std::env::temp_dir().join(format!("roverfly-cli-bf16-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let runs = tmp.to_str().expect("utf-8 path");
+    let cfg = smoke();
+    let cfg = cfg.to_str().expect("utf-8 path");
+    let go = |kernel: &str, name: &str| {
+        Command::new(bin())
+            .args(["--local", "--config", cfg, "--runs-dir", runs, "--quiet"])
+            .args([
+                "--set",
+                "ppo.precision=bf16",
+                "--set",
+                &format!("run_name={name}"),
+            ])
+            .args([
+                "--set",
+                "total_env_steps=10240",
+                "--set",
+                "eval.every_updates=0",
+            ])
+            .env("ROVERFLY_BF16_KERNEL", kernel)
+            .output()
+            .expect("the learner binary runs")
+    };
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let name = format!("bf16-{}", kernel.name());
+        let o = go(kernel.name(), &name);
+        assert!(o.status.success(), "{}: {}", kernel.name(), text(&o));
+        assert!(
+            text(&o).contains(&format!("bf16 on {}", kernel.name())),
+            "the log names the kernel: {}",
+            text(&o)
+        );
+        let dir = tmp.join(&name);
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
+        let dev = series(&csv, "losses/first_ratio_dev_max");
+        assert_eq!(dev.len(), 10, "{}: one point per update", kernel.name());
+        for (step, d) in &dev {
+            assert!(
+                *d < 1e-4,
+                "{}: |ratio - 1| = {d} at the first minibatch (step {step})",
+                kernel.name()
+            );
+        }
+        let skipped: f64 = series(&csv, "losses/skipped_steps")
+            .iter()
+            .map(|p| p.1)
+            .sum();
+        assert_eq!(skipped, 0.0, "{}: no skipped steps", kernel.name());
+        let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
+        let snap = roverfly_common::policy::PolicySnapshot::from_bytes(
+            &std::fs::read(
+                dir.join("checkpoints")
+                    .join(latest.trim())
+                    .join("policy.safetensors"),
+            )
+            .expect("checkpoint policy"),
+        )
+        .expect("checkpoint parses");
+        assert_eq!(snap.precision, roverfly_common::policy::Precision::Bf16);
+        let toml = std::fs::read_to_string(dir.join("config.toml")).expect("config.toml");
+        assert!(
+            toml.contains("precision = \"bf16\""),
+            "the run config records it"
+        );
+    }
+    let o = go("tpu", "bf16-bad");
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("ROVERFLY_BF16_KERNEL=\"tpu\""),
+        "{}",
+        text(&o)
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}

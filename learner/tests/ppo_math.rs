@@ -412,3 +412,222 @@ fn threaded_fused_gradients_equal_single_thread() {
         "3 threads gave bit-identical gradients: was the batch split at all?"
     );
 }
+
+/// The bf16 path against Candle's f32 autograd, on every kernel this CPU runs (the portable
+/// one always). bf16 keeps 8 significant bits: each operand of a product is rounded by at
+/// most 2⁻⁹ ≈ 0.2 % relative, and a gradient passes through up to four such roundings per
+/// layer it crosses (weight, activation, and in backward the incoming gradient and the
+/// activation again). Per tensor, the error norm must stay below 3 % of the gradient's norm
+/// (≈ 15 units of 2⁻⁹, room for 4–5 layers of independent roundings adding in quadrature),
+/// and the losses within 1 %.
+#[test]
+fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
+    use roverfly_kernels::Kernel;
+    use roverfly_learner::fused::FusedNet;
+    let cases = [
+        (ObsLayout::new(2, 3, 3), tiny_cfg(), Some(0.1), 6usize),
+        (
+            ObsLayout::new(2, 2, 4),
+            PolicyConfig {
+                history_encoder: vec![],
+                preview_encoder: vec![],
+                actor_hidden: vec![40, 33],
+                critic_hidden: vec![36],
+                log_std_init: 0.2,
+                obs_clip: 10.0,
+            },
+            None,
+            70,
+        ),
+        // The paper network on the paper layout (H 5, F 10), a 300-row minibatch.
+        (ObsLayout::new(5, 10, 4), PolicyConfig::default(), None, 300),
+    ];
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let mut worst = 0.0f64;
+        for (k, (layout, cfg, value_clip, b)) in cases.iter().cloned().enumerate() {
+            let (net, vars) = ActorCritic::init(&cfg, &layout, 20 + k as u64).expect("init");
+            let (x, a) = batch(&layout, b, 30 + k as u64);
+            let dev = Device::Cpu;
+            // Behaviour log-probs near the current policy's, so the ratio is informative.
+            let xt = Tensor::from_slice(&x, (b, layout.dim), &dev).expect("x");
+            let at = Tensor::from_slice(&a, (b, layout.action_dim), &dev).expect("a");
+            let mean = net.actor_mean(&xt).expect("mean");
+            let lp: Vec<f32> = net
+                .log_prob(&mean, &at)
+                .and_then(|t| t.to_vec1())
+                .expect("lp");
+            let old: Vec<f32> = lp
+                .iter()
+                .enumerate()
+                .map(|(i, l)| l + 0.05 * ((i as f32) * 0.7).sin())
+                .collect();
+            let adv: Vec<f32> = (0..b).map(|i| (i as f32 * 1.7).sin()).collect();
+            let ret: Vec<f32> = (0..b).map(|i| (i as f32 * 0.9).cos()).collect();
+            let oldv: Vec<f32> = (0..b).map(|i| 0.2 * (i % 7) as f32 - 0.5).collect();
+            let ppo = PpoConfig {
+                value_clip,
+                ent_coef: 0.03,
+                threads: 2,
+                ..PpoConfig::default()
+            };
+            let clip = 0.2;
+            let t = |v: &[f32]| Tensor::from_slice(v, v.len(), &dev).expect("t");
+            let l = losses(
+                &net,
+                &xt,
+                &at,
+                &t(&old),
+                &t(&adv),
+                &t(&ret),
+                &t(&oldv),
+                clip,
+                &ppo,
+            )
+            .expect("losses");
+            let grads = l.total.backward().expect("backward");
+            let params: Vec<Vec<f32>> = vars
+                .iter()
+                .map(|(_, v)| v.flatten_all().and_then(|t| t.to_vec1()).expect("p"))
+                .collect();
+            let fused = FusedNet::bf16(&cfg, &layout, kernel);
+            let (fg, fs) =
+                fused.loss_and_grads(&params, &x, &a, &old, &adv, &ret, &oldv, clip, &ppo);
+            let name = kernel.name();
+            let close = |x: f64, y: f64| (x - y).abs() <= 0.01 * y.abs() + 1e-4;
+            assert!(
+                close(fs.policy, l.policy),
+                "{name} case {k}: policy {} vs {}",
+                fs.policy,
+                l.policy
+            );
+            assert!(
+                close(fs.value, l.value),
+                "{name} case {k}: value {} vs {}",
+                fs.value,
+                l.value
+            );
+            assert!(
+                (fs.entropy - l.entropy).abs() < 1e-5,
+                "{name} case {k}: entropy"
+            );
+            for ((pname, var), g) in vars.iter().zip(&fg) {
+                let want: Vec<f32> = grads
+                    .get(var.as_tensor())
+                    .expect("grad")
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1())
+                    .expect("grad");
+                assert_eq!(want.len(), g.len(), "{pname}");
+                let norm = want
+                    .iter()
+                    .map(|&w| f64::from(w).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                let err = want
+                    .iter()
+                    .zip(g)
+                    .map(|(&w, &f)| f64::from(w - f).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                worst = worst.max(err / norm.max(1e-30));
+                assert!(
+                    err <= 0.03 * norm + 1e-7,
+                    "{name} case {k}: {pname}: |Δ| {err:.3e} vs |g| {norm:.3e} ({:.2} %)",
+                    100.0 * err / norm.max(1e-30)
+                );
+            }
+        }
+        eprintln!(
+            "{}: worst per-tensor relative gradient error {:.3} %",
+            kernel.name(),
+            100.0 * worst
+        );
+    }
+}
+
+/// The bf16 forward pass of a row does not depend on the rest of its batch: an actor acting
+/// on a few environments and the learner on a large minibatch agree bitwise, so the PPO ratio
+/// starts at exactly 1.
+#[test]
+fn bf16_forward_rows_are_independent_of_the_batch() {
+    use roverfly_common::policy::bf16::{Bf16Net, Workspace};
+    use roverfly_kernels::Kernel;
+    let layout = ObsLayout::new(5, 10, 4);
+    let cfg = PolicyConfig::default();
+    let (_, vars) = ActorCritic::init(&cfg, &layout, 5).expect("init");
+    let params: Vec<Vec<f32>> = vars
+        .iter()
+        .map(|(_, v)| v.flatten_all().and_then(|t| t.to_vec1()).expect("p"))
+        .collect();
+    let (x, _) = batch(&layout, 100, 9);
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let net = Bf16Net::new(&cfg, &layout, kernel);
+        let pk = net.pack(&params, false);
+        let mut ws = Workspace::default();
+        let (m_all, v_all) = net.forward(&pk, &mut ws, &x);
+        let d = layout.dim;
+        for (lo, hi) in [(0, 1), (3, 35), (60, 100)] {
+            let mut ws2 = Workspace::default();
+            let (m, v) = net.forward(&pk, &mut ws2, &x[lo * d..hi * d]);
+            assert_eq!(
+                m,
+                m_all[lo * 4..hi * 4],
+                "{}: means of rows {lo}..{hi}",
+                kernel.name()
+            );
+            assert_eq!(
+                v,
+                v_all[lo..hi],
+                "{}: values of rows {lo}..{hi}",
+                kernel.name()
+            );
+        }
+    }
+}
+
+/// A minibatch whose gradient is not finite (here: returns that overflow f32) leaves the
+/// weights and the optimiser untouched and is counted, in both precisions.
+#[test]
+fn a_non_finite_gradient_skips_the_step_and_is_counted() {
+    use roverfly_learner::ppo::Precision;
+    let layout = ObsLayout::new(2, 3, 4);
+    for precision in [Precision::F32, Precision::Bf16] {
+        let cfg = PpoConfig {
+            precision,
+            epochs: 2,
+            minibatch_size: 64,
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(cfg, &tiny_cfg(), &layout, 3, "test").expect("ppo");
+        let (envs, steps) = (8, 16);
+        let n = envs * steps;
+        let (obs, actions) = batch(&layout, n, 5);
+        let chunk = TrajectoryChunk {
+            num_envs: envs,
+            steps,
+            obs_dim: layout.dim,
+            action_dim: layout.action_dim,
+            obs,
+            actions,
+            log_probs: vec![-3.0; n],
+            values: vec![0.0; n],
+            rewards: vec![f32::MAX; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            truncation_values: vec![0.0; n],
+            last_values: vec![0.0; envs],
+            ..TrajectoryChunk::default()
+        };
+        let before = ppo.snapshot().expect("snapshot").params;
+        let st = ppo
+            .update(std::slice::from_ref(&chunk), 0.0)
+            .expect("update");
+        assert_eq!(
+            st.skipped_steps, 4,
+            "{precision:?}: 2 epochs × 2 minibatches skipped"
+        );
+        assert_eq!(ppo.opt.step, 0, "{precision:?}: Adam took no step");
+        let after = ppo.snapshot().expect("snapshot").params;
+        assert_eq!(before, after, "{precision:?}: weights untouched");
+    }
+}

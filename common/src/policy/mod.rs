@@ -22,7 +22,30 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+pub mod bf16;
 pub use normalizer::{Normalizer, NORMALIZER_EPS};
+
+/// The arithmetic of the network's matrix products.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// f32 throughout.
+    #[default]
+    F32,
+    /// bf16 operands, f32 accumulation ([`bf16`]): AMX tiles where the CPU has them, else
+    /// AVX-512-BF16, else a portable emulation with the same rounding.
+    Bf16,
+}
+
+impl Precision {
+    /// `f32` or `bf16`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+        }
+    }
+}
 pub use snapshot::{PolicySnapshot, SnapshotError, SNAPSHOT_FORMAT, SNAPSHOT_FORMAT_VERSION};
 
 use crate::env::ObsLayout;
@@ -487,6 +510,26 @@ pub struct ActingPolicy {
     version: u64,
     std: Vec<f32>,
     scratch: Vec<f32>,
+    /// The bf16 forward pass, for a snapshot trained in bf16: the learner computes the
+    /// behaviour log-probabilities' means on the same kernels, so the PPO ratio starts at 1.
+    fast: Option<Bf16Acting>,
+}
+
+#[derive(Debug)]
+struct Bf16Acting {
+    net: bf16::Bf16Net,
+    packed: bf16::PackedNet,
+    ws: bf16::Workspace,
+}
+
+impl Clone for Bf16Acting {
+    fn clone(&self) -> Self {
+        Self {
+            net: self.net.clone(),
+            packed: self.packed.clone(),
+            ws: bf16::Workspace::default(),
+        }
+    }
 }
 
 impl ActingPolicy {
@@ -498,13 +541,49 @@ impl ActingPolicy {
             .exp()
             .and_then(|t| t.to_vec1::<f32>())
             .map_err(|e| SnapshotError::Invalid(e.to_string()))?;
+        let fast = match s.precision {
+            Precision::F32 => None,
+            Precision::Bf16 => {
+                let kernel = roverfly_kernels::Kernel::detect().map_err(SnapshotError::Invalid)?;
+                let fnet = bf16::Bf16Net::new(&s.policy, &s.layout, kernel);
+                let params: Vec<Vec<f32>> = s.params.iter().map(|(_, _, d)| d.clone()).collect();
+                Some(Bf16Acting {
+                    packed: fnet.pack(&params, false),
+                    net: fnet,
+                    ws: bf16::Workspace::default(),
+                })
+            }
+        };
         Ok(Self {
             net,
             normalizer: s.normalizer.clone(),
             version: s.version,
             std,
             scratch: Vec::new(),
+            fast,
         })
+    }
+
+    /// The arithmetic of the forward pass.
+    pub fn precision(&self) -> Precision {
+        if self.fast.is_some() {
+            Precision::Bf16
+        } else {
+            Precision::F32
+        }
+    }
+
+    /// Means `[n, A]` and values `[n]` of `n` raw observations.
+    fn forward(&mut self, obs: &[f32], n: usize) -> PolicyResult<(Vec<f32>, Vec<f32>)> {
+        if let Some(f) = &mut self.fast {
+            self.scratch.resize(obs.len(), 0.0);
+            self.normalizer.normalize_into(obs, &mut self.scratch);
+            return Ok(f.net.forward(&f.packed, &mut f.ws, &self.scratch));
+        }
+        let x = self.normalised(obs, n)?;
+        let mean = self.net.actor_mean(&x)?.flatten_all()?.to_vec1::<f32>()?;
+        let values = self.net.value(&x)?.to_vec1::<f32>()?;
+        Ok((mean, values))
     }
 
     /// Policy version of the snapshot.
@@ -532,10 +611,7 @@ impl ActingPolicy {
         deterministic: bool,
         rng: &mut R,
     ) -> PolicyResult<ActOutput> {
-        let x = self.normalised(obs, n)?;
-        let mean = self.net.actor_mean(&x)?;
-        let values = self.net.value(&x)?.to_vec1::<f32>()?;
-        let mut actions = mean.flatten_all()?.to_vec1::<f32>()?;
+        let (mut actions, values) = self.forward(obs, n)?;
         let a = self.net.action_dim;
         let mut log_probs = vec![0.0f32; n];
         let log_norm: f32 = self.std.iter().map(|s| s.ln()).sum::<f32>()
@@ -560,6 +636,9 @@ impl ActingPolicy {
 
     /// Values of `n` raw observations (for bootstrapping truncated episodes).
     pub fn values(&mut self, obs: &[f32], n: usize) -> PolicyResult<Vec<f32>> {
+        if self.fast.is_some() {
+            return Ok(self.forward(obs, n)?.1);
+        }
         let x = self.normalised(obs, n)?;
         self.net.value(&x)?.to_vec1::<f32>()
     }

@@ -21,7 +21,7 @@ use candle_core::{Device, Tensor};
 use safetensors::tensor::{Dtype, View};
 use safetensors::SafeTensors;
 
-use super::{ActorCritic, Normalizer, PolicyConfig};
+use super::{ActorCritic, Normalizer, PolicyConfig, Precision};
 use crate::env::ObsLayout;
 
 /// The `format` metadata value.
@@ -64,6 +64,9 @@ pub struct PolicySnapshot {
     pub params: Vec<(String, Vec<usize>, Vec<f32>)>,
     /// The observation normaliser.
     pub normalizer: Normalizer,
+    /// The arithmetic the policy was trained with, which actors use to act (metadata key
+    /// `precision`; absent means f32).
+    pub precision: Precision,
 }
 
 struct Raw<'a> {
@@ -140,6 +143,7 @@ impl PolicySnapshot {
             config_hash: config_hash.to_owned(),
             params,
             normalizer: normalizer.clone(),
+            precision: Precision::F32,
         })
     }
 
@@ -175,6 +179,9 @@ impl PolicySnapshot {
             self.normalizer.clip.to_string(),
         );
         m.insert("config_hash".to_owned(), self.config_hash.clone());
+        if self.precision != Precision::F32 {
+            m.insert("precision".to_owned(), self.precision.name().to_owned());
+        }
         let mut views: Vec<(String, Raw<'_>)> = self
             .params
             .iter()
@@ -265,6 +272,16 @@ impl PolicySnapshot {
             .map_err(|e| SnapshotError::Invalid(e.to_string()))?;
         let clip: f64 = parse(&m, "normalizer_clip")?;
         let config_hash = meta(&m, "config_hash")?.to_owned();
+        let precision = match m.get("precision").map(String::as_str) {
+            None | Some("f32") => Precision::F32,
+            Some("bf16") => Precision::Bf16,
+            Some(other) => {
+                return Err(SnapshotError::Metadata {
+                    field: "precision",
+                    message: format!("`{other}`, expected `f32` or `bf16`"),
+                })
+            }
+        };
 
         let read = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, SnapshotError> {
             let t = st
@@ -325,6 +342,7 @@ impl PolicySnapshot {
             config_hash,
             params,
             normalizer,
+            precision,
         })
     }
 }

@@ -1,0 +1,284 @@
+//! bf16 values (the upper 16 bits of an f32) and the packings the kernels read.
+
+/// A bf16 value as its bit pattern.
+pub type Bf16 = u16;
+
+/// Rounds to the nearest bf16, ties to even (what `vcvtne2ps2bf16` does for normal numbers).
+/// A NaN stays a NaN.
+#[inline]
+pub fn f32_to_bf16(x: f32) -> Bf16 {
+    let bits = x.to_bits();
+    if x.is_nan() {
+        return ((bits >> 16) | 0x40) as u16;
+    }
+    let round = 0x7fff + ((bits >> 16) & 1);
+    (bits.wrapping_add(round) >> 16) as u16
+}
+
+/// The f32 a bf16 stands for (exact).
+#[inline]
+pub fn bf16_to_f32(x: Bf16) -> f32 {
+    f32::from_bits(u32::from(x) << 16)
+}
+
+/// The value `x` has after a round trip through bf16.
+#[inline]
+pub fn round_bf16(x: f32) -> f32 {
+    bf16_to_f32(f32_to_bf16(x))
+}
+
+/// Converts the `rows × cols` f32 view `src` (leading dimension `lds`) into bf16 rows of
+/// `dst` (leading dimension `ldd`, starting at column `col`). Columns past `cols` are not
+/// touched.
+pub fn convert_rows(
+    src: &[f32],
+    lds: usize,
+    (rows, cols): (usize, usize),
+    dst: &mut [Bf16],
+    ldd: usize,
+    col: usize,
+) {
+    for r in 0..rows {
+        let s = &src[r * lds..r * lds + cols];
+        let d = &mut dst[r * ldd + col..r * ldd + col + cols];
+        convert_slice(s, d);
+    }
+}
+
+/// `dst[i] = bf16(src[i])`.
+pub fn convert_slice(src: &[f32], dst: &mut [Bf16]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::Kernel::Avx512Bf16.available() {
+        // SAFETY: AVX-512F/BW present (checked).
+        unsafe { convert_slice_avx512(src, dst) };
+        return;
+    }
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = f32_to_bf16(s);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn convert_slice_avx512(src: &[f32], dst: &mut [Bf16]) {
+    use std::arch::x86_64::*;
+    let n = src.len().min(dst.len());
+    let mut i = 0;
+    let one = _mm512_set1_epi32(1);
+    let bias = _mm512_set1_epi32(0x7fff);
+    while i + 16 <= n {
+        // SAFETY: i + 16 <= n, inside both slices.
+        let v = unsafe { _mm512_loadu_si512(src.as_ptr().add(i).cast()) };
+        let lsb = _mm512_and_si512(_mm512_srli_epi32(v, 16), one);
+        let r = _mm512_srli_epi32(_mm512_add_epi32(v, _mm512_add_epi32(bias, lsb)), 16);
+        // NaNs keep a quiet NaN pattern.
+        let nan = _mm512_cmp_ps_mask(_mm512_castsi512_ps(v), _mm512_castsi512_ps(v), _CMP_UNORD_Q);
+        let q = _mm512_or_si512(_mm512_srli_epi32(v, 16), _mm512_set1_epi32(0x40));
+        let r = _mm512_mask_mov_epi32(r, nan, q);
+        let h = _mm512_cvtepi32_epi16(r);
+        // SAFETY: 16 u16 at i, inside `dst`.
+        unsafe { _mm256_storeu_si256(dst.as_mut_ptr().add(i).cast(), h) };
+        i += 16;
+    }
+    for j in i..n {
+        dst[j] = f32_to_bf16(src[j]);
+    }
+}
+
+/// Packs the f32 matrix `src` `[k, n]` (leading dimension `lds`) as the B operand
+/// `[kp/2][np][2]` (see the crate docs), zero-padded to `kp × np`.
+pub fn pack_pairs(
+    src: &[f32],
+    lds: usize,
+    (k, n): (usize, usize),
+    (kp, np): (usize, usize),
+) -> Vec<Bf16> {
+    let mut out = vec![0u16; kp * np];
+    pack_pairs_into(src, lds, (k, n), np, &mut out);
+    out
+}
+
+/// [`pack_pairs`] into `dst` (`kp × np` long, padding rows and columns already zero).
+pub fn pack_pairs_into(
+    src: &[f32],
+    lds: usize,
+    (k, n): (usize, usize),
+    np: usize,
+    dst: &mut [Bf16],
+) {
+    for r in 0..k {
+        let (p, t) = (r / 2, r % 2);
+        let row = &src[r * lds..r * lds + n];
+        let d = &mut dst[p * np * 2..(p + 1) * np * 2];
+        for (j, &v) in row.iter().enumerate() {
+            d[j * 2 + t] = f32_to_bf16(v);
+        }
+    }
+}
+
+/// Packs the transpose of the f32 matrix `src` `[n, k]` (leading dimension `lds`) as the B
+/// operand `[kp/2][np][2]`: `B[r][j] = src[j][r]`. This is a layer's `Wᵀ` from its `[out, in]`
+/// weight.
+pub fn pack_pairs_transposed(
+    src: &[f32],
+    lds: usize,
+    (n, k): (usize, usize),
+    (kp, np): (usize, usize),
+) -> Vec<Bf16> {
+    let mut out = vec![0u16; kp * np];
+    pack_pairs_transposed_into(src, lds, (n, k), (kp, np), &mut out);
+    out
+}
+
+/// [`pack_pairs_transposed`] into `dst` (`kp × np` long; every element is written).
+pub fn pack_pairs_transposed_into(
+    src: &[f32],
+    lds: usize,
+    (n, k): (usize, usize),
+    (kp, np): (usize, usize),
+    dst: &mut [Bf16],
+) {
+    assert!(
+        kp.is_multiple_of(32)
+            && np.is_multiple_of(32)
+            && dst.len() >= kp * np
+            && n <= np
+            && k <= kp
+    );
+    // The rows of `src` as bf16 in a zero-padded [np, kp] matrix, whose pairs (u32) are then
+    // transposed: B[r/2][j] = pair(src[j][r], src[j][r + 1]).
+    let mut rows = vec![0u16; np * kp];
+    convert_rows(src, lds, (n, k), &mut rows, kp, 0);
+    #[cfg(target_arch = "x86_64")]
+    if crate::Kernel::Avx512Bf16.available() {
+        // SAFETY: AVX-512F present (checked); sizes asserted above.
+        unsafe { transpose_pairs_avx512(&rows, (np, kp / 2), dst) };
+        return;
+    }
+    for j in 0..np {
+        for p in 0..kp / 2 {
+            dst[(p * np + j) * 2] = rows[j * kp + 2 * p];
+            dst[(p * np + j) * 2 + 1] = rows[j * kp + 2 * p + 1];
+        }
+    }
+}
+
+/// Transposes the u32 (bf16-pair) matrix `src` `[r, c]` into `dst` `[c, r]`; `r`, `c`
+/// multiples of 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_pairs_avx512(src: &[Bf16], (r, c): (usize, usize), dst: &mut [Bf16]) {
+    use std::arch::x86_64::*;
+    assert!(
+        src.len() >= 2 * r * c
+            && dst.len() >= 2 * r * c
+            && r.is_multiple_of(16)
+            && c.is_multiple_of(16)
+    );
+    let (sp, dp) = (src.as_ptr().cast::<f32>(), dst.as_mut_ptr().cast::<f32>());
+    for r0 in (0..r).step_by(16) {
+        for c0 in (0..c).step_by(16) {
+            let mut blk = [_mm512_setzero_ps(); 16];
+            // SAFETY: rows r0..r0+16 × pair columns c0..c0+16 lie inside both matrices
+            // (asserted); unaligned loads and stores.
+            unsafe {
+                for (i, v) in blk.iter_mut().enumerate() {
+                    *v = _mm512_loadu_ps(sp.add((r0 + i) * c + c0));
+                }
+                crate::vmath::avx512::transpose16(&mut blk);
+                for (j, v) in blk.iter().enumerate() {
+                    _mm512_storeu_ps(dp.add((c0 + j) * r + r0), *v);
+                }
+            }
+        }
+    }
+}
+
+/// Interleaves pairs of rows of the bf16 matrix `src` `[k, n]` (leading dimension `lds`,
+/// starting at column `col`) into the B layout `[k/2][n][2]` (`k` even).
+pub fn interleave_rows(
+    src: &[Bf16],
+    lds: usize,
+    col: usize,
+    (k, n): (usize, usize),
+    dst: &mut [Bf16],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if n.is_multiple_of(32) && crate::Kernel::Avx512Bf16.available() {
+        // SAFETY: AVX-512BW present (checked); the views are bounds-checked inside.
+        unsafe { interleave_rows_avx512(src, lds, col, (k, n), dst) };
+        return;
+    }
+    for p in 0..k / 2 {
+        let r0 = &src[2 * p * lds + col..2 * p * lds + col + n];
+        let r1 = &src[(2 * p + 1) * lds + col..(2 * p + 1) * lds + col + n];
+        let d = &mut dst[p * n * 2..(p + 1) * n * 2];
+        for j in 0..n {
+            d[2 * j] = r0[j];
+            d[2 * j + 1] = r1[j];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn interleave_rows_avx512(
+    src: &[Bf16],
+    lds: usize,
+    col: usize,
+    (k, n): (usize, usize),
+    dst: &mut [Bf16],
+) {
+    use std::arch::x86_64::*;
+    let lo_idx: [u16; 32] = std::array::from_fn(|i| (i / 2 + (i % 2) * 32) as u16);
+    let hi_idx: [u16; 32] = std::array::from_fn(|i| (16 + i / 2 + (i % 2) * 32) as u16);
+    // SAFETY: 64-byte arrays.
+    let (lo, hi) = unsafe {
+        (
+            _mm512_loadu_si512(lo_idx.as_ptr().cast()),
+            _mm512_loadu_si512(hi_idx.as_ptr().cast()),
+        )
+    };
+    for p in 0..k / 2 {
+        let r0 = &src[2 * p * lds + col..2 * p * lds + col + n];
+        let r1 = &src[(2 * p + 1) * lds + col..(2 * p + 1) * lds + col + n];
+        let d = &mut dst[p * n * 2..(p + 1) * n * 2];
+        for j in (0..n).step_by(32) {
+            // SAFETY: j + 32 <= n (n % 32 == 0): inside r0, r1 and d (2n long).
+            unsafe {
+                let a = _mm512_loadu_si512(r0.as_ptr().add(j).cast());
+                let b = _mm512_loadu_si512(r1.as_ptr().add(j).cast());
+                _mm512_storeu_si512(
+                    d.as_mut_ptr().add(2 * j).cast(),
+                    _mm512_permutex2var_epi16(a, lo, b),
+                );
+                _mm512_storeu_si512(
+                    d.as_mut_ptr().add(2 * j + 32).cast(),
+                    _mm512_permutex2var_epi16(a, hi, b),
+                );
+            }
+        }
+    }
+}
+
+/// Writes the transpose of the f32 view `src` `[rows, cols]` (leading dimension `lds`) as
+/// bf16 into `dst` `[cols, ·]` (leading dimension `ldd`).
+pub fn transpose_to_bf16(
+    src: &[f32],
+    lds: usize,
+    (rows, cols): (usize, usize),
+    dst: &mut [Bf16],
+    ldd: usize,
+) {
+    const T: usize = 16;
+    for r0 in (0..rows).step_by(T) {
+        for c0 in (0..cols).step_by(T) {
+            for c in c0..(c0 + T).min(cols) {
+                let d = &mut dst[c * ldd..];
+                for r in r0..(r0 + T).min(rows) {
+                    d[r] = f32_to_bf16(src[r * lds + c]);
+                }
+            }
+        }
+    }
+}

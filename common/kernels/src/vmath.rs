@@ -1,0 +1,564 @@
+//! Row operations around the matrix products: bias + SiLU forward, SiLU's derivative, bias
+//! gradients and conversion to bf16. Each has an AVX-512 version (a polynomial `exp`,
+//! relative error below 2·10⁻⁷) and a scalar one; `Kernel::simd` picks.
+
+use crate::{f32_to_bf16, Bf16, Kernel};
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// One activated layer's row: `z = c + bias` (written back into `c`), `s = σ(z)` into `sig`,
+/// `silu(z) = z·s` as bf16 into `post`. All slices as long as `bias`.
+pub fn bias_silu_row(
+    kernel: Kernel,
+    c: &mut [f32],
+    bias: &[f32],
+    sig: &mut [f32],
+    post: &mut [Bf16],
+) {
+    let n = bias.len();
+    let (c, sig, post) = (&mut c[..n], &mut sig[..n], &mut post[..n]);
+    #[cfg(target_arch = "x86_64")]
+    if kernel.simd() {
+        // SAFETY: `simd` kernels imply AVX-512F/BW (detected).
+        unsafe { avx512::bias_silu_row(c, bias, sig, post) };
+        return;
+    }
+    let _ = kernel;
+    for i in 0..n {
+        let z = c[i] + bias[i];
+        let s = sigmoid(z);
+        c[i] = z;
+        sig[i] = s;
+        post[i] = f32_to_bf16(z * s);
+    }
+}
+
+/// The output layer's row: `c += bias`.
+pub fn bias_row(c: &mut [f32], bias: &[f32]) {
+    for (v, b) in c.iter_mut().zip(bias) {
+        *v += b;
+    }
+}
+
+/// Back through SiLU: `dz = dpost · s·(1 + z·(1 − s))` (in place in `dpost`), with `z` the
+/// pre-activation and `s = σ(z)`; `bias_grad += dz`.
+pub fn silu_grad_row(
+    kernel: Kernel,
+    dpost: &mut [f32],
+    z: &[f32],
+    sig: &[f32],
+    bias_grad: &mut [f32],
+) {
+    let n = bias_grad.len();
+    let (dpost, z, sig) = (&mut dpost[..n], &z[..n], &sig[..n]);
+    #[cfg(target_arch = "x86_64")]
+    if kernel.simd() {
+        // SAFETY: `simd` kernels imply AVX-512F (detected).
+        unsafe { avx512::silu_grad_row(dpost, z, sig, bias_grad) };
+        return;
+    }
+    let _ = kernel;
+    for i in 0..n {
+        let s = sig[i];
+        let g = dpost[i] * (s * (1.0 + z[i] * (1.0 - s)));
+        dpost[i] = g;
+        bias_grad[i] += g;
+    }
+}
+
+/// `bias_grad += row`.
+pub fn add_row(kernel: Kernel, row: &[f32], acc: &mut [f32]) {
+    let _ = kernel;
+    for (a, v) in acc.iter_mut().zip(row) {
+        *a += v;
+    }
+}
+
+/// Rows of a product that feed the next layer.
+pub const STRIPE: usize = 32;
+
+/// The forward epilogue of an activated layer on a stripe of [`STRIPE`] rows: for each row
+/// `r` and column `j < n`, with `z = c[r][j] + bias[j]` and `s = σ(z)`, writes SiLU's
+/// derivative `s·(1 + z·(1 − s))` to `dsilu[r][j]` and `z·s` as bf16 to `post[r][col + j]`.
+/// Leading dimensions `ldc`, `ldd`, `ldp`.
+#[allow(clippy::too_many_arguments)]
+pub fn silu_forward_stripe(
+    kernel: Kernel,
+    c: &[f32],
+    ldc: usize,
+    bias: &[f32],
+    dsilu: &mut [f32],
+    ldd: usize,
+    post: &mut [Bf16],
+    ldp: usize,
+    col: usize,
+) {
+    let n = bias.len();
+    assert!(
+        c.len() >= (STRIPE - 1) * ldc + n
+            && dsilu.len() >= (STRIPE - 1) * ldd + n
+            && post.len() >= (STRIPE - 1) * ldp + col + n,
+        "silu_forward_stripe: views out of bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if kernel.simd() && n.is_multiple_of(16) {
+        // SAFETY: `simd` kernels imply AVX-512F/BW/BF16 (detected); bounds asserted above.
+        unsafe { avx512::silu_forward_stripe(c, ldc, bias, dsilu, ldd, post, ldp, col) };
+        return;
+    }
+    for r in 0..STRIPE {
+        let (c, d) = (&c[r * ldc..r * ldc + n], &mut dsilu[r * ldd..r * ldd + n]);
+        let p = &mut post[r * ldp + col..r * ldp + col + n];
+        #[cfg(target_arch = "x86_64")]
+        if kernel.simd() {
+            // SAFETY: `simd` kernels imply AVX-512F/BW (detected).
+            unsafe { avx512::silu_forward_row(c, bias, d, p) };
+            continue;
+        }
+        for j in 0..n {
+            let z = c[j] + bias[j];
+            let s = sigmoid(z);
+            d[j] = s * (1.0 + z * (1.0 - s));
+            p[j] = f32_to_bf16(z * s);
+        }
+    }
+}
+
+/// The backward step of a layer on a stripe of [`STRIPE`] rows `r0..r0 + 32` of `rows`:
+/// `dz = g ⊙ dsilu` (just `g` without an activation) as bf16 rows into `dz` and as bf16
+/// columns into `dzt` (`[n, rows]`, leading dimension `rows`);
+/// `bias_grad += Σ_r dz[r]`. `n` (a multiple of 16) columns; leading dimension `ld` for `g`,
+/// `dsilu` and `dz`.
+#[allow(clippy::too_many_arguments)]
+pub fn dz_stripe(
+    kernel: Kernel,
+    g: &[f32],
+    dsilu: Option<&[f32]>,
+    ld: usize,
+    n: usize,
+    bias_grad: &mut [f32],
+    dz: &mut [Bf16],
+    dzt: &mut [Bf16],
+    (r0, rows): (usize, usize),
+) {
+    assert!(
+        n.is_multiple_of(16) && bias_grad.len() >= n,
+        "dz_stripe: {n} columns"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if kernel.simd() {
+        // SAFETY: `simd` kernels imply AVX-512F/BW (detected); bounds asserted inside.
+        unsafe { avx512::dz_stripe(g, dsilu, ld, n, bias_grad, dz, dzt, (r0, rows)) };
+        return;
+    }
+    let _ = kernel;
+    for r in 0..STRIPE {
+        for j in 0..n {
+            let mut v = g[r * ld + j];
+            if let Some(d) = dsilu {
+                v *= d[r * ld + j];
+            }
+            bias_grad[j] += v;
+            let b = f32_to_bf16(v);
+            dz[r * ld + j] = b;
+            dzt[j * rows + r0 + r] = b;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512 {
+    use std::arch::x86_64::*;
+
+    use crate::{f32_to_bf16, Bf16};
+
+    /// e^x for x ∈ [−100, 100] (clamped): 2ⁿ·p(r), |r| ≤ ln2/2, p of degree 6.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn exp(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(-100.0)),
+            _mm512_set1_ps(100.0),
+        );
+        let t = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), r);
+        let mut p = _mm512_set1_ps(1.0 / 720.0);
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 120.0));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 24.0));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 6.0));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0));
+        _mm512_scalef_ps(p, n)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn sigmoid(z: __m512) -> __m512 {
+        let one = _mm512_set1_ps(1.0);
+        let e = exp(_mm512_sub_ps(_mm512_setzero_ps(), z));
+        // 1/(1 + e): a 14-bit reciprocal and one Newton step (about 2⁻²⁷ relative); e = ∞
+        // gives 0 directly.
+        let den = _mm512_add_ps(one, e);
+        let r = _mm512_rcp14_ps(den);
+        let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(den, r, _mm512_set1_ps(2.0)));
+        let inf = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(den, _mm512_set1_ps(f32::INFINITY));
+        _mm512_mask_mov_ps(r, inf, _mm512_setzero_ps())
+    }
+
+    /// Round-to-nearest-even f32 → bf16 of 16 lanes: `vcvtneps2bf16` (every kernel that
+    /// uses this module's SIMD paths has AVX-512-BF16). It equals the scalar `f32_to_bf16`
+    /// for normal numbers; denormals become zero.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) fn to_bf16(v: __m512) -> __m256i {
+        // SAFETY: __m256bh and __m256i are both 256 bits of plain data.
+        unsafe { std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(v)) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn silu_forward_row(
+        c: &[f32],
+        bias: &[f32],
+        d: &mut [f32],
+        post: &mut [Bf16],
+    ) {
+        let n = bias.len();
+        let one = _mm512_set1_ps(1.0);
+        let mut i = 0;
+        while i + 16 <= n {
+            // SAFETY: i + 16 <= n and every slice is n long.
+            unsafe {
+                let z = _mm512_add_ps(
+                    _mm512_loadu_ps(c.as_ptr().add(i)),
+                    _mm512_loadu_ps(bias.as_ptr().add(i)),
+                );
+                let s = sigmoid(z);
+                let ds = _mm512_mul_ps(s, _mm512_fmadd_ps(z, _mm512_sub_ps(one, s), one));
+                _mm512_storeu_ps(d.as_mut_ptr().add(i), ds);
+                _mm256_storeu_si256(
+                    post.as_mut_ptr().add(i).cast(),
+                    to_bf16(_mm512_mul_ps(z, s)),
+                );
+            }
+            i += 16;
+        }
+        for j in i..n {
+            let z = c[j] + bias[j];
+            let s = 1.0 / (1.0 + (-z).exp());
+            d[j] = s * (1.0 + z * (1.0 - s));
+            post[j] = f32_to_bf16(z * s);
+        }
+    }
+
+    /// [`super::silu_forward_stripe`] for `n % 16 == 0`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn silu_forward_stripe(
+        c: &[f32],
+        ldc: usize,
+        bias: &[f32],
+        d: &mut [f32],
+        ldd: usize,
+        post: &mut [Bf16],
+        ldp: usize,
+        col: usize,
+    ) {
+        let n = bias.len();
+        let (cp, bp, dp, pp) = (c.as_ptr(), bias.as_ptr(), d.as_mut_ptr(), post.as_mut_ptr());
+        for r in 0..32 {
+            let mut j = 0;
+            while j + 16 <= n {
+                // SAFETY: row r < 32, columns j..j+16 <= n: inside every view (the caller
+                // asserted the bounds of the 32-row stripe).
+                unsafe {
+                    silu_step(
+                        cp.add(r * ldc + j),
+                        bp.add(j),
+                        dp.add(r * ldd + j),
+                        pp.add(r * ldp + col + j),
+                    )
+                };
+                j += 16;
+            }
+        }
+    }
+
+    /// 16 lanes of [`super::silu_forward_stripe`].
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    unsafe fn silu_step(c: *const f32, b: *const f32, d: *mut f32, p: *mut Bf16) {
+        let one = _mm512_set1_ps(1.0);
+        // SAFETY: 16 elements at each pointer (the caller's bounds).
+        unsafe {
+            let z = _mm512_add_ps(_mm512_loadu_ps(c), _mm512_loadu_ps(b));
+            let s = sigmoid(z);
+            let ds = _mm512_mul_ps(s, _mm512_fmadd_ps(z, _mm512_sub_ps(one, s), one));
+            _mm512_storeu_ps(d, ds);
+            _mm256_storeu_si256(p.cast(), to_bf16(_mm512_mul_ps(z, s)));
+        }
+    }
+
+    /// Transposes the 16 × 16 block `r` (row i in `r[i]`) in registers.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) fn transpose16(r: &mut [__m512; 16]) {
+        let mut t = [_mm512_setzero_ps(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+        }
+        // u[4i + j] lane l = column 4l + j of rows 4i..4i+4.
+        let mut u = [_mm512_setzero_ps(); 16];
+        for i in 0..4 {
+            u[4 * i] = _mm512_shuffle_ps::<0x44>(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 1] = _mm512_shuffle_ps::<0xEE>(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 2] = _mm512_shuffle_ps::<0x44>(t[4 * i + 1], t[4 * i + 3]);
+            u[4 * i + 3] = _mm512_shuffle_ps::<0xEE>(t[4 * i + 1], t[4 * i + 3]);
+        }
+        for j in 0..4 {
+            let v = _mm512_shuffle_f32x4::<0x88>(u[j], u[4 + j]);
+            let w = _mm512_shuffle_f32x4::<0xDD>(u[j], u[4 + j]);
+            let v2 = _mm512_shuffle_f32x4::<0x88>(u[8 + j], u[12 + j]);
+            let w2 = _mm512_shuffle_f32x4::<0xDD>(u[8 + j], u[12 + j]);
+            r[j] = _mm512_shuffle_f32x4::<0x88>(v, v2);
+            r[8 + j] = _mm512_shuffle_f32x4::<0xDD>(v, v2);
+            r[4 + j] = _mm512_shuffle_f32x4::<0x88>(w, w2);
+            r[12 + j] = _mm512_shuffle_f32x4::<0xDD>(w, w2);
+        }
+    }
+
+    /// See [`super::dz_stripe`].
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn dz_stripe(
+        g: &[f32],
+        dsilu: Option<&[f32]>,
+        ld: usize,
+        n: usize,
+        bias_grad: &mut [f32],
+        dz: &mut [Bf16],
+        dzt: &mut [Bf16],
+        (r0, rows): (usize, usize),
+    ) {
+        let last = 31 * ld + n;
+        assert!(g.len() >= last && dz.len() >= last && dsilu.is_none_or(|d| d.len() >= last));
+        assert!(r0 + 32 <= rows && dzt.len() >= (n - 1) * rows + r0 + 32);
+        for half in [0usize, 16] {
+            for c0 in (0..n).step_by(16) {
+                let mut blk = [_mm512_setzero_ps(); 16];
+                // SAFETY: rows half..half+16 × columns c0..c0+16 lie inside the stripe
+                // (asserted above).
+                unsafe {
+                    let mut acc = _mm512_loadu_ps(bias_grad.as_ptr().add(c0));
+                    for (i, v) in blk.iter_mut().enumerate() {
+                        let at = (half + i) * ld + c0;
+                        let mut x = _mm512_loadu_ps(g.as_ptr().add(at));
+                        if let Some(d) = dsilu {
+                            x = _mm512_mul_ps(x, _mm512_loadu_ps(d.as_ptr().add(at)));
+                        }
+                        _mm256_storeu_si256(dz.as_mut_ptr().add(at).cast(), to_bf16(x));
+                        acc = _mm512_add_ps(acc, x);
+                        *v = x;
+                    }
+                    _mm512_storeu_ps(bias_grad.as_mut_ptr().add(c0), acc);
+                    transpose16(&mut blk);
+                    for (j, v) in blk.iter().enumerate() {
+                        let at = (c0 + j) * rows + r0 + half;
+                        _mm256_storeu_si256(dzt.as_mut_ptr().add(at).cast(), to_bf16(*v));
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn bias_silu_row(
+        c: &mut [f32],
+        bias: &[f32],
+        sig: &mut [f32],
+        post: &mut [Bf16],
+    ) {
+        let n = bias.len();
+        let mut i = 0;
+        while i + 16 <= n {
+            // SAFETY: i + 16 <= n and every slice is n long.
+            unsafe {
+                let z = _mm512_add_ps(
+                    _mm512_loadu_ps(c.as_ptr().add(i)),
+                    _mm512_loadu_ps(bias.as_ptr().add(i)),
+                );
+                let s = sigmoid(z);
+                _mm512_storeu_ps(c.as_mut_ptr().add(i), z);
+                _mm512_storeu_ps(sig.as_mut_ptr().add(i), s);
+                _mm256_storeu_si256(
+                    post.as_mut_ptr().add(i).cast(),
+                    to_bf16(_mm512_mul_ps(z, s)),
+                );
+            }
+            i += 16;
+        }
+        for j in i..n {
+            let z = c[j] + bias[j];
+            let s = 1.0 / (1.0 + (-z).exp());
+            c[j] = z;
+            sig[j] = s;
+            post[j] = f32_to_bf16(z * s);
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn silu_grad_row(
+        dpost: &mut [f32],
+        z: &[f32],
+        sig: &[f32],
+        bias_grad: &mut [f32],
+    ) {
+        let n = bias_grad.len();
+        let one = _mm512_set1_ps(1.0);
+        let mut i = 0;
+        while i + 16 <= n {
+            // SAFETY: i + 16 <= n and every slice is n long.
+            unsafe {
+                let s = _mm512_loadu_ps(sig.as_ptr().add(i));
+                let zz = _mm512_loadu_ps(z.as_ptr().add(i));
+                let d = _mm512_mul_ps(s, _mm512_fmadd_ps(zz, _mm512_sub_ps(one, s), one));
+                let g = _mm512_mul_ps(_mm512_loadu_ps(dpost.as_ptr().add(i)), d);
+                _mm512_storeu_ps(dpost.as_mut_ptr().add(i), g);
+                let bg = bias_grad.as_mut_ptr().add(i);
+                _mm512_storeu_ps(bg, _mm512_add_ps(_mm512_loadu_ps(bg), g));
+            }
+            i += 16;
+        }
+        for j in i..n {
+            let s = sig[j];
+            let g = dpost[j] * (s * (1.0 + z[j] * (1.0 - s)));
+            dpost[j] = g;
+            bias_grad[j] += g;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn simd_and_scalar_activations_agree() {
+        if !Kernel::Avx512Bf16.available() {
+            return;
+        }
+        let n = 40;
+        let z: Vec<f32> = (0..n).map(|i| (i as f32 - 20.0) * 0.9).collect();
+        let bias: Vec<f32> = (0..n).map(|i| 0.01 * i as f32).collect();
+        let run = |k: Kernel| {
+            let mut c = z.clone();
+            let mut s = vec![0.0; n];
+            let mut p = vec![0u16; n];
+            bias_silu_row(k, &mut c, &bias, &mut s, &mut p);
+            let mut d = vec![1.5f32; n];
+            let mut bg = vec![0.0; n];
+            silu_grad_row(k, &mut d, &c, &s, &mut bg);
+            (c, s, p, d, bg)
+        };
+        let (c1, s1, p1, d1, b1) = run(Kernel::Avx512Bf16);
+        let (c2, s2, p2, d2, b2) = run(Kernel::Portable);
+        assert_eq!(c1, c2);
+        for i in 0..n {
+            assert!(
+                (s1[i] - s2[i]).abs() <= 2e-7 * s2[i].abs().max(1e-30) + 1e-37,
+                "σ at {i}"
+            );
+            assert!(
+                (d1[i] - d2[i]).abs() <= 1e-6 * d2[i].abs().max(1.0),
+                "dσ at {i}"
+            );
+            assert!(
+                (b1[i] - b2[i]).abs() <= 1e-6 * b2[i].abs().max(1.0),
+                "bias grad at {i}"
+            );
+            // bf16 of nearly equal values: equal or one unit apart.
+            assert!(
+                (i32::from(p1[i]) - i32::from(p2[i])).abs() <= 1,
+                "silu bf16 at {i}"
+            );
+        }
+    }
+
+    #[test]
+    fn simd_and_scalar_stripes_agree() {
+        if !Kernel::Avx512Bf16.available() {
+            return;
+        }
+        let (ld, n, rows, r0) = (64usize, 48usize, 96usize, 32usize);
+        let g0: Vec<f32> = (0..32 * ld)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
+            .collect();
+        let d: Vec<f32> = (0..32 * ld)
+            .map(|i| ((i * 13 % 29) as f32) * 0.05)
+            .collect();
+        let run = |k: Kernel, with_d: bool| {
+            let g = g0.clone();
+            let mut bg = vec![0.25f32; n];
+            let mut dz = vec![0u16; 32 * ld];
+            let mut dzt = vec![0u16; n * rows];
+            dz_stripe(
+                k,
+                &g,
+                with_d.then_some(&d[..]),
+                ld,
+                n,
+                &mut bg,
+                &mut dz,
+                &mut dzt,
+                (r0, rows),
+            );
+            (g, bg, dz, dzt)
+        };
+        for with_d in [false, true] {
+            let (g1, b1, z1, t1) = run(Kernel::Avx512Bf16, with_d);
+            let (g2, b2, z2, t2) = run(Kernel::Portable, with_d);
+            assert_eq!(g1, g2, "dz");
+            assert_eq!(z1, z2, "dz bf16 rows");
+            assert_eq!(t1, t2, "dz bf16 columns (transpose)");
+            for (a, b) in b1.iter().zip(&b2) {
+                assert!(
+                    (a - b).abs() <= 1e-6 * b.abs().max(1.0),
+                    "bias grad {a} vs {b}"
+                );
+            }
+            // The transpose is the transpose.
+            for r in 0..32 {
+                for j in 0..n {
+                    assert_eq!(t1[j * rows + r0 + r], z1[r * ld + j]);
+                }
+            }
+        }
+        let c: Vec<f32> = (0..32 * ld)
+            .map(|i| ((i * 7 % 53) as f32 - 26.0) * 0.3)
+            .collect();
+        let bias: Vec<f32> = (0..40).map(|i| 0.01 * i as f32).collect();
+        let fw = |k: Kernel| {
+            let mut ds = vec![0.0f32; 32 * ld];
+            let mut post = vec![0u16; 32 * 80];
+            silu_forward_stripe(k, &c, ld, &bias, &mut ds, ld, &mut post, 80, 3);
+            (ds, post)
+        };
+        let (d1, p1) = fw(Kernel::Avx512Bf16);
+        let (d2, p2) = fw(Kernel::Portable);
+        for (a, b) in d1.iter().zip(&d2) {
+            assert!((a - b).abs() <= 1e-6, "dsilu {a} vs {b}");
+        }
+        for (a, b) in p1.iter().zip(&p2) {
+            assert!(
+                (i32::from(*a) - i32::from(*b)).abs() <= 1,
+                "post {a} vs {b}"
+            );
+        }
+    }
+}

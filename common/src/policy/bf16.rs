@@ -1,0 +1,642 @@
+//! The actor–critic on bf16 matrix products with f32 accumulation ([`roverfly_kernels`]): the
+//! mixed-precision fast path for acting and learning.
+//!
+//! Parameters stay f32 (the master copy, in [`ActorCritic::parameter_shapes`] order); each
+//! version is packed once into bf16 operands ([`PackedNet`]), which the learner's threads and
+//! an actor's forward pass share. Activations are bf16 where they feed a product and f32
+//! elsewhere (pre-activations, σ, the loss and every gradient sum). The forward pass of a row
+//! does not depend on the other rows of its batch, so an actor acting on 32 environments and
+//! the learner on a 1024-row minibatch compute bitwise the same outputs for the same row.
+//!
+//! Every dimension is padded to a multiple of 32 with zeros; padded columns carry exact zeros
+//! through forward and backward, padded rows carry zero gradient.
+
+use roverfly_kernels::bf16::{convert_rows, interleave_rows};
+use roverfly_kernels::vmath::{bias_row, dz_stripe, silu_forward_stripe, STRIPE};
+use roverfly_kernels::{gemm_bf16, padded, Bf16, Kernel};
+
+use super::{ActorCritic, PolicyConfig};
+use crate::env::ObsLayout;
+
+/// One linear layer: parameter indices, real and padded sizes.
+#[derive(Debug, Clone, Copy)]
+struct Layer {
+    w: usize,
+    b: usize,
+    inp: usize,
+    out: usize,
+    inp_p: usize,
+    out_p: usize,
+    act: bool,
+}
+
+/// Where a block of the observation goes in a head.
+#[derive(Debug, Clone)]
+enum Block {
+    /// Absent from the layout.
+    None,
+    /// Straight into the trunk input at this column (no encoder).
+    Raw { at: usize },
+    /// Through the encoder layers `layers` (indices into [`Bf16Net::layers`]), whose output
+    /// lands in the trunk input at `at`.
+    Encoded { layers: Vec<usize>, at: usize },
+}
+
+#[derive(Debug, Clone)]
+struct Head {
+    /// History and preview blocks.
+    blocks: [Block; 2],
+    /// Trunk layers then the output layer.
+    trunk: Vec<usize>,
+}
+
+/// The network's layer plan (no parameters).
+#[derive(Debug, Clone)]
+pub struct Bf16Net {
+    kernel: Kernel,
+    d: usize,
+    a: usize,
+    present: usize,
+    /// (offset, length) of the history and preview blocks in the observation.
+    block_src: [(usize, usize); 2],
+    layers: Vec<Layer>,
+    actor: Head,
+    critic: Head,
+    log_std: usize,
+    sizes: Vec<usize>,
+}
+
+/// One parameter version packed for the kernels.
+#[derive(Debug, Clone, Default)]
+pub struct PackedNet {
+    /// Per layer, `Wᵀ` as the B operand of the forward product `[in_p/2][out_p][2]`.
+    fwd: Vec<Vec<Bf16>>,
+    /// Per layer, `W` as the B operand of the input-gradient product `[out_p/2][in_p][2]`
+    /// (empty when packed for acting only).
+    bwd: Vec<Vec<Bf16>>,
+    /// Per layer, the bias padded to `out_p`.
+    bias: Vec<Vec<f32>>,
+    /// Per action dimension.
+    log_std: Vec<f32>,
+}
+
+impl PackedNet {
+    /// The log standard deviation of each action dimension (f32, unpacked).
+    pub fn log_std(&self) -> &[f32] {
+        &self.log_std
+    }
+}
+
+/// One layer to pack: the layer and its forward, backward and bias buffers.
+type PackJob<'a> = (
+    Layer,
+    &'a mut Vec<Bf16>,
+    Option<&'a mut Vec<Bf16>>,
+    &'a mut Vec<f32>,
+);
+
+/// One layer's activations for `rows` rows.
+#[derive(Debug, Default)]
+struct Acts {
+    /// The bf16 input `[rows, in_p]` (for encoders and the trunk's first layer the packed
+    /// observation blocks; otherwise the previous layer's output).
+    x: Vec<Bf16>,
+    /// SiLU's derivative at the pre-activation `[rows, out_p]` (activated layers), or the
+    /// output incl. bias (the last layer).
+    d: Vec<f32>,
+}
+
+/// Per-thread buffers, reused across calls of the same row count.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    rows: usize,
+    acts: Vec<Acts>,
+    /// One stripe of a product's output.
+    stripe: Vec<f32>,
+    /// The gradient at a chain's top output `[rows, out_p]`.
+    g: Vec<f32>,
+    /// The gradient at a chain's input `[rows, in_p]`.
+    gx: Vec<f32>,
+    /// dz as bf16 rows and columns, double-buffered (this layer's, the next one down's).
+    dz: [Vec<Bf16>; 2],
+    dzt: [Vec<Bf16>; 2],
+    /// Input rows interleaved in pairs (the B operand of dW).
+    xv: Vec<Bf16>,
+    dw: Vec<f32>,
+    bias_grad: Vec<f32>,
+}
+
+impl Bf16Net {
+    /// The layer plan of `cfg` on `layout`, run by `kernel`.
+    pub fn new(cfg: &PolicyConfig, layout: &ObsLayout, kernel: Kernel) -> Self {
+        let shapes = ActorCritic::parameter_shapes(cfg, layout);
+        let idx = |name: &str| shapes.iter().position(|(n, _)| n == name);
+        let present = layout.present_len();
+        let block_src = [
+            (present, layout.history_len()),
+            (present + layout.history_len(), layout.preview_len()),
+        ];
+        let mut layers = Vec::new();
+        let chain = |h: &str, part: &str, act: bool, layers: &mut Vec<Layer>| {
+            let mut out = Vec::new();
+            let mut k = 0;
+            while let Some(w) = idx(&format!("{h}.{part}.{k}.weight")) {
+                let b = idx(&format!("{h}.{part}.{k}.bias")).unwrap_or(w + 1);
+                let (o, i) = (shapes[w].1[0], shapes[w].1[1]);
+                layers.push(Layer {
+                    w,
+                    b,
+                    inp: i,
+                    out: o,
+                    inp_p: padded(i),
+                    out_p: padded(o),
+                    act,
+                });
+                out.push(layers.len() - 1);
+                k += 1;
+            }
+            out
+        };
+        let head = |h: &str, layers: &mut Vec<Layer>| {
+            let hist = chain(h, "history_encoder", true, layers);
+            let prev = chain(h, "preview_encoder", true, layers);
+            let mut trunk = chain(h, "trunk", true, layers);
+            trunk.extend(chain(h, "out", false, layers));
+            let mut at = present;
+            let mut blocks = [Block::None, Block::None];
+            for (slot, ((_, len), enc)) in blocks.iter_mut().zip(block_src.iter().zip([hist, prev]))
+            {
+                if *len == 0 {
+                    continue;
+                }
+                if enc.is_empty() {
+                    *slot = Block::Raw { at };
+                    at += len;
+                } else {
+                    let w = enc.last().map_or(0, |&l| layers[l].out);
+                    *slot = Block::Encoded { layers: enc, at };
+                    at += w;
+                }
+            }
+            Head { blocks, trunk }
+        };
+        let actor = head("actor", &mut layers);
+        let critic = head("critic", &mut layers);
+        Self {
+            kernel,
+            d: layout.dim,
+            a: layout.action_dim,
+            present,
+            block_src,
+            layers,
+            actor,
+            critic,
+            log_std: shapes.len() - 1,
+            sizes: shapes.iter().map(|(_, s)| s.iter().product()).collect(),
+        }
+    }
+
+    /// The kernel that runs the products.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Action dimension.
+    pub fn action_dim(&self) -> usize {
+        self.a
+    }
+
+    /// Element counts of the parameters, in parameter order.
+    pub fn sizes(&self) -> &[usize] {
+        &self.sizes
+    }
+
+    /// Index of `actor.log_std` in the parameter list.
+    pub fn log_std_index(&self) -> usize {
+        self.log_std
+    }
+
+    /// Packs the f32 parameters `p` (in parameter order); `backward` also packs what the
+    /// gradient needs.
+    pub fn pack(&self, p: &[Vec<f32>], backward: bool) -> PackedNet {
+        let mut out = PackedNet::default();
+        self.pack_into(p, backward, &mut out);
+        out
+    }
+
+    /// [`Self::pack`] into the buffers of an earlier packing (no allocation after the first).
+    pub fn pack_into(&self, p: &[Vec<f32>], backward: bool, out: &mut PackedNet) {
+        self.pack_into_threads(p, backward, out, 1);
+    }
+
+    /// [`Self::pack_into`] with the layers split over `threads` threads (the same result).
+    pub fn pack_into_threads(
+        &self,
+        p: &[Vec<f32>],
+        backward: bool,
+        out: &mut PackedNet,
+        threads: usize,
+    ) {
+        let n = self.layers.len();
+        out.fwd.resize_with(n, Vec::new);
+        out.bias.resize_with(n, Vec::new);
+        out.bwd.resize_with(if backward { n } else { 0 }, Vec::new);
+        out.log_std.clear();
+        out.log_std.extend_from_slice(&p[self.log_std]);
+        let mut bwd_iter = out.bwd.iter_mut();
+        let mut work: Vec<PackJob<'_>> = self
+            .layers
+            .iter()
+            .zip(out.fwd.iter_mut().zip(out.bias.iter_mut()))
+            .map(|(l, (f, b))| (*l, f, if backward { bwd_iter.next() } else { None }, b))
+            .collect();
+        let pack_one = |(l, fwd, bwd, bias): (
+            Layer,
+            &mut Vec<Bf16>,
+            Option<&mut Vec<Bf16>>,
+            &mut Vec<f32>,
+        )| {
+            let w = &p[l.w];
+            fwd.resize(l.inp_p * l.out_p, 0);
+            roverfly_kernels::bf16::pack_pairs_transposed_into(
+                w,
+                l.inp,
+                (l.out, l.inp),
+                (l.inp_p, l.out_p),
+                fwd,
+            );
+            if let Some(b) = bwd {
+                b.clear();
+                b.resize(l.out_p * l.inp_p, 0);
+                roverfly_kernels::bf16::pack_pairs_into(w, l.inp, (l.out, l.inp), l.inp_p, b);
+            }
+            bias.clear();
+            bias.resize(l.out_p, 0.0);
+            bias[..l.out].copy_from_slice(&p[l.b]);
+        };
+        let total: usize = work.iter().map(|w| w.0.inp * w.0.out).sum();
+        let threads = threads.clamp(1, (total / 50_000).max(1));
+        if threads == 1 {
+            work.into_iter().for_each(pack_one);
+            return;
+        }
+        let mut groups: Vec<Vec<_>> = (0..threads).map(|_| Vec::new()).collect();
+        let mut acc = 0usize;
+        for w in work.drain(..) {
+            let gi = (acc * threads / total.max(1)).min(threads - 1);
+            acc += w.0.inp * w.0.out;
+            groups[gi].push(w);
+        }
+        let pack_one = &pack_one;
+        std::thread::scope(|s| {
+            let mut it = groups.into_iter();
+            let first = it.next();
+            for g in it {
+                s.spawn(move || g.into_iter().for_each(pack_one));
+            }
+            if let Some(g) = first {
+                g.into_iter().for_each(pack_one);
+            }
+        });
+    }
+
+    fn prepare(&self, ws: &mut Workspace, rows: usize) {
+        if ws.rows == rows && ws.acts.len() == self.layers.len() {
+            return;
+        }
+        ws.rows = rows;
+        ws.acts = self
+            .layers
+            .iter()
+            .map(|l| Acts {
+                x: vec![0; rows * l.inp_p],
+                d: vec![0.0; rows * l.out_p],
+            })
+            .collect();
+        let (max_out, max_in) = self
+            .layers
+            .iter()
+            .fold((0, 0), |(o, i), l| (o.max(l.out_p), i.max(l.inp_p)));
+        let wide = max_out.max(max_in);
+        ws.stripe = vec![0.0; STRIPE * wide];
+        ws.g = vec![0.0; rows * max_out];
+        ws.gx = vec![0.0; rows * max_in];
+        ws.dz = [vec![0; rows * max_out], vec![0; rows * max_out]];
+        ws.dzt = [vec![0; max_out * rows], vec![0; max_out * rows]];
+        ws.xv = vec![0; rows * max_in];
+        ws.dw = vec![0.0; max_out * max_in];
+        ws.bias_grad = vec![0.0; max_out];
+    }
+
+    /// Writes the normalised observations `x` `[b, d]` into the first layers' inputs of
+    /// `head` (rows `b..rows` zeroed).
+    fn load_inputs(&self, h: &Head, ws: &mut Workspace, x: &[f32], b: usize) {
+        let rows = ws.rows;
+        let t0 = h.trunk[0];
+        let tl = self.layers[t0];
+        {
+            let tx = &mut ws.acts[t0].x;
+            convert_rows(x, self.d, (b, self.present), tx, tl.inp_p, 0);
+            tx[b * tl.inp_p..rows * tl.inp_p].fill(0);
+        }
+        for (block, &(off, len)) in h.blocks.iter().zip(&self.block_src) {
+            match block {
+                Block::None => {}
+                Block::Raw { at } => {
+                    convert_rows(
+                        &x[off..],
+                        self.d,
+                        (b, len),
+                        &mut ws.acts[t0].x,
+                        tl.inp_p,
+                        *at,
+                    );
+                }
+                Block::Encoded { layers, .. } => {
+                    let l = self.layers[layers[0]];
+                    let ex = &mut ws.acts[layers[0]].x;
+                    convert_rows(&x[off..], self.d, (b, len), ex, l.inp_p, 0);
+                    ex[b * l.inp_p..rows * l.inp_p].fill(0);
+                }
+            }
+        }
+    }
+
+    /// Runs layer `li`, writing its activated output into `dst` = (layer, column) or keeping
+    /// it in `d` (the last layer).
+    fn layer_forward(
+        &self,
+        pk: &PackedNet,
+        ws: &mut Workspace,
+        li: usize,
+        dst: Option<(usize, usize)>,
+    ) {
+        let l = self.layers[li];
+        let kernel = self.kernel;
+        let bias = &pk.bias[li];
+        // Split the layer's own buffers from the destination layer's input (dst > li).
+        let (lo, hi) = ws.acts.split_at_mut(li + 1);
+        let me = &mut lo[li];
+        let cs = &mut ws.stripe[..STRIPE * l.out_p];
+        for r0 in (0..ws.rows).step_by(STRIPE) {
+            let x = &me.x[r0 * l.inp_p..];
+            gemm_bf16(
+                kernel,
+                (STRIPE, l.out_p, l.inp_p),
+                x,
+                l.inp_p,
+                &pk.fwd[li],
+                cs,
+                l.out_p,
+                false,
+                &mut |_, _| {},
+            );
+            let d = &mut me.d[r0 * l.out_p..(r0 + STRIPE) * l.out_p];
+            match dst {
+                Some((dl, col)) => {
+                    let dld = self.layers[dl].inp_p;
+                    let dx = &mut hi[dl - li - 1].x[r0 * dld..(r0 + STRIPE) * dld];
+                    silu_forward_stripe(
+                        kernel,
+                        cs,
+                        l.out_p,
+                        &bias[..l.out],
+                        d,
+                        l.out_p,
+                        dx,
+                        dld,
+                        col,
+                    );
+                }
+                None => {
+                    d.copy_from_slice(cs);
+                    for row in d.chunks_exact_mut(l.out_p) {
+                        bias_row(&mut row[..l.out], &bias[..l.out]);
+                    }
+                }
+            }
+        }
+    }
+
+    fn head_forward(&self, pk: &PackedNet, h: &Head, ws: &mut Workspace, x: &[f32], b: usize) {
+        self.load_inputs(h, ws, x, b);
+        let t0 = h.trunk[0];
+        for block in &h.blocks {
+            if let Block::Encoded { layers, at } = block {
+                for (i, &li) in layers.iter().enumerate() {
+                    let dst = layers.get(i + 1).map_or((t0, *at), |&n| (n, 0));
+                    self.layer_forward(pk, ws, li, Some(dst));
+                }
+            }
+        }
+        for (i, &li) in h.trunk.iter().enumerate() {
+            self.layer_forward(pk, ws, li, h.trunk.get(i + 1).map(|&n| (n, 0)));
+        }
+    }
+
+    /// Forward pass of `b` normalised observation rows `x` `[b, d]` (for acting): returns the
+    /// action means `[b, a]` and values `[b]`.
+    pub fn forward(&self, pk: &PackedNet, ws: &mut Workspace, x: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        self.forward_train(pk, ws, x)
+    }
+
+    /// The outputs of the last [`Self::forward`]: means `[b, a]`, values `[b]`.
+    fn outputs(&self, ws: &Workspace, b: usize) -> (Vec<f32>, Vec<f32>) {
+        let ao = *self.actor.trunk.last().unwrap_or(&0);
+        let co = *self.critic.trunk.last().unwrap_or(&0);
+        let (ap, cp) = (self.layers[ao].out_p, self.layers[co].out_p);
+        let mut mean = Vec::with_capacity(b * self.a);
+        let mut value = Vec::with_capacity(b);
+        for r in 0..b {
+            mean.extend_from_slice(&ws.acts[ao].d[r * ap..r * ap + self.a]);
+            value.push(ws.acts[co].d[r * cp]);
+        }
+        (mean, value)
+    }
+
+    /// Forward pass for training: leaves the activations in `ws` for [`Self::backward`] and
+    /// returns (means `[b, a]`, values `[b]`).
+    pub fn forward_train(
+        &self,
+        pk: &PackedNet,
+        ws: &mut Workspace,
+        x: &[f32],
+    ) -> (Vec<f32>, Vec<f32>) {
+        let b = x.len() / self.d.max(1);
+        self.prepare(ws, padded(b).max(32));
+        self.head_forward(pk, &self.actor, ws, x, b);
+        self.head_forward(pk, &self.critic, ws, x, b);
+        self.outputs(ws, b)
+    }
+
+    /// Adds the padded bias gradient in `ws.bias_grad` into `grads[layer.b]` and clears it.
+    fn flush_bias_grad(ws: &mut Workspace, grads: &mut [Vec<f32>], l: Layer) {
+        for (g, b) in grads[l.b].iter_mut().zip(&ws.bias_grad[..l.out]) {
+            *g += b;
+        }
+        ws.bias_grad[..l.out_p].fill(0.0);
+    }
+
+    /// Back-propagates the gradient at the output of `layers.last()` (in `ws.g`,
+    /// `[rows, out_p]`, padding zero) through `layers`, accumulating weight and bias gradients
+    /// into `grads`; with `need_input` leaves the gradient of the first layer's input in
+    /// `ws.gx` (`[rows, in_p]`).
+    fn chain_backward(
+        &self,
+        pk: &PackedNet,
+        ws: &mut Workspace,
+        grads: &mut [Vec<f32>],
+        layers: &[usize],
+        need_input: bool,
+    ) {
+        let rows = ws.rows;
+        let kernel = self.kernel;
+        let Some(&top) = layers.last() else { return };
+        let t = self.layers[top];
+        let mut cur = 0usize;
+        ws.bias_grad[..t.out_p].fill(0.0);
+        for r0 in (0..rows).step_by(STRIPE) {
+            let span = r0 * t.out_p..(r0 + STRIPE) * t.out_p;
+            let dsilu = t.act.then(|| &ws.acts[top].d[span.clone()]);
+            dz_stripe(
+                kernel,
+                &ws.g[span.clone()],
+                dsilu,
+                t.out_p,
+                t.out_p,
+                &mut ws.bias_grad,
+                &mut ws.dz[cur][span],
+                &mut ws.dzt[cur],
+                (r0, rows),
+            );
+        }
+        Self::flush_bias_grad(ws, grads, t);
+        for pos in (0..layers.len()).rev() {
+            let li = layers[pos];
+            let l = self.layers[li];
+            // dW = dzᵀ · x.
+            interleave_rows(&ws.acts[li].x, l.inp_p, 0, (rows, l.inp_p), &mut ws.xv);
+            gemm_bf16(
+                kernel,
+                (l.out_p, l.inp_p, rows),
+                &ws.dzt[cur],
+                rows,
+                &ws.xv,
+                &mut ws.dw,
+                l.inp_p,
+                false,
+                &mut |_, _| {},
+            );
+            let gw = &mut grads[l.w];
+            for o in 0..l.out {
+                let src = &ws.dw[o * l.inp_p..o * l.inp_p + l.inp];
+                for (d, s) in gw[o * l.inp..(o + 1) * l.inp].iter_mut().zip(src) {
+                    *d += s;
+                }
+            }
+            if pos > 0 {
+                // dx = dz · W, stripe by stripe, straight into the layer below's dz.
+                let pi = layers[pos - 1];
+                let p = self.layers[pi];
+                let nxt = 1 - cur;
+                let (dz_cur, dz_nxt) = {
+                    let (a, b) = ws.dz.split_at_mut(1);
+                    if cur == 0 {
+                        (&a[0], &mut b[0])
+                    } else {
+                        (&b[0], &mut a[0])
+                    }
+                };
+                let cs = &mut ws.stripe[..STRIPE * p.out_p];
+                for r0 in (0..rows).step_by(STRIPE) {
+                    gemm_bf16(
+                        kernel,
+                        (STRIPE, l.inp_p, l.out_p),
+                        &dz_cur[r0 * l.out_p..],
+                        l.out_p,
+                        &pk.bwd[li],
+                        cs,
+                        l.inp_p,
+                        false,
+                        &mut |_, _| {},
+                    );
+                    let span = r0 * p.out_p..(r0 + STRIPE) * p.out_p;
+                    dz_stripe(
+                        kernel,
+                        cs,
+                        Some(&ws.acts[pi].d[span.clone()]),
+                        p.out_p,
+                        p.out_p,
+                        &mut ws.bias_grad,
+                        &mut dz_nxt[span],
+                        &mut ws.dzt[nxt],
+                        (r0, rows),
+                    );
+                }
+                Self::flush_bias_grad(ws, grads, p);
+                cur = nxt;
+            } else if need_input {
+                gemm_bf16(
+                    kernel,
+                    (rows, l.inp_p, l.out_p),
+                    &ws.dz[cur],
+                    l.out_p,
+                    &pk.bwd[li],
+                    &mut ws.gx,
+                    l.inp_p,
+                    false,
+                    &mut |_, _| {},
+                );
+            }
+        }
+    }
+
+    fn head_backward(&self, pk: &PackedNet, h: &Head, ws: &mut Workspace, grads: &mut [Vec<f32>]) {
+        let need = h.blocks.iter().any(|b| matches!(b, Block::Encoded { .. }));
+        self.chain_backward(pk, ws, grads, &h.trunk, need);
+        if !need {
+            return;
+        }
+        let rows = ws.rows;
+        let zin_p = self.layers[h.trunk[0]].inp_p;
+        // The trunk-input gradient is in gx; each encoder's output gradient is a column range.
+        let gx = std::mem::take(&mut ws.gx);
+        for block in &h.blocks {
+            if let Block::Encoded { layers, at } = block {
+                let last = self.layers[*layers.last().unwrap_or(&0)];
+                for r in 0..rows {
+                    let src = &gx[r * zin_p + at..r * zin_p + at + last.out];
+                    let dst = &mut ws.g[r * last.out_p..(r + 1) * last.out_p];
+                    dst[..last.out].copy_from_slice(src);
+                    dst[last.out..].fill(0.0);
+                }
+                self.chain_backward(pk, ws, grads, layers, false);
+            }
+        }
+        ws.gx = gx;
+    }
+
+    /// Gradients of a loss whose derivatives at the outputs of the last
+    /// [`Self::forward_train`] are `dmean` `[b, a]` and `dvalue` `[b]`; accumulated into
+    /// `grads` (parameter order, `actor.log_std` untouched).
+    pub fn backward(
+        &self,
+        pk: &PackedNet,
+        ws: &mut Workspace,
+        dmean: &[f32],
+        dvalue: &[f32],
+        grads: &mut [Vec<f32>],
+    ) {
+        let b = dvalue.len();
+        let rows = ws.rows;
+        for (h, d, width) in [(&self.actor, dmean, self.a), (&self.critic, dvalue, 1)] {
+            let out = self.layers[*h.trunk.last().unwrap_or(&0)];
+            ws.g[..rows * out.out_p].fill(0.0);
+            for r in 0..b {
+                ws.g[r * out.out_p..r * out.out_p + width]
+                    .copy_from_slice(&d[r * width..(r + 1) * width]);
+            }
+            self.head_backward(pk, h, ws, grads);
+        }
+    }
+}
