@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EnvConfig};
 use roverfly_common::policy::{ActingPolicy, PolicyConfig};
 use roverfly_common::wire::TrajectoryChunk;
-use roverfly_learner::ppo::{Backend, Ppo, PpoConfig, Precision};
+use roverfly_learner::ppo::{Backend, Ppo, PpoConfig, PrecisionSetting as Precision};
 
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;

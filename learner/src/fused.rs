@@ -453,18 +453,58 @@ impl FusedNet {
         clip: f64,
         cfg: &PpoConfig,
     ) -> (Vec<Vec<f32>>, FusedStats) {
+        self.loss_and_grads_of(
+            p,
+            Rows::Contiguous(x),
+            actions,
+            old_log_probs,
+            advantages,
+            returns,
+            old_values,
+            clip,
+            cfg,
+        )
+    }
+
+    /// [`Self::loss_and_grads`] with the minibatch's observations given as rows of a larger
+    /// batch: each thread gathers its own rows.
+    #[allow(clippy::too_many_arguments)]
+    pub fn loss_and_grads_of(
+        &self,
+        p: &[Vec<f32>],
+        x: Rows<'_>,
+        actions: &[f32],
+        old_log_probs: &[f32],
+        advantages: &[f32],
+        returns: &[f32],
+        old_values: &[f32],
+        clip: f64,
+        cfg: &PpoConfig,
+    ) -> (Vec<Vec<f32>>, FusedStats) {
         let b = old_log_probs.len();
         // Below a few hundred rows a thread costs more than it saves.
         let parts = cfg.threads.clamp(1, (b / 128).max(1));
         let rows = b.div_ceil(parts);
-        let (d, a) = (x.len() / b.max(1), self.a);
+        let (d, a) = (self.d, self.a);
         let block = |k: usize| k * rows..((k + 1) * rows).min(b);
+        let rows_of = |r: std::ops::Range<usize>| -> std::borrow::Cow<'_, [f32]> {
+            match x {
+                Rows::Contiguous(x) => std::borrow::Cow::Borrowed(&x[r.start * d..r.end * d]),
+                Rows::Gather { batch, index } => {
+                    let mut out = Vec::with_capacity(r.len() * d);
+                    for &i in &index[r] {
+                        out.extend_from_slice(&batch[i * d..(i + 1) * d]);
+                    }
+                    std::borrow::Cow::Owned(out)
+                }
+            }
+        };
         let (mut grads, mut st) = match &self.bf16 {
             None => split_rows(parts, &mut vec![(); parts], |k, _| {
                 let r = block(k);
                 self.partial(
                     p,
-                    &x[r.start * d..r.end * d],
+                    &rows_of(r.clone()),
                     &actions[r.start * a..r.end * a],
                     &old_log_probs[r.clone()],
                     &advantages[r.clone()],
@@ -490,7 +530,7 @@ impl FusedNet {
                         packed,
                         w,
                         p,
-                        &x[r.start * d..r.end * d],
+                        &rows_of(r.clone()),
                         &actions[r.start * a..r.end * a],
                         &old_log_probs[r.clone()],
                         &advantages[r.clone()],
@@ -715,6 +755,20 @@ fn output_grads(
         *g = *d as f32;
     }
     (dmean, dvalue, st)
+}
+
+/// The observation rows of a minibatch.
+#[derive(Debug, Clone, Copy)]
+pub enum Rows<'a> {
+    /// `[b, d]`, in order.
+    Contiguous(&'a [f32]),
+    /// Rows `index` of `batch` (`[n, d]`).
+    Gather {
+        /// The whole batch.
+        batch: &'a [f32],
+        /// The minibatch's rows in it.
+        index: &'a [usize],
+    },
 }
 
 /// A head's activations.

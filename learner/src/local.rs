@@ -522,6 +522,7 @@ pub fn train_with(
             // A batch of `batch_steps` env steps from whichever actors deliver, none older
             // than max_policy_lag versions (local mode: one chunk from every actor thread).
             let target = cfg.batch_steps();
+            let t_wait = Instant::now();
             let mut chunks: Vec<TrajectoryChunk> = Vec::with_capacity(r.actors);
             let mut lags = Vec::new();
             let mut idle_since = Instant::now();
@@ -584,13 +585,18 @@ pub fn train_with(
                 break;
             }
             let progress = state.env_steps as f64 / cfg.total_env_steps as f64;
+            let t_update = Instant::now();
+            let wait_seconds = (t_update - t_wait).as_secs_f64();
             let st = ppo
                 .update(&chunks, progress)
                 .map_err(|e| anyhow!("PPO update failed: {e}"))?;
+            let update_seconds = t_update.elapsed().as_secs_f64();
             let batch: u64 = chunks.iter().map(|c| c.len() as u64).sum();
             state.env_steps += batch;
             state.update = ppo.version;
+            let t_publish = Instant::now();
             link.publish(ppo.snapshot()?)?;
+            let publish_seconds = t_publish.elapsed().as_secs_f64();
             for c in &chunks {
                 *by_actor.entry(c.actor).or_default() += 1;
             }
@@ -613,6 +619,17 @@ pub fn train_with(
                     dropped,
                 )
                 .context("cannot write metrics")?;
+                // Where this update's wall time went: waiting for the batch (acting and env
+                // steps in synchronous local mode), the PPO update, publishing the weights.
+                for (tag, v) in [
+                    ("time/wait_seconds", wait_seconds),
+                    ("time/update_seconds", update_seconds),
+                    ("time/publish_seconds", publish_seconds),
+                ] {
+                    metrics
+                        .scalar(tag, v, state.env_steps)
+                        .context("cannot write metrics")?;
+                }
                 for (tag, v) in link.source().counters() {
                     metrics
                         .scalar(&tag, v, state.env_steps)

@@ -105,14 +105,14 @@ fn run(cli: Cli) -> Result<()> {
         })
         .context("cannot install the Ctrl-C handler")?;
     }
-    let arithmetic = match (cfg.ppo.backend, cfg.ppo.precision) {
-        (roverfly_learner::ppo::Backend::Fused, roverfly_learner::ppo::Precision::Bf16) => format!(
+    let arithmetic = match cfg.ppo.precision.resolve(cfg.ppo.backend) {
+        roverfly_learner::ppo::Precision::Bf16 => format!(
             "bf16 on {}",
             roverfly_kernels::Kernel::detect()
                 .map_err(|e| anyhow::anyhow!(e))?
                 .name()
         ),
-        _ => "f32".to_owned(),
+        roverfly_learner::ppo::Precision::F32 => "f32".to_owned(),
     };
     eprintln!(
         "run {}: {} env steps, batch {} ({} actor(s) × {} envs × {} steps), {} epochs × minibatch {}, {arithmetic}",

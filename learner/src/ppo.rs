@@ -53,6 +53,36 @@ pub enum Backend {
 /// carry it, and actors act in it.
 pub use roverfly_common::policy::Precision;
 
+/// The `ppo.precision` setting: a [`Precision`], or `auto`, which is bf16 where the CPU has a
+/// bf16 kernel (AMX or AVX-512-BF16) and the backend is fused, f32 otherwise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrecisionSetting {
+    /// bf16 where the CPU has AMX or AVX-512-BF16, else f32.
+    Auto,
+    /// f32 throughout.
+    F32,
+    /// bf16 products on the best kernel this CPU runs (the portable one at worst).
+    Bf16,
+}
+
+impl PrecisionSetting {
+    /// The precision this setting gives on this CPU under `backend`.
+    pub fn resolve(self, backend: Backend) -> Precision {
+        match (self, backend) {
+            (_, Backend::Candle) | (Self::F32, _) => Precision::F32,
+            (Self::Bf16, Backend::Fused) => Precision::Bf16,
+            (Self::Auto, Backend::Fused) => {
+                if roverfly_kernels::Kernel::best() == roverfly_kernels::Kernel::Portable {
+                    Precision::F32
+                } else {
+                    Precision::Bf16
+                }
+            }
+        }
+    }
+}
+
 /// PPO hyper-parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -90,7 +120,7 @@ pub struct PpoConfig {
     /// Gradient computation.
     pub backend: Backend,
     /// Arithmetic of the fused backend's products (the Candle backend is always f32).
-    pub precision: Precision,
+    pub precision: PrecisionSetting,
     /// Threads the fused backend splits each minibatch over. Two fill a 2-core machine while
     /// synchronous actors wait for the update; with asynchronous actors or actor processes
     /// on the same cores, 1 may be faster (BENCHMARKS.md).
@@ -117,7 +147,7 @@ impl Default for PpoConfig {
             value_clip: None,
             adam: AdamConfig::default(),
             backend: Backend::Fused,
-            precision: Precision::F32,
+            precision: PrecisionSetting::F32,
             threads: 2,
         }
     }
@@ -142,7 +172,7 @@ impl PpoConfig {
             }
         };
         pos("ppo.lr", self.lr)?;
-        if self.precision == Precision::Bf16 && self.backend != Backend::Fused {
+        if self.precision == PrecisionSetting::Bf16 && self.backend != Backend::Fused {
             return Err(E::invalid(
                 "ppo.precision",
                 "bf16",
@@ -342,7 +372,7 @@ impl Ppo {
             .iter()
             .map(|(_, v)| host(v.as_tensor()))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let fused = match cfg.precision {
+        let fused = match cfg.precision.resolve(cfg.backend) {
             Precision::F32 => FusedNet::new(policy, layout),
             Precision::Bf16 => {
                 let kernel = roverfly_kernels::Kernel::detect().map_err(candle_core::Error::Msg)?;
@@ -362,6 +392,15 @@ impl Ppo {
             rng,
             config_hash: config_hash.to_owned(),
         })
+    }
+
+    /// The precision the update runs in (the setting resolved on this CPU).
+    pub fn precision(&self) -> Precision {
+        if self.fused.kernel().is_some() && self.cfg.backend == Backend::Fused {
+            Precision::Bf16
+        } else {
+            Precision::F32
+        }
     }
 
     /// The bf16 kernel the update runs on (`None` for f32).
@@ -408,11 +447,7 @@ impl Ppo {
             config_hash: self.config_hash.clone(),
             params,
             normalizer: self.normalizer.clone(),
-            precision: if self.cfg.backend == Backend::Fused {
-                self.cfg.precision
-            } else {
-                Precision::F32
-            },
+            precision: self.precision(),
         })
     }
 
@@ -489,14 +524,20 @@ impl Ppo {
             let mut kl_n = 0usize;
             for batch in idx.chunks(mb) {
                 let b = batch.len();
-                let mut x = Vec::with_capacity(b * d);
+                let mut x = Vec::with_capacity(if cfg.backend == Backend::Candle {
+                    b * d
+                } else {
+                    0
+                });
                 let mut ac = Vec::with_capacity(b * a);
                 let mut lp = Vec::with_capacity(b);
                 let mut ad = Vec::with_capacity(b);
                 let mut re = Vec::with_capacity(b);
                 let mut ov = Vec::with_capacity(b);
                 for &i in batch {
-                    x.extend_from_slice(&obs_n[i * d..(i + 1) * d]);
+                    if cfg.backend == Backend::Candle {
+                        x.extend_from_slice(&obs_n[i * d..(i + 1) * d]);
+                    }
                     ac.extend_from_slice(&acts[i * a..(i + 1) * a]);
                     lp.push(logp[i]);
                     ad.push(adv[i]);
@@ -513,9 +554,12 @@ impl Ppo {
                 }
                 let (policy_loss, value_loss, entropy, approx_kl, clipfrac) = match cfg.backend {
                     Backend::Fused => {
-                        let (mut g, fs) = self.fused.loss_and_grads(
+                        let (mut g, fs) = self.fused.loss_and_grads_of(
                             &self.params,
-                            &x,
+                            crate::fused::Rows::Gather {
+                                batch: &obs_n,
+                                index: batch,
+                            },
                             &ac,
                             &lp,
                             &ad,

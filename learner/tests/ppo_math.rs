@@ -589,7 +589,7 @@ fn bf16_forward_rows_are_independent_of_the_batch() {
 /// weights and the optimiser untouched and is counted, in both precisions.
 #[test]
 fn a_non_finite_gradient_skips_the_step_and_is_counted() {
-    use roverfly_learner::ppo::Precision;
+    use roverfly_learner::ppo::PrecisionSetting as Precision;
     let layout = ObsLayout::new(2, 3, 4);
     for precision in [Precision::F32, Precision::Bf16] {
         let cfg = PpoConfig {

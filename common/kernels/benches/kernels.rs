@@ -122,6 +122,7 @@ fn main() {
         ("fwd 512x128x224 (history.0)", 512, 128, 224),
         ("dW 256x256x512", 256, 256, 512),
         ("dX 512x160x256", 512, 160, 256),
+        ("act 32x256x256", 32, 256, 256),
     ];
     for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
         for &(name, m, n, k) in &shapes {

@@ -87,6 +87,12 @@ impl PackedNet {
     }
 }
 
+/// The leading dimension of the transposed dz for `rows` rows: padded past a multiple of
+/// 4 KiB so that the 16 rows one transposed store writes do not alias in the cache.
+fn dzt_ld(rows: usize) -> usize {
+    rows + 32
+}
+
 /// One layer to pack: the layer and its forward, backward and bias buffers.
 type PackJob<'a> = (
     Layer,
@@ -322,7 +328,10 @@ impl Bf16Net {
         ws.g = vec![0.0; rows * max_out];
         ws.gx = vec![0.0; rows * max_in];
         ws.dz = [vec![0; rows * max_out], vec![0; rows * max_out]];
-        ws.dzt = [vec![0; max_out * rows], vec![0; max_out * rows]];
+        ws.dzt = [
+            vec![0; max_out * dzt_ld(rows)],
+            vec![0; max_out * dzt_ld(rows)],
+        ];
         ws.xv = vec![0; rows * max_in];
         ws.dw = vec![0.0; max_out * max_in];
         ws.bias_grad = vec![0.0; max_out];
@@ -418,8 +427,39 @@ impl Bf16Net {
         }
     }
 
-    fn head_forward(&self, pk: &PackedNet, h: &Head, ws: &mut Workspace, x: &[f32], b: usize) {
-        self.load_inputs(h, ws, x, b);
+    /// The first layers' inputs of `head`: converted from `x`, or copied from `from`'s (the
+    /// actor's, already converted: both heads read the same blocks in the same layout).
+    fn head_inputs(&self, h: &Head, from: Option<&Head>, ws: &mut Workspace, x: &[f32], b: usize) {
+        let Some(f) = from else {
+            return self.load_inputs(h, ws, x, b);
+        };
+        let mut pairs = vec![(f.trunk[0], h.trunk[0])];
+        for (fb, hb) in f.blocks.iter().zip(&h.blocks) {
+            if let (Block::Encoded { layers: fl, .. }, Block::Encoded { layers: hl, .. }) = (fb, hb)
+            {
+                pairs.push((fl[0], hl[0]));
+            }
+        }
+        for (src, dst) in pairs {
+            if src < dst && self.layers[src].inp_p == self.layers[dst].inp_p {
+                let (lo, hi) = ws.acts.split_at_mut(dst);
+                hi[0].x.copy_from_slice(&lo[src].x);
+            } else {
+                return self.load_inputs(h, ws, x, b);
+            }
+        }
+    }
+
+    fn head_forward(
+        &self,
+        pk: &PackedNet,
+        h: &Head,
+        from: Option<&Head>,
+        ws: &mut Workspace,
+        x: &[f32],
+        b: usize,
+    ) {
+        self.head_inputs(h, from, ws, x, b);
         let t0 = h.trunk[0];
         for block in &h.blocks {
             if let Block::Encoded { layers, at } = block {
@@ -464,8 +504,8 @@ impl Bf16Net {
     ) -> (Vec<f32>, Vec<f32>) {
         let b = x.len() / self.d.max(1);
         self.prepare(ws, padded(b).max(32));
-        self.head_forward(pk, &self.actor, ws, x, b);
-        self.head_forward(pk, &self.critic, ws, x, b);
+        self.head_forward(pk, &self.actor, None, ws, x, b);
+        self.head_forward(pk, &self.critic, Some(&self.actor), ws, x, b);
         self.outputs(ws, b)
     }
 
@@ -507,7 +547,7 @@ impl Bf16Net {
                 &mut ws.bias_grad,
                 &mut ws.dz[cur][span],
                 &mut ws.dzt[cur],
-                (r0, rows),
+                (r0, dzt_ld(rows)),
             );
         }
         Self::flush_bias_grad(ws, grads, t);
@@ -520,7 +560,7 @@ impl Bf16Net {
                 kernel,
                 (l.out_p, l.inp_p, rows),
                 &ws.dzt[cur],
-                rows,
+                dzt_ld(rows),
                 &ws.xv,
                 &mut ws.dw,
                 l.inp_p,
@@ -570,7 +610,7 @@ impl Bf16Net {
                         &mut ws.bias_grad,
                         &mut dz_nxt[span],
                         &mut ws.dzt[nxt],
-                        (r0, rows),
+                        (r0, dzt_ld(rows)),
                     );
                 }
                 Self::flush_bias_grad(ws, grads, p);

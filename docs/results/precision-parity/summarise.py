@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
 """Summarises the precision-parity runs of run.sh: the deterministic evaluation's payload RMSE
-and failure fraction per seed at 1, 2 and 4 M env steps (the evaluation nearest each), mean and
-spread per precision (a Markdown table on stdout), and both learning curves in one PNG.
+and failure fraction per seed at 1, 2 and 4 M env steps, mean and spread per precision (a
+Markdown table on stdout), and both learning curves in one PNG. Each figure is the mean of the
+evaluations within ±0.2 M env steps of the mark (about 10 evaluations of 16 episodes; one
+evaluation alone is noisy), the 4 M one over the last 0.4 M.
 
     python3 docs/results/precision-parity/summarise.py RUNS_DIR [OUT.png]
 
@@ -28,9 +30,13 @@ def read(run):
     return series
 
 
-def at(points, step):
-    """The point nearest `step`."""
-    return min(points, key=lambda p: abs(p[0] - step))
+def at(points, step, half=200_000):
+    """The mean value of the points within `half` env steps of `step` (the last 2·half when
+    `step` is past the end), as a (step, wall, value) triple."""
+    last = points[-1][0]
+    lo, hi = (step - half, step + half) if step + half <= last else (last - 2 * half, last)
+    w = [p for p in points if lo <= p[0] <= hi] or [min(points, key=lambda p: abs(p[0] - step))]
+    return (step, w[-1][1], sum(p[2] for p in w) / len(w))
 
 
 def main():
