@@ -367,7 +367,7 @@ pub fn sample_observations(
     rows: usize,
     seed: u64,
 ) -> Result<Vec<f32>> {
-    let mut policy = roverfly_common::policy::ActingPolicy::from_snapshot(snap)?;
+    let mut policy = f32_policy(snap)?;
     let mut e = roverfly_common::env::Env::new(std::sync::Arc::new(env.clone()), seed, 0)?;
     let d = e.obs_dim();
     ensure!(
@@ -412,7 +412,7 @@ pub fn check_file(
         "the model has {} outputs, 2 expected",
         outs.len()
     );
-    let mut policy = roverfly_common::policy::ActingPolicy::from_snapshot(snap)?;
+    let mut policy = f32_policy(snap)?;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let want = policy.act(&obs, n, true, &mut rng)?;
     let (mut max_abs_diff, mut max_rel_diff) = (0.0f64, 0.0f64);
@@ -453,7 +453,7 @@ pub fn write_check_data(
 ) -> Result<()> {
     let obs = sample_observations(snap, env, rows, seed)?;
     let n = obs.len() / snap.layout.dim;
-    let mut policy = roverfly_common::policy::ActingPolicy::from_snapshot(snap)?;
+    let mut policy = f32_policy(snap)?;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let want = policy.act(&obs, n, true, &mut rng)?;
     let doc = serde_json::json!({
@@ -465,4 +465,12 @@ pub fn write_check_data(
     });
     std::fs::write(path, serde_json::to_vec(&doc)?)
         .with_context(|| format!("cannot write `{}`", path.display()))
+}
+
+/// The snapshot's policy on f32 arithmetic, whatever it was trained in: what the exported
+/// graph computes (ONNX runtimes run it in f32), so the check compares like with like.
+fn f32_policy(snap: &PolicySnapshot) -> Result<roverfly_common::policy::ActingPolicy> {
+    let mut s = snap.clone();
+    s.precision = roverfly_common::policy::Precision::F32;
+    Ok(roverfly_common::policy::ActingPolicy::from_snapshot(&s)?)
 }

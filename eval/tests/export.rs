@@ -189,3 +189,30 @@ fn a_model_with_a_bad_environment_in_its_metadata_is_refused_by_name() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A policy trained in bf16 exports its f32 master weights: the file check compares the
+/// graph with the f32 forward pass (what ONNX runtimes compute), and the bf16 forward the
+/// policy flies with here stays within bf16 rounding of it.
+#[test]
+fn a_bf16_policy_exports_its_f32_weights() {
+    let env = EnvConfig::paper();
+    let mut snap = snapshot(&PolicyConfig::default(), &env, 17);
+    snap.precision = roverfly_common::policy::Precision::Bf16;
+    let dir = std::env::temp_dir().join(format!("roverfly-export-bf16-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("bf16.onnx");
+    export::export_file(&snap, &env, &[3], &path).expect("export");
+    let model = OnnxModel::load(&path).expect("loads");
+    let obs = export::sample_observations(&snap, &env, 40, 17).expect("observations");
+    let d = snap.layout.dim;
+    let n = obs.len() / d;
+    let (a, _) = run(&model, &obs, d);
+    let mut bf = ActingPolicy::from_snapshot(&snap).expect("policy");
+    assert_eq!(bf.precision(), roverfly_common::policy::Precision::Bf16);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let got = bf.act(&obs, n, true, &mut rng).expect("act");
+    let worst = max_rel(&got.actions, &a);
+    eprintln!("bf16 forward against the exported f32 graph: {worst:e}");
+    assert!(worst > 0.0 && worst < 0.02, "bf16 against f32: {worst:e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -24,7 +24,7 @@ use crate::checkpoint::{self, Checkpoint, RngState, TrainState, CHECKPOINT_FORMA
 use crate::config::TrainConfig;
 use crate::metrics::Metrics;
 use crate::plot;
-use crate::ppo::{Ppo, UpdateStats};
+use crate::ppo::{Ppo, Precision, PrecisionSetting, UpdateStats};
 
 /// What a run did.
 #[derive(Debug, Clone, Default)]
@@ -357,7 +357,22 @@ pub fn train_with(
     let layout = Env::new(Arc::clone(&env_cfg), cfg.seed, 0)?
         .layout()
         .clone();
-    let mut ppo = Ppo::new(cfg.ppo.clone(), &cfg.policy, &layout, cfg.seed, &hash)
+    let mut ppo_cfg = cfg.ppo.clone();
+    if let (PrecisionSetting::Auto, Some(ck)) = (ppo_cfg.precision, &resume) {
+        // `auto` continues a run in the arithmetic its checkpoint was trained in.
+        ppo_cfg.precision = match ck.snapshot.precision {
+            Precision::F32 => PrecisionSetting::F32,
+            Precision::Bf16 => PrecisionSetting::Bf16,
+        };
+        if ppo_cfg.precision.resolve(ppo_cfg.backend) != cfg.ppo.precision.resolve(cfg.ppo.backend)
+        {
+            eprintln!(
+                "ppo.precision = \"auto\": continuing in {}, the checkpoint's arithmetic",
+                ck.snapshot.precision.name()
+            );
+        }
+    }
+    let mut ppo = Ppo::new(ppo_cfg, &cfg.policy, &layout, cfg.seed, &hash)
         .map_err(|e| anyhow!("cannot build the network: {e}"))?;
 
     let mut state = TrainState {

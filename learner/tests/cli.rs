@@ -346,6 +346,50 @@ fn bf16_learner_trains_on_every_kernel_and_refuses_a_bad_one() {
             "the run config records it"
         );
     }
+    // `auto` resumes a run in its checkpoint's arithmetic: an f32 run stays f32.
+    let o = run(&[
+        "--local",
+        "--config",
+        cfg,
+        "--runs-dir",
+        runs,
+        "--quiet",
+        "--set",
+        "run_name=f32-then-auto",
+        "--set",
+        "ppo.precision=f32",
+        "--set",
+        "total_env_steps=5120",
+        "--set",
+        "eval.every_updates=0",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let dir = tmp.join("f32-then-auto");
+    let o = run(&[
+        "--local",
+        "--resume",
+        dir.to_str().expect("utf-8"),
+        "--quiet",
+        "--set",
+        "ppo.precision=auto",
+        "--set",
+        "total_env_steps=10240",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    if Kernel::best() != Kernel::Portable {
+        assert!(text(&o).contains("continuing in f32"), "{}", text(&o));
+    }
+    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
+    let snap = roverfly_common::policy::PolicySnapshot::from_bytes(
+        &std::fs::read(
+            dir.join("checkpoints")
+                .join(latest.trim())
+                .join("policy.safetensors"),
+        )
+        .expect("checkpoint policy"),
+    )
+    .expect("checkpoint parses");
+    assert_eq!(snap.precision, roverfly_common::policy::Precision::F32);
     let o = go("tpu", "bf16-bad");
     assert!(!o.status.success());
     assert!(
