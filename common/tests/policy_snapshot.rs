@@ -92,3 +92,29 @@ fn garbage_and_inconsistent_snapshots_are_refused() {
     let err = PolicySnapshot::from_bytes(&shape.to_bytes().expect("bytes")).expect_err("shape");
     assert!(err.to_string().contains("expected"), "{err}");
 }
+
+/// Equal snapshots are equal files: the safetensors header is written in a fixed order
+/// (before, the metadata followed a hash map's iteration order, which differs between maps).
+#[test]
+fn equal_snapshots_serialise_to_identical_bytes() {
+    let s = snapshot();
+    let first = s.to_bytes().expect("bytes");
+    for _ in 0..20 {
+        assert_eq!(
+            s.to_bytes().expect("bytes"),
+            first,
+            "the same snapshot twice"
+        );
+    }
+    let back = PolicySnapshot::from_bytes(&first).expect("parses");
+    assert_eq!(back.to_bytes().expect("bytes"), first, "after a round trip");
+    // The header length is a multiple of 8 and the header is valid, sorted JSON.
+    let n = u64::from_le_bytes(first[..8].try_into().expect("8 bytes")) as usize;
+    assert_eq!(n % 8, 0);
+    let header = std::str::from_utf8(&first[8..8 + n])
+        .expect("utf-8")
+        .trim_end();
+    let v: serde_json::Value = serde_json::from_str(header).expect("json");
+    let meta = v["__metadata__"].as_object().expect("metadata");
+    assert_eq!(meta["format"], roverfly_common::policy::SNAPSHOT_FORMAT);
+}

@@ -167,7 +167,8 @@ fn optimizer_bytes(adam: &Adam, snapshot: &PolicySnapshot) -> Result<Vec<u8>, St
         serde_json::to_string(&adam.config).map_err(|e| e.to_string())?,
     );
     let views: Vec<(String, &Raw)> = raws.iter().map(|(n, r)| (n.clone(), r)).collect();
-    safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())?;
+    roverfly_common::policy::canonical_safetensors(&bytes)
 }
 
 fn optimizer_from(bytes: &[u8], snapshot: &PolicySnapshot) -> Result<Adam, String> {

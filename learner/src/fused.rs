@@ -606,7 +606,9 @@ impl FusedNet {
         cfg: &PpoConfig,
         norm: usize,
     ) -> (Vec<Vec<f32>>, FusedStats) {
-        let mut grads: Vec<Vec<f32>> = self.sizes.iter().map(|&n| vec![0.0; n]).collect();
+        // Empty buffers: the backward pass writes each gradient once (no zeroing pass).
+        let mut grads: Vec<Vec<f32>> = vec![Vec::new(); self.sizes.len()];
+        grads[self.log_std] = vec![0.0; self.sizes[self.log_std]];
         let (mean, value) = net.forward_train(packed, ws, x);
         let (dmean, dvalue, st) = output_grads(
             &mean,
@@ -619,6 +621,12 @@ impl FusedNet {
             norm,
         );
         net.backward(packed, ws, &dmean, &dvalue, &mut grads);
+        for (g, &n) in grads.iter_mut().zip(&self.sizes) {
+            // A parameter the loss does not reach (none in this network) has zero gradient.
+            if g.is_empty() {
+                g.resize(n, 0.0);
+            }
+        }
         (grads, st)
     }
 }

@@ -511,8 +511,13 @@ impl Bf16Net {
 
     /// Adds the padded bias gradient in `ws.bias_grad` into `grads[layer.b]` and clears it.
     fn flush_bias_grad(ws: &mut Workspace, grads: &mut [Vec<f32>], l: Layer) {
-        for (g, b) in grads[l.b].iter_mut().zip(&ws.bias_grad[..l.out]) {
-            *g += b;
+        let g = &mut grads[l.b];
+        if g.is_empty() {
+            g.extend_from_slice(&ws.bias_grad[..l.out]);
+        } else {
+            for (g, b) in g.iter_mut().zip(&ws.bias_grad[..l.out]) {
+                *g += b;
+            }
         }
         ws.bias_grad[..l.out_p].fill(0.0);
     }
@@ -568,10 +573,19 @@ impl Bf16Net {
                 &mut |_, _| {},
             );
             let gw = &mut grads[l.w];
-            for o in 0..l.out {
-                let src = &ws.dw[o * l.inp_p..o * l.inp_p + l.inp];
-                for (d, s) in gw[o * l.inp..(o + 1) * l.inp].iter_mut().zip(src) {
-                    *d += s;
+            if gw.is_empty() {
+                // The first (and, in this network, only) gradient of this weight: written, so
+                // the caller need not zero the buffers.
+                gw.reserve_exact(l.out * l.inp);
+                for o in 0..l.out {
+                    gw.extend_from_slice(&ws.dw[o * l.inp_p..o * l.inp_p + l.inp]);
+                }
+            } else {
+                for o in 0..l.out {
+                    let src = &ws.dw[o * l.inp_p..o * l.inp_p + l.inp];
+                    for (d, s) in gw[o * l.inp..(o + 1) * l.inp].iter_mut().zip(src) {
+                        *d += s;
+                    }
                 }
             }
             if pos > 0 {
@@ -658,7 +672,8 @@ impl Bf16Net {
 
     /// Gradients of a loss whose derivatives at the outputs of the last
     /// [`Self::forward_train`] are `dmean` `[b, a]` and `dvalue` `[b]`; accumulated into
-    /// `grads` (parameter order, `actor.log_std` untouched).
+    /// `grads` (parameter order, `actor.log_std` untouched). An empty buffer in `grads` is
+    /// filled (no need to pass zeros).
     pub fn backward(
         &self,
         pk: &PackedNet,

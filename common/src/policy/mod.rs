@@ -46,7 +46,9 @@ impl Precision {
         }
     }
 }
-pub use snapshot::{PolicySnapshot, SnapshotError, SNAPSHOT_FORMAT, SNAPSHOT_FORMAT_VERSION};
+pub use snapshot::{
+    canonical_safetensors, PolicySnapshot, SnapshotError, SNAPSHOT_FORMAT, SNAPSHOT_FORMAT_VERSION,
+};
 
 use crate::env::ObsLayout;
 use crate::error::ConfigError;

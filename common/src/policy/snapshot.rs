@@ -123,6 +123,42 @@ fn parse<T: std::str::FromStr>(
         })
 }
 
+/// The same safetensors document with its JSON header in a fixed order: top-level keys and
+/// the `__metadata__` entries sorted by name (the `safetensors` crate writes metadata in a hash
+/// map's order, so two equal snapshots made different files). The header is padded with
+/// spaces to a multiple of 8 bytes, as the format asks; tensor data is untouched (its offsets
+/// are relative to the data, which does not move relative to itself).
+pub fn canonical_safetensors(bytes: &[u8]) -> Result<Vec<u8>, String> {
+    use std::collections::BTreeMap;
+    let len_bytes: [u8; 8] = bytes
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .ok_or("safetensors document shorter than its 8-byte header length")?;
+    let n = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|e| e.to_string())?;
+    let header = bytes
+        .get(8..8usize.saturating_add(n))
+        .ok_or("safetensors header runs past the document")?;
+    let mut top: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(header).map_err(|e| format!("safetensors header: {e}"))?;
+    if let Some(meta) = top.remove("__metadata__") {
+        let sorted: BTreeMap<String, String> =
+            serde_json::from_value(meta).map_err(|e| format!("safetensors metadata: {e}"))?;
+        top.insert(
+            "__metadata__".to_owned(),
+            serde_json::to_value(sorted).map_err(|e| e.to_string())?,
+        );
+    }
+    let mut h = serde_json::to_vec(&top).map_err(|e| e.to_string())?;
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + h.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(h.len() as u64).to_le_bytes());
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
+}
+
 impl PolicySnapshot {
     /// A snapshot of `net`'s current parameters.
     pub fn capture(
@@ -221,7 +257,9 @@ impl PolicySnapshot {
                 bytes: Cow::Owned(f64_bytes(&[self.normalizer.count])),
             },
         ));
-        safetensors::serialize(views, Some(m)).map_err(|e| SnapshotError::Format(e.to_string()))
+        let bytes = safetensors::serialize(views, Some(m))
+            .map_err(|e| SnapshotError::Format(e.to_string()))?;
+        canonical_safetensors(&bytes).map_err(SnapshotError::Format)
     }
 
     /// Parses and checks a safetensors document: format and version, metadata, every
