@@ -129,7 +129,7 @@ impl Default for Settings {
         Self {
             run_name: "default".to_owned(),
             seed: 1,
-            total_env_steps: 10_000_000,
+            total_env_steps: 20_000_000,
             rollout: RolloutConfig::default(),
             ppo: PpoConfig::default(),
             policy: PolicyConfig::default(),
@@ -317,5 +317,20 @@ impl TrainConfig {
             h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
         }
         format!("{h:016x}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One source of defaults: an empty configuration file trains exactly what the embedded
+    /// `configs/default.toml` (the README's first command) trains.
+    #[test]
+    fn the_built_in_defaults_are_the_embedded_default_file() {
+        let empty = TrainConfig::from_toml_str("", &[]).expect("empty config");
+        let file = TrainConfig::from_toml_str(DEFAULT_CONFIG, &[]).expect("default.toml");
+        assert_eq!(empty, file, "configs/default.toml and the structs' defaults differ");
+        assert_eq!(empty.hash(), file.hash());
     }
 }
