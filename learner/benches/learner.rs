@@ -87,12 +87,19 @@ fn bench(c: &mut Criterion) {
         .expect("ppo");
         let snap = ppo.snapshot().expect("snapshot");
         let mut g = c.benchmark_group(format!("act/{name}"));
-        for batch in [32usize, 256] {
+        for (batch, prec) in [32usize, 256].into_iter().flat_map(|b| {
+            [
+                (b, roverfly_common::policy::Precision::F32),
+                (b, roverfly_common::policy::Precision::Bf16),
+            ]
+        }) {
+            let mut snap = snap.clone();
+            snap.precision = prec;
             let mut p = ActingPolicy::from_snapshot(&snap).expect("policy");
             let obs = chunk(d, a, batch, 1).obs;
             let mut rng = ChaCha8Rng::seed_from_u64(2);
             g.throughput(Throughput::Elements(batch as u64));
-            g.bench_function(format!("batch{batch}"), |b| {
+            g.bench_function(format!("{}/batch{batch}", prec.name()), |b| {
                 b.iter(|| black_box(p.act(black_box(&obs), batch, false, &mut rng).expect("act")))
             });
         }

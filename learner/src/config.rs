@@ -330,7 +330,10 @@ mod tests {
     fn the_built_in_defaults_are_the_embedded_default_file() {
         let empty = TrainConfig::from_toml_str("", &[]).expect("empty config");
         let file = TrainConfig::from_toml_str(DEFAULT_CONFIG, &[]).expect("default.toml");
-        assert_eq!(empty, file, "configs/default.toml and the structs' defaults differ");
+        assert_eq!(
+            empty, file,
+            "configs/default.toml and the structs' defaults differ"
+        );
         assert_eq!(empty.hash(), file.hash());
     }
 }

@@ -147,7 +147,9 @@ impl Default for PpoConfig {
             value_clip: None,
             adam: AdamConfig::default(),
             backend: Backend::Fused,
-            precision: PrecisionSetting::F32,
+            // bf16 where the CPU has a bf16 kernel: it learns as f32 does (BENCHMARKS.md,
+            // learning parity) at 3–4× the update speed.
+            precision: PrecisionSetting::Auto,
             threads: 2,
         }
     }

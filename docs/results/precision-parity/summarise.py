@@ -7,6 +7,9 @@ evaluation alone is noisy), the 4 M one over the last 0.4 M.
 
     python3 docs/results/precision-parity/summarise.py RUNS_DIR [OUT.png]
 
+RUNS_DIR holds the run folders, or their `<run>.csv.gz` metrics (the committed
+docs/results/precision-parity/metrics/).
+
 Needs matplotlib for the PNG (pip install matplotlib)."""
 import csv
 import gzip
@@ -16,8 +19,9 @@ import sys
 
 
 def read(run):
-    path = os.path.join(run, "metrics.csv")
-    opener = open
+    """A run folder's metrics.csv (or .csv.gz), or a `<run>.csv.gz` file itself."""
+    path = run if run.endswith(".csv.gz") else os.path.join(run, "metrics.csv")
+    opener = gzip.open if path.endswith(".gz") else open
     if not os.path.exists(path):
         path += ".gz"
         opener = gzip.open
@@ -42,8 +46,9 @@ def at(points, step, half=200_000):
 def main():
     runs_dir = sys.argv[1]
     out = sys.argv[2] if len(sys.argv) > 2 else os.path.join(os.path.dirname(__file__), "learning_curves.png")
-    runs = sorted(d for d in os.listdir(runs_dir) if d.startswith("hover-"))
-    data = {d: read(os.path.join(runs_dir, d)) for d in runs}
+    entries = sorted(d for d in os.listdir(runs_dir) if d.startswith("hover-"))
+    data = {d.removesuffix(".csv.gz"): read(os.path.join(runs_dir, d)) for d in entries}
+    runs = sorted(data)
     marks = [1_000_000, 2_000_000, 4_000_000]
     print("| run | " + " | ".join(f"RMSE at {m // 1_000_000} M (cm)" for m in marks)
           + " | " + " | ".join(f"failures at {m // 1_000_000} M" for m in marks) + " | wall (s) | env steps/s |")
