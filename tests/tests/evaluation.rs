@@ -502,8 +502,11 @@ fn python_follows_live_snapshots_and_agrees_with_rust() {
         .collect();
     // Rust on the same bytes and observation.
     let bytes = std::fs::read(&snap_file).expect("saved snapshot");
-    let snap = roverfly_common::policy::PolicySnapshot::from_bytes(&bytes).expect("a snapshot");
+    let mut snap = roverfly_common::policy::PolicySnapshot::from_bytes(&bytes).expect("a snapshot");
     assert_eq!(Some(snap.version), last["version"].as_u64());
+    // The Python example is the f32 forward pass of the snapshot's weights (whatever the
+    // arithmetic the run trains and acts in): compare it with Rust's f32 pass.
+    snap.precision = roverfly_common::policy::Precision::F32;
     let mut policy = roverfly_common::policy::ActingPolicy::from_snapshot(&snap).expect("policy");
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let rust = policy.act(&obs, 1, true, &mut rng).expect("act").actions;
@@ -527,11 +530,15 @@ fn python_follows_live_snapshots_and_agrees_with_rust() {
 fn exported_onnx_policies_run_in_onnxruntime_and_fly_like_their_checkpoints() {
     require_python("onnxruntime, numpy", "the export check");
     let dir = scratch("eval-export");
-    let paper = smoke_run(&dir);
+    // f32 training: the checkpoint then flies on the same arithmetic as the exported graph, so
+    // "the same episodes" holds to f32 rounding (a bf16 policy's export is checked against its
+    // f32 weights in eval/tests/export.rs).
+    let paper = smoke_run_with(&dir, "smoke", &["ppo.precision=\"f32\""]);
     let reference = smoke_run_with(
         &dir,
         "smoke-ref",
         &[
+            "ppo.precision=\"f32\"",
             "env.profile=\"reference\"",
             "policy.history_encoder=[]",
             "policy.preview_encoder=[]",

@@ -21,12 +21,6 @@ pub fn bf16_to_f32(x: Bf16) -> f32 {
     f32::from_bits(u32::from(x) << 16)
 }
 
-/// The value `x` has after a round trip through bf16.
-#[inline]
-pub fn round_bf16(x: f32) -> f32 {
-    bf16_to_f32(f32_to_bf16(x))
-}
-
 /// Converts the `rows × cols` f32 view `src` (leading dimension `lds`) into bf16 rows of
 /// `dst` (leading dimension `ldd`, starting at column `col`). Columns past `cols` are not
 /// touched.
@@ -256,28 +250,6 @@ unsafe fn interleave_rows_avx512(
                     d.as_mut_ptr().add(2 * j + 32).cast(),
                     _mm512_permutex2var_epi16(a, hi, b),
                 );
-            }
-        }
-    }
-}
-
-/// Writes the transpose of the f32 view `src` `[rows, cols]` (leading dimension `lds`) as
-/// bf16 into `dst` `[cols, ·]` (leading dimension `ldd`).
-pub fn transpose_to_bf16(
-    src: &[f32],
-    lds: usize,
-    (rows, cols): (usize, usize),
-    dst: &mut [Bf16],
-    ldd: usize,
-) {
-    const T: usize = 16;
-    for r0 in (0..rows).step_by(T) {
-        for c0 in (0..cols).step_by(T) {
-            for c in c0..(c0 + T).min(cols) {
-                let d = &mut dst[c * ldd..];
-                for r in r0..(r0 + T).min(rows) {
-                    d[r] = f32_to_bf16(src[r * lds + c]);
-                }
             }
         }
     }

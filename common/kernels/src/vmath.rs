@@ -9,71 +9,10 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// One activated layer's row: `z = c + bias` (written back into `c`), `s = σ(z)` into `sig`,
-/// `silu(z) = z·s` as bf16 into `post`. All slices as long as `bias`.
-pub fn bias_silu_row(
-    kernel: Kernel,
-    c: &mut [f32],
-    bias: &[f32],
-    sig: &mut [f32],
-    post: &mut [Bf16],
-) {
-    let n = bias.len();
-    let (c, sig, post) = (&mut c[..n], &mut sig[..n], &mut post[..n]);
-    #[cfg(target_arch = "x86_64")]
-    if kernel.simd() {
-        // SAFETY: `simd` kernels imply AVX-512F/BW (detected).
-        unsafe { avx512::bias_silu_row(c, bias, sig, post) };
-        return;
-    }
-    let _ = kernel;
-    for i in 0..n {
-        let z = c[i] + bias[i];
-        let s = sigmoid(z);
-        c[i] = z;
-        sig[i] = s;
-        post[i] = f32_to_bf16(z * s);
-    }
-}
-
 /// The output layer's row: `c += bias`.
 pub fn bias_row(c: &mut [f32], bias: &[f32]) {
     for (v, b) in c.iter_mut().zip(bias) {
         *v += b;
-    }
-}
-
-/// Back through SiLU: `dz = dpost · s·(1 + z·(1 − s))` (in place in `dpost`), with `z` the
-/// pre-activation and `s = σ(z)`; `bias_grad += dz`.
-pub fn silu_grad_row(
-    kernel: Kernel,
-    dpost: &mut [f32],
-    z: &[f32],
-    sig: &[f32],
-    bias_grad: &mut [f32],
-) {
-    let n = bias_grad.len();
-    let (dpost, z, sig) = (&mut dpost[..n], &z[..n], &sig[..n]);
-    #[cfg(target_arch = "x86_64")]
-    if kernel.simd() {
-        // SAFETY: `simd` kernels imply AVX-512F (detected).
-        unsafe { avx512::silu_grad_row(dpost, z, sig, bias_grad) };
-        return;
-    }
-    let _ = kernel;
-    for i in 0..n {
-        let s = sig[i];
-        let g = dpost[i] * (s * (1.0 + z[i] * (1.0 - s)));
-        dpost[i] = g;
-        bias_grad[i] += g;
-    }
-}
-
-/// `bias_grad += row`.
-pub fn add_row(kernel: Kernel, row: &[f32], acc: &mut [f32]) {
-    let _ = kernel;
-    for (a, v) in acc.iter_mut().zip(row) {
-        *a += v;
     }
 }
 
@@ -376,119 +315,11 @@ pub(crate) mod avx512 {
             }
         }
     }
-
-    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-    pub(super) unsafe fn bias_silu_row(
-        c: &mut [f32],
-        bias: &[f32],
-        sig: &mut [f32],
-        post: &mut [Bf16],
-    ) {
-        let n = bias.len();
-        let mut i = 0;
-        while i + 16 <= n {
-            // SAFETY: i + 16 <= n and every slice is n long.
-            unsafe {
-                let z = _mm512_add_ps(
-                    _mm512_loadu_ps(c.as_ptr().add(i)),
-                    _mm512_loadu_ps(bias.as_ptr().add(i)),
-                );
-                let s = sigmoid(z);
-                _mm512_storeu_ps(c.as_mut_ptr().add(i), z);
-                _mm512_storeu_ps(sig.as_mut_ptr().add(i), s);
-                _mm256_storeu_si256(
-                    post.as_mut_ptr().add(i).cast(),
-                    to_bf16(_mm512_mul_ps(z, s)),
-                );
-            }
-            i += 16;
-        }
-        for j in i..n {
-            let z = c[j] + bias[j];
-            let s = 1.0 / (1.0 + (-z).exp());
-            c[j] = z;
-            sig[j] = s;
-            post[j] = f32_to_bf16(z * s);
-        }
-    }
-
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn silu_grad_row(
-        dpost: &mut [f32],
-        z: &[f32],
-        sig: &[f32],
-        bias_grad: &mut [f32],
-    ) {
-        let n = bias_grad.len();
-        let one = _mm512_set1_ps(1.0);
-        let mut i = 0;
-        while i + 16 <= n {
-            // SAFETY: i + 16 <= n and every slice is n long.
-            unsafe {
-                let s = _mm512_loadu_ps(sig.as_ptr().add(i));
-                let zz = _mm512_loadu_ps(z.as_ptr().add(i));
-                let d = _mm512_mul_ps(s, _mm512_fmadd_ps(zz, _mm512_sub_ps(one, s), one));
-                let g = _mm512_mul_ps(_mm512_loadu_ps(dpost.as_ptr().add(i)), d);
-                _mm512_storeu_ps(dpost.as_mut_ptr().add(i), g);
-                let bg = bias_grad.as_mut_ptr().add(i);
-                _mm512_storeu_ps(bg, _mm512_add_ps(_mm512_loadu_ps(bg), g));
-            }
-            i += 16;
-        }
-        for j in i..n {
-            let s = sig[j];
-            let g = dpost[j] * (s * (1.0 + z[j] * (1.0 - s)));
-            dpost[j] = g;
-            bias_grad[j] += g;
-        }
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn simd_and_scalar_activations_agree() {
-        if !Kernel::Avx512Bf16.available() {
-            return;
-        }
-        let n = 40;
-        let z: Vec<f32> = (0..n).map(|i| (i as f32 - 20.0) * 0.9).collect();
-        let bias: Vec<f32> = (0..n).map(|i| 0.01 * i as f32).collect();
-        let run = |k: Kernel| {
-            let mut c = z.clone();
-            let mut s = vec![0.0; n];
-            let mut p = vec![0u16; n];
-            bias_silu_row(k, &mut c, &bias, &mut s, &mut p);
-            let mut d = vec![1.5f32; n];
-            let mut bg = vec![0.0; n];
-            silu_grad_row(k, &mut d, &c, &s, &mut bg);
-            (c, s, p, d, bg)
-        };
-        let (c1, s1, p1, d1, b1) = run(Kernel::Avx512Bf16);
-        let (c2, s2, p2, d2, b2) = run(Kernel::Portable);
-        assert_eq!(c1, c2);
-        for i in 0..n {
-            assert!(
-                (s1[i] - s2[i]).abs() <= 2e-7 * s2[i].abs().max(1e-30) + 1e-37,
-                "σ at {i}"
-            );
-            assert!(
-                (d1[i] - d2[i]).abs() <= 1e-6 * d2[i].abs().max(1.0),
-                "dσ at {i}"
-            );
-            assert!(
-                (b1[i] - b2[i]).abs() <= 1e-6 * b2[i].abs().max(1.0),
-                "bias grad at {i}"
-            );
-            // bf16 of nearly equal values: equal or one unit apart.
-            assert!(
-                (i32::from(p1[i]) - i32::from(p2[i])).abs() <= 1,
-                "silu bf16 at {i}"
-            );
-        }
-    }
 
     #[test]
     fn simd_and_scalar_stripes_agree() {

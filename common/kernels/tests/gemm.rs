@@ -3,7 +3,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roverfly_kernels::bf16::{convert_rows, interleave_rows, transpose_to_bf16};
+use roverfly_kernels::bf16::{convert_rows, interleave_rows};
 use roverfly_kernels::{
     bf16_to_f32, f32_to_bf16, gemm_bf16, pack_pairs, pack_pairs_transposed, Kernel,
 };
@@ -158,13 +158,6 @@ fn packings_follow_their_definitions() {
                     "interleave n={n} ({r},{j})"
                 );
             }
-        }
-    }
-    let mut d = vec![0u16; n * 8];
-    transpose_to_bf16(&w, n, (k, n), &mut d, 8);
-    for r in 0..k {
-        for j in 0..n {
-            assert_eq!(d[j * 8 + r], f32_to_bf16(w[r * n + j]));
         }
     }
 }
