@@ -349,8 +349,6 @@ pub fn train_with(
     std::fs::create_dir_all(run_dir)
         .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
     let config_toml = cfg.to_toml()?;
-    std::fs::write(run_dir.join("config.toml"), &config_toml)
-        .with_context(|| format!("cannot write {}/config.toml", run_dir.display()))?;
     let hash = cfg.hash();
     let env_cfg = Arc::new(cfg.env.clone());
     let eval_env_cfg = Arc::new(cfg.eval_env()?);
@@ -414,6 +412,12 @@ pub fn train_with(
         state = ck.state;
         state.resumes += 1;
     }
+    // Only now that a resume's checkpoint is known to fit: a refused `--resume --set …` leaves
+    // the run's config.toml as it was. Written atomically (temporary file, then rename).
+    let tmp = run_dir.join("config.toml.tmp");
+    std::fs::write(&tmp, &config_toml)
+        .and_then(|()| std::fs::rename(&tmp, run_dir.join("config.toml")))
+        .with_context(|| format!("cannot write {}/config.toml", run_dir.display()))?;
 
     let mut metrics = Metrics::open(run_dir)
         .with_context(|| format!("cannot open metrics in {}", run_dir.display()))?;

@@ -164,7 +164,9 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
         std::fs::read_to_string(dir.join("checkpoints/update-00000060/state.json")).expect("state");
     assert!(state.contains("\"resumes\": 1"), "{state}");
 
-    // A mismatched resume is refused.
+    // A mismatched resume is refused, and leaves the run's config.toml as it was (it used to
+    // be overwritten with the refused overrides, after which a plain --resume failed).
+    let config_before = std::fs::read(dir.join("config.toml")).expect("config.toml");
     let o = run(&[
         "--local",
         "--resume",
@@ -177,6 +179,21 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("layout"), "{}", text(&o));
+    let o = run(&[
+        "--local",
+        "--resume",
+        d,
+        "--set",
+        "policy.actor_hidden=[32]",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("network configuration"), "{}", text(&o));
+    assert_eq!(
+        std::fs::read(dir.join("config.toml")).expect("config.toml"),
+        config_before,
+        "a refused resume left config.toml untouched"
+    );
 
     // A corrupt checkpoint is refused with the file named.
     let policy = dir.join("checkpoints/update-00000060/policy.safetensors");
