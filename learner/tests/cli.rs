@@ -41,6 +41,17 @@ fn series(csv: &str, tag: &str) -> Vec<(u64, f64)> {
         .collect()
 }
 
+/// The policy of a run folder's latest checkpoint.
+fn latest_snapshot(run: &Path) -> roverfly_common::policy::PolicySnapshot {
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).expect("latest");
+    let path = run
+        .join("checkpoints")
+        .join(latest.trim())
+        .join("policy.safetensors");
+    roverfly_common::policy::PolicySnapshot::from_bytes(&std::fs::read(path).expect("policy"))
+        .expect("checkpoint parses")
+}
+
 /// Every TFRecord in an event file has a valid length and masked CRC-32C.
 fn check_event_file(path: &Path) -> usize {
     fn crc32c(data: &[u8]) -> u32 {
@@ -346,16 +357,7 @@ fn bf16_learner_trains_on_every_kernel_and_refuses_a_bad_one() {
             .map(|p| p.1)
             .sum();
         assert_eq!(skipped, 0.0, "{}: no skipped steps", kernel.name());
-        let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
-        let snap = roverfly_common::policy::PolicySnapshot::from_bytes(
-            &std::fs::read(
-                dir.join("checkpoints")
-                    .join(latest.trim())
-                    .join("policy.safetensors"),
-            )
-            .expect("checkpoint policy"),
-        )
-        .expect("checkpoint parses");
+        let snap = latest_snapshot(&dir);
         assert_eq!(snap.precision, roverfly_common::policy::Precision::Bf16);
         let toml = std::fs::read_to_string(dir.join("config.toml")).expect("config.toml");
         assert!(
@@ -396,16 +398,7 @@ fn bf16_learner_trains_on_every_kernel_and_refuses_a_bad_one() {
     if Kernel::best() != Kernel::Portable {
         assert!(text(&o).contains("continuing in f32"), "{}", text(&o));
     }
-    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
-    let snap = roverfly_common::policy::PolicySnapshot::from_bytes(
-        &std::fs::read(
-            dir.join("checkpoints")
-                .join(latest.trim())
-                .join("policy.safetensors"),
-        )
-        .expect("checkpoint policy"),
-    )
-    .expect("checkpoint parses");
+    let snap = latest_snapshot(&dir);
     assert_eq!(snap.precision, roverfly_common::policy::Precision::F32);
     let o = go("tpu", "bf16-bad");
     assert!(!o.status.success());

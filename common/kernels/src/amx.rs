@@ -168,25 +168,3 @@ pub(crate) unsafe fn gemm(
         asm!("tilerelease", options(nostack, nomem));
     }
 }
-
-#[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn cpu_has_amx() -> bool {
-    false
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm(
-    _m: usize,
-    _n: usize,
-    _k: usize,
-    _a: &[Bf16],
-    _lda: usize,
-    _b: &[Bf16],
-    _c: &mut [f32],
-    _ldc: usize,
-    _accumulate: bool,
-    _stripe: &mut dyn FnMut(&mut [f32], usize),
-) {
-    unreachable!("AMX is never available off x86-64")
-}

@@ -64,20 +64,3 @@ pub(crate) unsafe fn gemm(
         stripe(&mut c[start..end], i0);
     }
 }
-
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm(
-    _m: usize,
-    _n: usize,
-    _k: usize,
-    _a: &[Bf16],
-    _lda: usize,
-    _b: &[Bf16],
-    _c: &mut [f32],
-    _ldc: usize,
-    _accumulate: bool,
-    _stripe: &mut dyn FnMut(&mut [f32], usize),
-) {
-    unreachable!("AVX-512-BF16 is never available off x86-64")
-}

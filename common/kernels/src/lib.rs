@@ -22,7 +22,9 @@
 //!
 //! `m`, `n` and `k` must be multiples of [`BLOCK`] (32); callers pad with zeros.
 
+#[cfg(target_arch = "x86_64")]
 mod amx;
+#[cfg(target_arch = "x86_64")]
 mod avx512;
 pub mod bf16;
 pub mod vmath;
@@ -181,11 +183,14 @@ pub fn gemm_bf16(
     match kernel {
         // SAFETY: availability checked above; every view is in bounds (checked above) and
         // the kernels address only inside them.
+        #[cfg(target_arch = "x86_64")]
         Kernel::Amx => unsafe { amx::gemm(m, n, k, a, lda, b, c, ldc, accumulate, stripe) },
+        #[cfg(target_arch = "x86_64")]
         Kernel::Avx512Bf16 => unsafe {
             avx512::gemm(m, n, k, a, lda, b, c, ldc, accumulate, stripe)
         },
-        Kernel::Portable => portable_gemm(m, n, k, a, lda, b, c, ldc, accumulate, stripe),
+        // Off x86-64 only the portable kernel is ever available (checked above).
+        _ => portable_gemm(m, n, k, a, lda, b, c, ldc, accumulate, stripe),
     }
 }
 

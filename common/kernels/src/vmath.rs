@@ -43,27 +43,25 @@ pub fn silu_forward_stripe(
         "silu_forward_stripe: views out of bounds"
     );
     #[cfg(target_arch = "x86_64")]
-    if kernel.simd() && n.is_multiple_of(16) {
+    if kernel.simd() {
         // SAFETY: `simd` kernels imply AVX-512F/BW/BF16 (detected); bounds asserted above.
         unsafe { avx512::silu_forward_stripe(c, ldc, bias, dsilu, ldd, post, ldp, col) };
         return;
     }
+    let _ = kernel;
     for r in 0..STRIPE {
-        let (c, d) = (&c[r * ldc..r * ldc + n], &mut dsilu[r * ldd..r * ldd + n]);
-        let p = &mut post[r * ldp + col..r * ldp + col + n];
-        #[cfg(target_arch = "x86_64")]
-        if kernel.simd() {
-            // SAFETY: `simd` kernels imply AVX-512F/BW (detected).
-            unsafe { avx512::silu_forward_row(c, bias, d, p) };
-            continue;
-        }
         for j in 0..n {
-            let z = c[j] + bias[j];
-            let s = sigmoid(z);
-            d[j] = s * (1.0 + z * (1.0 - s));
-            p[j] = f32_to_bf16(z * s);
+            let (z, s) = silu_parts(c[r * ldc + j] + bias[j]);
+            dsilu[r * ldd + j] = s * (1.0 + z * (1.0 - s));
+            post[r * ldp + col + j] = f32_to_bf16(z * s);
         }
     }
+}
+
+/// `(z, σ(z))`.
+#[inline]
+fn silu_parts(z: f32) -> (f32, f32) {
+    (z, sigmoid(z))
 }
 
 /// The backward step of a layer on a stripe of [`STRIPE`] rows `r0..r0 + 32` of `rows`:
@@ -160,42 +158,8 @@ pub(crate) mod avx512 {
         unsafe { std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(v)) }
     }
 
-    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-    pub(super) unsafe fn silu_forward_row(
-        c: &[f32],
-        bias: &[f32],
-        d: &mut [f32],
-        post: &mut [Bf16],
-    ) {
-        let n = bias.len();
-        let one = _mm512_set1_ps(1.0);
-        let mut i = 0;
-        while i + 16 <= n {
-            // SAFETY: i + 16 <= n and every slice is n long.
-            unsafe {
-                let z = _mm512_add_ps(
-                    _mm512_loadu_ps(c.as_ptr().add(i)),
-                    _mm512_loadu_ps(bias.as_ptr().add(i)),
-                );
-                let s = sigmoid(z);
-                let ds = _mm512_mul_ps(s, _mm512_fmadd_ps(z, _mm512_sub_ps(one, s), one));
-                _mm512_storeu_ps(d.as_mut_ptr().add(i), ds);
-                _mm256_storeu_si256(
-                    post.as_mut_ptr().add(i).cast(),
-                    to_bf16(_mm512_mul_ps(z, s)),
-                );
-            }
-            i += 16;
-        }
-        for j in i..n {
-            let z = c[j] + bias[j];
-            let s = 1.0 / (1.0 + (-z).exp());
-            d[j] = s * (1.0 + z * (1.0 - s));
-            post[j] = f32_to_bf16(z * s);
-        }
-    }
-
-    /// [`super::silu_forward_stripe`] for `n % 16 == 0`.
+    /// [`super::silu_forward_stripe`]: 16 lanes at a time, then the last `n % 16` columns
+    /// one by one.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     pub(super) unsafe fn silu_forward_stripe(
@@ -210,11 +174,11 @@ pub(crate) mod avx512 {
     ) {
         let n = bias.len();
         let (cp, bp, dp, pp) = (c.as_ptr(), bias.as_ptr(), d.as_mut_ptr(), post.as_mut_ptr());
+        let tail = n - n % 16;
         for r in 0..32 {
-            let mut j = 0;
-            while j + 16 <= n {
-                // SAFETY: row r < 32, columns j..j+16 <= n: inside every view (the caller
-                // asserted the bounds of the 32-row stripe).
+            // SAFETY (both loops): row r < 32, columns below n: inside every view (the caller
+            // asserted the bounds of the 32-row stripe).
+            for j in (0..tail).step_by(16) {
                 unsafe {
                     silu_step(
                         cp.add(r * ldc + j),
@@ -223,7 +187,13 @@ pub(crate) mod avx512 {
                         pp.add(r * ldp + col + j),
                     )
                 };
-                j += 16;
+            }
+            for j in tail..n {
+                unsafe {
+                    let (z, s) = super::silu_parts(*cp.add(r * ldc + j) + *bp.add(j));
+                    *dp.add(r * ldd + j) = s * (1.0 + z * (1.0 - s));
+                    *pp.add(r * ldp + col + j) = f32_to_bf16(z * s);
+                }
             }
         }
     }

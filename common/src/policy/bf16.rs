@@ -63,7 +63,6 @@ pub struct Bf16Net {
     actor: Head,
     critic: Head,
     log_std: usize,
-    sizes: Vec<usize>,
 }
 
 /// One parameter version packed for the kernels.
@@ -198,28 +197,12 @@ impl Bf16Net {
             actor,
             critic,
             log_std: shapes.len() - 1,
-            sizes: shapes.iter().map(|(_, s)| s.iter().product()).collect(),
         }
     }
 
     /// The kernel that runs the products.
     pub fn kernel(&self) -> Kernel {
         self.kernel
-    }
-
-    /// Action dimension.
-    pub fn action_dim(&self) -> usize {
-        self.a
-    }
-
-    /// Element counts of the parameters, in parameter order.
-    pub fn sizes(&self) -> &[usize] {
-        &self.sizes
-    }
-
-    /// Index of `actor.log_std` in the parameter list.
-    pub fn log_std_index(&self) -> usize {
-        self.log_std
     }
 
     /// Packs the f32 parameters `p` (in parameter order); `backward` also packs what the
