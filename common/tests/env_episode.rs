@@ -235,6 +235,56 @@ fn randomised_parameters_stay_in_their_ranges() {
     assert!(spread > 0.15, "the mass is actually drawn: spread {spread}");
 }
 
+#[test]
+fn the_corner_emphasis_draws_that_share_of_heavy_long_payloads_and_nothing_else_moves() {
+    let mut cfg = EnvConfig::paper();
+    let draw = |cfg: &EnvConfig, seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..2000)
+            .map(|_| sample_episode(cfg, &EpisodeOverrides::default(), &mut rng))
+            .collect::<Vec<_>>()
+    };
+    let in_corner = |e: &roverfly_common::env::Episode| {
+        e.params.payload.mass >= 0.15 && e.params.payload.cable_length >= 0.75
+    };
+    // Off: 1/16 of the uniform (m_P, l) square is the corner.
+    let plain = draw(&cfg, 5);
+    let share = |eps: &[roverfly_common::env::Episode]| {
+        eps.iter().filter(|e| in_corner(e)).count() as f64 / eps.len() as f64
+    };
+    assert!(
+        (share(&plain) - 1.0 / 16.0).abs() < 0.02,
+        "{}",
+        share(&plain)
+    );
+    cfg.randomization.payload_corner_fraction = 0.4;
+    cfg.validate().expect("valid");
+    let emphasised = draw(&cfg, 5);
+    // 0.4 in the corner for sure, plus the corner's 1/16 of the other 0.6.
+    let want = 0.4 + 0.6 / 16.0;
+    assert!(
+        (share(&emphasised) - want).abs() < 0.03,
+        "{}",
+        share(&emphasised)
+    );
+    for e in &emphasised {
+        assert!(cfg
+            .randomization
+            .payload_mass
+            .contains(e.params.payload.mass));
+        assert!(cfg
+            .randomization
+            .cable_length
+            .contains(e.params.payload.cable_length));
+    }
+    // The first episode's draws before the payload are the same: the option only adds a
+    // draw after them.
+    assert_eq!(plain[0].params.quad.mass, emphasised[0].params.quad.mass);
+    assert_eq!(plain[0].delay, emphasised[0].delay);
+    cfg.randomization.payload_corner_fraction = 1.0;
+    assert!(draw(&cfg, 6).iter().all(in_corner));
+}
+
 /// Mean total rotor thrust while a calm episode hovers under the env's hover action for the
 /// given quadrotor mass scale.
 fn hover_thrust(mass_scale: f64, payload: f64) -> f64 {
@@ -450,7 +500,11 @@ fn overrides_pin_payload_and_trajectory() {
 
 #[test]
 fn bad_configurations_are_refused_with_the_field_and_range() {
-    let cases: [(&str, &str); 9] = [
+    let cases: [(&str, &str); 10] = [
+        (
+            "[randomization]\npayload_corner_fraction = 1.5\n",
+            "randomization.payload_corner_fraction",
+        ),
         (
             "[randomization]\npayload_mass = [0.3, 0.2]\n",
             "randomization.payload_mass",

@@ -8,6 +8,8 @@
 //! - [`runner`]: batched, multi-threaded episodes with the traces the metrics need.
 //! - [`metrics`]: RMSE, settling time, steady-state error, natural period.
 //! - [`protocol`]: the suites (tracking, impulses, hover, the (m_P, l) grid).
+//! - [`recover`]: whether any controller could have saved each failed episode (a privileged
+//!   search with the true simulator).
 //! - [`report`]: the outputs (plots drawn with `roverfly_common::plot`).
 //! - [`follow`]: evaluating a live run's versions as they are published.
 
@@ -17,5 +19,6 @@ pub mod metrics;
 pub mod onnx;
 pub mod policy;
 pub mod protocol;
+pub mod recover;
 pub mod report;
 pub mod runner;

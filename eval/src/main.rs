@@ -198,6 +198,30 @@ enum Cmd {
         #[command(flatten)]
         protocol: ProtocolArgs,
     },
+    /// Search every failed episode of `run`'s protocol for a correction that saves it (the
+    /// true simulator, the episode's own draws): which starts any controller could have
+    /// recovered, which it could not, and the figures with and without the latter.
+    Recover {
+        /// Run folder, checkpoint folder, policy.safetensors, or an .onnx file.
+        source: PathBuf,
+        /// Take the run's `checkpoints/best/` instead of its latest checkpoint.
+        #[arg(long)]
+        best: bool,
+        /// Output folder (default: `<run>/eval/<name>/recover` for runs).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Candidates per search iteration.
+        #[arg(long, default_value_t = 64)]
+        population: usize,
+        /// Search iterations at most.
+        #[arg(long, default_value_t = 40)]
+        iterations: usize,
+        /// The correction window ends this long after the policy's failure, s.
+        #[arg(long, default_value_t = 1.0)]
+        margin_seconds: f64,
+        #[command(flatten)]
+        protocol: ProtocolArgs,
+    },
     /// Export a policy's deterministic action to ONNX (observation in, action and value out,
     /// the normaliser folded in as the first operation), and check the written file against
     /// the Rust forward pass.
@@ -343,6 +367,43 @@ fn run(cli: Cli) -> Result<()> {
             let out = out.unwrap_or_else(|| default_out(&source, best));
             let md = report::write_evaluation(&out, &policy.provenance, &ev, &command_line())?;
             print_summary(&ev);
+            println!("report: {}", md.display());
+        }
+        Cmd::Recover {
+            source,
+            best,
+            out,
+            population,
+            iterations,
+            margin_seconds,
+            protocol,
+        } => {
+            let p = protocol.protocol(&["tracking", "impulses", "hover", "grid"], 16)?;
+            let policy = protocol.apply_env(policy::from_path(&source, best)?)?;
+            let oracle = roverfly_eval::recover::OracleConfig {
+                population,
+                elites: (population / 8).max(1),
+                iterations,
+                margin_seconds,
+                threads: p.threads,
+                ..Default::default()
+            };
+            let b = bar(0, protocol.quiet);
+            let (ev, recs) =
+                roverfly_eval::recover::recover_failures(&policy, &p, &oracle, &|d, n| {
+                    b.set_length(n as u64);
+                    b.set_position(d as u64);
+                })?;
+            b.finish_and_clear();
+            let out = out.unwrap_or_else(|| default_out(&source, best).join("recover"));
+            let md =
+                roverfly_eval::recover::write_report(&out, &ev, &recs, &oracle, &command_line())?;
+            let saved = recs.iter().filter(|r| r.recovered).count();
+            println!(
+                "{} failures: {saved} recovered by the search, {} not",
+                recs.len(),
+                recs.len() - saved
+            );
             println!("report: {}", md.display());
         }
         Cmd::Ablation {

@@ -312,13 +312,14 @@ fn grid_cell(mass: f64, length: f64) -> usize {
     ((g & 0x3FF) << 10) | (mm & 0x3FF)
 }
 
-struct Batch {
-    suite: String,
-    mass: f64,
-    length: f64,
-    hover: bool,
-    first: u64,
-    specs: Vec<EpisodeSpec>,
+/// One suite's episodes.
+pub(crate) struct Batch {
+    pub(crate) suite: String,
+    pub(crate) mass: f64,
+    pub(crate) length: f64,
+    pub(crate) hover: bool,
+    pub(crate) first: u64,
+    pub(crate) specs: Vec<EpisodeSpec>,
 }
 
 fn end_name(e: &EpisodeEnd) -> String {
@@ -413,6 +414,8 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
 fn variants(base: &EnvConfig, p: &ProtocolConfig) -> Result<(EnvConfig, EnvConfig, EnvConfig)> {
     let dt = base.policy_dt();
     let mut tracking = base.clone();
+    // The protocol flies the paper's distribution, whatever emphasis the policy trained with.
+    tracking.randomization.payload_corner_fraction = 0.0;
     tracking.task.kind = TaskKind::Tracking;
     tracking.disturbances.enabled = false;
     if let Some(s) = p.tracking_seconds {
@@ -420,7 +423,7 @@ fn variants(base: &EnvConfig, p: &ProtocolConfig) -> Result<(EnvConfig, EnvConfi
     }
     let mut impulses = tracking.clone();
     impulses.disturbances.enabled = true;
-    let mut hover = base.clone();
+    let mut hover = tracking.clone();
     hover.task.kind = TaskKind::Hover;
     hover.disturbances.enabled = false;
     hover.episode_steps = (p.hover_seconds / dt).round() as u32;
@@ -432,22 +435,10 @@ fn variants(base: &EnvConfig, p: &ProtocolConfig) -> Result<(EnvConfig, EnvConfi
     Ok((tracking, impulses, hover))
 }
 
-/// Runs the protocol for `policy`; `progress` gets the episodes finished.
-pub fn evaluate(
-    policy: &LoadedPolicy,
-    p: &ProtocolConfig,
-    progress: &(dyn Fn(usize) + Sync),
-    stop: &AtomicBool,
-) -> Result<Evaluation> {
-    p.validate()?;
-    ensure!(
-        !policy.provenance.training_seeds.contains(&p.seed),
-        "evaluation seed {} is one the policy trained or was selected with ({:?}); pick another \
-         with --seed",
-        p.seed,
-        policy.provenance.training_seeds
-    );
-    let (tracking, impulses, hover) = variants(&policy.env, p)?;
+/// The protocol's suites for a policy trained in `base`: each suite's episodes, in a fixed
+/// order and on fixed streams.
+pub(crate) fn plan(base: &EnvConfig, p: &ProtocolConfig) -> Result<Vec<Batch>> {
+    let (tracking, impulses, hover) = variants(base, p)?;
     let (tracking, impulses, hover) = (Arc::new(tracking), Arc::new(impulses), Arc::new(hover));
     let mut batches: Vec<Batch> = Vec::new();
     let mut add = |suite: String,
@@ -539,6 +530,25 @@ pub fn evaluate(
             }
         }
     }
+    Ok(batches)
+}
+
+/// Runs the protocol for `policy`; `progress` gets the episodes finished.
+pub fn evaluate(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    progress: &(dyn Fn(usize) + Sync),
+    stop: &AtomicBool,
+) -> Result<Evaluation> {
+    p.validate()?;
+    ensure!(
+        !policy.provenance.training_seeds.contains(&p.seed),
+        "evaluation seed {} is one the policy trained or was selected with ({:?}); pick another \
+         with --seed",
+        p.seed,
+        policy.provenance.training_seeds
+    );
+    let batches = plan(&policy.env, p)?;
     // One run over every episode keeps all threads busy until the end.
     let specs: Vec<EpisodeSpec> = batches
         .iter()

@@ -569,6 +569,11 @@ pub struct RandomizationConfig {
     pub payload_mass: Range,
     /// Cable length, m (0: no payload).
     pub cable_length: Range,
+    /// Fraction of episodes whose payload mass and cable length are both drawn from the upper
+    /// quarter of their ranges instead (the heavy, long-cable corner, where the initial swing is
+    /// hardest to catch): a training emphasis, set to 0 by every evaluation. At 0 (the default)
+    /// no extra number is drawn, so every episode is the same as without the option.
+    pub payload_corner_fraction: f64,
     /// Re-draw the near-ground push direction from the upper hemisphere every policy step
     /// (the push itself is `sim.aero.ground_effect`).
     pub ground_push_direction: bool,
@@ -589,6 +594,7 @@ impl Default for RandomizationConfig {
             delay: Range::new(0.010, 0.030),
             payload_mass: Range::new(0.0, 0.2),
             cable_length: Range::new(0.0, 1.0),
+            payload_corner_fraction: 0.0,
             ground_push_direction: true,
         }
     }
@@ -611,6 +617,7 @@ impl RandomizationConfig {
             delay: Range::fixed(sim.actuation.delay),
             payload_mass: Range::fixed(sim.payload.mass),
             cable_length: Range::fixed(sim.payload.cable_length),
+            payload_corner_fraction: 0.0,
             ground_push_direction: false,
         }
     }
@@ -999,6 +1006,13 @@ impl EnvConfig {
             .check("randomization.payload_mass", 0.0, 10.0)?;
         d.cable_length
             .check("randomization.cable_length", 0.0, 10.0)?;
+        if !(0.0..=1.0).contains(&d.payload_corner_fraction) {
+            return Err(ConfigError::invalid(
+                "randomization.payload_corner_fraction",
+                d.payload_corner_fraction,
+                "a fraction in [0, 1]",
+            ));
+        }
         if d.mujoco_parity {
             // The nominal masses are the compiled, fixed inertial masses under parity.
             if self.sim.payload.mass.is_nan() || self.sim.payload.mass <= 0.0 {

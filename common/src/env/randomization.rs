@@ -111,8 +111,15 @@ pub fn sample_episode<R: Rng + ?Sized>(
         } else {
             0.0
         };
-    let mass = d.payload_mass.at(rng.random());
-    let length = d.cable_length.at(rng.random());
+    let mut u_mass: f64 = rng.random();
+    let mut u_length: f64 = rng.random();
+    // The corner emphasis draws one more number only when it is on.
+    if d.payload_corner_fraction > 0.0 && rng.random::<f64>() < d.payload_corner_fraction {
+        u_mass = 0.75 + 0.25 * u_mass;
+        u_length = 0.75 + 0.25 * u_length;
+    }
+    let mass = d.payload_mass.at(u_mass);
+    let length = d.cable_length.at(u_length);
     p.payload.mass = overrides.payload_mass.unwrap_or(mass);
     p.payload.cable_length = overrides.cable_length.unwrap_or(length);
     if parity {

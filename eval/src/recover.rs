@@ -1,0 +1,743 @@
+//! Could any controller have saved a failed episode? For every episode the policy loses, a
+//! privileged search with the true simulator (the episode's own draws, its exact state, no
+//! sensor noise in the decision) looks for a correction that keeps it alive, and the start is
+//! described by the quantities that decide it (initial payload error, cable tilt, the time
+//! before the first action acts).
+//!
+//! The search is the cross-entropy method over an additive, piecewise-constant correction δ
+//! of the policy's own closed-loop action, `a_t = clip(π(o_t) + δ_⌊t/K⌋, −1, 1)`, over a window
+//! from the start to a margin past the policy's failure; after the window the policy flies
+//! alone. δ is not bounded (the clip is the action's own), so over the window the searched
+//! family contains every open-loop action sequence at the knot resolution, and δ = 0 is the
+//! policy itself. A candidate is scored on the window plus a settling span; the best one is then
+//! flown to the episode's end. "Recovered" means that the corrected episode completes: a
+//! controller that saves it exists (this one). "Not recovered" is evidence, not proof, that none
+//! does: the search is finite.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, ensure, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats};
+use serde::Serialize;
+
+use crate::policy::{EvalPolicy, LoadedPolicy};
+use crate::protocol::{self, Evaluation, ProtocolConfig};
+use crate::runner::EpisodeSpec;
+
+/// The search's settings.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OracleConfig {
+    /// The correction window ends this long after the policy's failure, s.
+    pub margin_seconds: f64,
+    /// Candidates are scored this long past the window (the policy alone), s.
+    pub settle_seconds: f64,
+    /// Length of one correction knot, s.
+    pub knot_seconds: f64,
+    /// Candidates per iteration.
+    pub population: usize,
+    /// Best candidates the next distribution is fitted to.
+    pub elites: usize,
+    /// Iterations at most (the search stops early once a candidate's corrected episode
+    /// completes).
+    pub iterations: usize,
+    /// Initial standard deviation of each knot's correction (action units; the action spans
+    /// [−1, 1]).
+    pub sigma: f64,
+    /// Seed of the search's own draws.
+    pub seed: u64,
+    /// Worker threads (failures are searched in parallel).
+    pub threads: usize,
+}
+
+impl Default for OracleConfig {
+    fn default() -> Self {
+        Self {
+            margin_seconds: 1.0,
+            settle_seconds: 2.0,
+            knot_seconds: 0.05,
+            population: 64,
+            elites: 8,
+            iterations: 40,
+            sigma: 0.5,
+            seed: 1,
+            threads: std::thread::available_parallelism().map_or(1, usize::from),
+        }
+    }
+}
+
+impl OracleConfig {
+    /// Refuses settings the search cannot run with.
+    pub fn validate(&self) -> Result<()> {
+        for (name, v) in [
+            ("margin_seconds", self.margin_seconds),
+            ("settle_seconds", self.settle_seconds),
+        ] {
+            ensure!(
+                v.is_finite() && v >= 0.0,
+                "oracle {name} {v}: 0 or more seconds"
+            );
+        }
+        ensure!(
+            self.knot_seconds.is_finite() && self.knot_seconds > 0.0,
+            "oracle knot_seconds {}: a positive number of seconds",
+            self.knot_seconds
+        );
+        ensure!(
+            self.elites >= 1 && self.population > self.elites,
+            "oracle population {} and elites {}: at least one elite, fewer than the population",
+            self.population,
+            self.elites
+        );
+        ensure!(self.iterations >= 1, "oracle iterations: at least 1");
+        ensure!(
+            self.sigma.is_finite() && self.sigma > 0.0,
+            "oracle sigma {}: positive",
+            self.sigma
+        );
+        ensure!(self.threads >= 1, "oracle threads: at least 1");
+        Ok(())
+    }
+}
+
+/// The quantities of a start that decide whether it can be saved.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StartFacts {
+    /// ‖x_P − x_P^d‖ at the start, m.
+    pub payload_error: f64,
+    /// ‖v_P − v_P^d‖ at the start, m/s.
+    pub payload_speed_error: f64,
+    /// Angle of the cable from the vertical, degrees (0 without a free payload).
+    pub cable_tilt_deg: f64,
+    /// Horizontal distance of the quadrotor from above the payload, m.
+    pub quad_horizontal_offset: f64,
+    /// The episode's action delay: nothing the controller does acts before it, s.
+    pub action_delay: f64,
+}
+
+/// One failed episode, and what the search found.
+#[derive(Debug, Clone, Serialize)]
+pub struct Recovery {
+    /// Suite.
+    pub suite: String,
+    /// Seed.
+    pub seed: u64,
+    /// Stream.
+    pub stream: u64,
+    /// m_P, kg.
+    pub mass: f64,
+    /// l, m.
+    pub length: f64,
+    /// How the policy's episode ended.
+    pub end: String,
+    /// When, s.
+    pub end_time: f64,
+    /// The start.
+    pub start: StartFacts,
+    /// The corrected episode completed.
+    pub recovered: bool,
+    /// How the best corrected episode ended.
+    pub corrected_end: String,
+    /// When, s (the episode's length if it completed).
+    pub corrected_end_time: f64,
+    /// Its total payload RMSE, m.
+    pub corrected_rmse: f64,
+    /// Largest ratio of a termination quantity (payload position or velocity error) to its
+    /// bound over the correction window of the best candidate (below 1: inside the bounds).
+    pub corrected_window_margin: f64,
+    /// Largest |δ| of the best candidate, action units.
+    pub correction_max: f64,
+    /// Search iterations run.
+    pub iterations: usize,
+}
+
+/// Every failure of `policy` under the protocol `p`, with the searched recovery; in the
+/// protocol's episode order.
+pub fn recover_failures(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(Evaluation, Vec<Recovery>)> {
+    oracle.validate()?;
+    let ev = protocol::evaluate(
+        policy,
+        p,
+        &|_| {},
+        &std::sync::atomic::AtomicBool::new(false),
+    )?;
+    let batches = protocol::plan(&policy.env, p)?;
+    let mut failed: Vec<(String, EpisodeSpec, u32)> = Vec::new();
+    for b in &batches {
+        for s in &b.specs {
+            let row = ev
+                .episodes
+                .iter()
+                .find(|r| r.suite == b.suite && r.stream == s.stream)
+                .with_context(|| format!("no result for {} stream {}", b.suite, s.stream))?;
+            if row.end != "truncated" {
+                failed.push((b.suite.clone(), s.clone(), row.steps));
+            }
+        }
+    }
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let threads = oracle.threads.clamp(1, failed.len().max(1));
+    let mut out: Vec<Option<Recovery>> = vec![None; failed.len()];
+    let results: Vec<Result<Vec<(usize, Recovery)>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| -> Result<Vec<(usize, Recovery)>> {
+                    let mut pol = (policy.factory)()?;
+                    let mut mine = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some((suite, spec, steps)) = failed.get(i) else {
+                            return Ok(mine);
+                        };
+                        let r = search(pol.as_mut(), suite, spec, *steps, oracle)
+                            .with_context(|| format!("{suite} stream {}", spec.stream))?;
+                        mine.push((i, r));
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1, failed.len());
+                    }
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an oracle thread panicked")))
+            })
+            .collect()
+    });
+    for r in results {
+        for (i, rec) in r? {
+            out[i] = Some(rec);
+        }
+    }
+    let recoveries = out
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| r.with_context(|| format!("failure {i} was not searched")))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((ev, recoveries))
+}
+
+/// What a flown candidate did.
+#[derive(Debug, Clone)]
+struct Flight {
+    /// Steps flown before the end or the scoring horizon.
+    steps: usize,
+    /// The episode's summary if it ended within the horizon.
+    finished: Option<EpisodeStats>,
+    /// Mean ‖x_P − x_P^d‖ over the steps flown, m.
+    mean_error: f64,
+    /// Largest bound ratio within the correction window.
+    window_margin: f64,
+    /// Payload position and velocity error at the last step, m and m/s.
+    last_errors: (f64, f64),
+}
+
+impl Flight {
+    fn failed(&self) -> bool {
+        matches!(
+            self.finished.as_ref().map(|f| f.end),
+            Some(EpisodeEnd::Terminated(_))
+        )
+    }
+
+    /// Lower is better; every surviving candidate beats every failing one, and a later failure
+    /// beats an earlier one.
+    fn cost(&self, horizon: usize) -> f64 {
+        let fail = if self.failed() {
+            1000.0 + 10.0 * (horizon - self.steps.min(horizon)) as f64 / horizon.max(1) as f64
+        } else {
+            0.0
+        };
+        fail + self.mean_error
+            + 0.5 * self.window_margin
+            + self.last_errors.0
+            + 0.2 * self.last_errors.1
+    }
+}
+
+fn new_env(spec: &EpisodeSpec, obs: &mut Vec<f32>) -> Result<Env> {
+    let mut env = Env::new(Arc::clone(&spec.env), spec.seed, spec.stream)
+        .context("invalid evaluation environment")?;
+    obs.clear();
+    obs.resize(env.obs_dim(), 0.0);
+    env.reset_with(&spec.overrides, obs)?;
+    Ok(env)
+}
+
+fn start_facts(env: &Env) -> StartFacts {
+    let s = env.sim().state();
+    let r = env.current_reference();
+    let ep = env.episode();
+    let (tilt, offset) = if ep.cable_length > 0.0 {
+        let d = s.pos_world - s.payload_pos_world;
+        let horizontal = d.x.hypot(d.y);
+        (horizontal.atan2(d.z).to_degrees(), horizontal)
+    } else {
+        (0.0, 0.0)
+    };
+    StartFacts {
+        payload_error: (s.payload_pos_world - r.x_p).norm(),
+        payload_speed_error: (s.payload_vel_world - r.v_p).norm(),
+        cable_tilt_deg: tilt,
+        quad_horizontal_offset: offset,
+        action_delay: ep.delay,
+    }
+}
+
+/// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
+/// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
+/// `k·knot_steps ..`), for at most `horizon` steps.
+fn fly(
+    policy: &mut dyn EvalPolicy,
+    spec: &EpisodeSpec,
+    corrections: &[Vec<f32>],
+    knot_steps: usize,
+    window: usize,
+    horizon: usize,
+) -> Result<Vec<Flight>> {
+    let tm = spec.env.termination.clone();
+    let mut envs = Vec::with_capacity(corrections.len());
+    let mut obs_of = Vec::with_capacity(corrections.len());
+    for _ in corrections {
+        let mut o = Vec::new();
+        envs.push(new_env(spec, &mut o)?);
+        obs_of.push(o);
+    }
+    let act_dim = envs.first().map_or(0, Env::action_dim);
+    let mut flights: Vec<Flight> = vec![
+        Flight {
+            steps: 0,
+            finished: None,
+            mean_error: 0.0,
+            window_margin: 0.0,
+            last_errors: (0.0, 0.0),
+        };
+        corrections.len()
+    ];
+    let mut active: Vec<usize> = (0..corrections.len()).collect();
+    let mut obs = Vec::new();
+    let mut actions = Vec::new();
+    let mut a = vec![0.0f32; act_dim];
+    for t in 0..horizon {
+        if active.is_empty() {
+            break;
+        }
+        obs.clear();
+        for &i in &active {
+            obs.extend_from_slice(&obs_of[i]);
+        }
+        policy.act(&obs, active.len(), &mut actions)?;
+        ensure!(
+            actions.len() == active.len() * act_dim,
+            "the policy returned {} values for {} actions of {act_dim}",
+            actions.len(),
+            active.len()
+        );
+        let knot = t / knot_steps;
+        for (k, &i) in active.iter().enumerate() {
+            a.copy_from_slice(&actions[k * act_dim..(k + 1) * act_dim]);
+            if t < window {
+                let d = &corrections[i][knot * act_dim..(knot + 1) * act_dim];
+                for (x, dx) in a.iter_mut().zip(d) {
+                    *x = (*x + dx).clamp(-1.0, 1.0);
+                }
+            }
+            let mut o = std::mem::take(&mut obs_of[i]);
+            let step = envs[i].step(&a, &mut o)?;
+            obs_of[i] = o;
+            let env = &envs[i];
+            let s = env.sim().state();
+            let r = env.current_reference();
+            let ep = (s.payload_pos_world - r.x_p).norm();
+            let ev = (s.payload_vel_world - r.v_p).norm();
+            let f = &mut flights[i];
+            f.steps = t + 1;
+            f.mean_error += ep;
+            f.last_errors = (ep, ev);
+            if t < window {
+                f.window_margin = f
+                    .window_margin
+                    .max(ep / tm.max_payload_position_error)
+                    .max(ev / tm.max_payload_velocity_error);
+            }
+            f.finished = step.finished;
+        }
+        active.retain(|&i| flights[i].finished.is_none());
+    }
+    for f in &mut flights {
+        f.mean_error /= f.steps.max(1) as f64;
+    }
+    Ok(flights)
+}
+
+fn end_name(e: EpisodeEnd) -> String {
+    match e {
+        EpisodeEnd::Truncated => "truncated".to_owned(),
+        EpisodeEnd::Terminated(c) => c.name().to_owned(),
+    }
+}
+
+/// Standard normal draw (Box–Muller; the search's own generator).
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+fn search(
+    policy: &mut dyn EvalPolicy,
+    suite: &str,
+    spec: &EpisodeSpec,
+    evaluated_steps: u32,
+    cfg: &OracleConfig,
+) -> Result<Recovery> {
+    let mut obs = Vec::new();
+    let env = new_env(spec, &mut obs)?;
+    let start = start_facts(&env);
+    let act_dim = env.action_dim();
+    let dt = spec.env.policy_dt();
+    let episode_steps = spec.env.episode_steps as usize;
+    let steps_of = |s: f64| (s / dt).round() as usize;
+    let knot_steps = steps_of(cfg.knot_seconds).max(1);
+
+    // The policy alone: where and how it fails.
+    let plain = fly(policy, spec, &[Vec::new()], knot_steps, 0, episode_steps)?;
+    let plain = plain.first().context("no flight")?;
+    let Some(stats) = plain.finished.clone() else {
+        bail!("the episode did not finish");
+    };
+    let EpisodeEnd::Terminated(_) = stats.end else {
+        bail!("the policy completes this episode; nothing to recover");
+    };
+    ensure!(
+        stats.length == evaluated_steps,
+        "flown alone, the policy fails after {} steps, but after {evaluated_steps} in the \
+         batched evaluation: its action depends on the batch",
+        stats.length
+    );
+    let fail_step = stats.length as usize;
+    let window = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
+    let horizon = (window + steps_of(cfg.settle_seconds)).min(episode_steps);
+    let knots = window.div_ceil(knot_steps);
+    let dim = knots * act_dim;
+
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ spec.stream.rotate_left(17));
+    let mut mean = vec![0.0f64; dim];
+    let mut sigma = vec![cfg.sigma; dim];
+    let mut best: Option<(f64, Vec<f32>, Flight)> = None;
+    let mut iterations = 0;
+    let mut full: Option<Flight> = None;
+    for it in 0..cfg.iterations {
+        iterations = it + 1;
+        let mut cands: Vec<Vec<f32>> = Vec::with_capacity(cfg.population);
+        // The current mean itself (δ = 0 first: the policy) and the best so far.
+        cands.push(mean.iter().map(|&m| m as f32).collect());
+        if let Some((_, b, _)) = &best {
+            cands.push(b.clone());
+        }
+        while cands.len() < cfg.population {
+            cands.push(
+                mean.iter()
+                    .zip(&sigma)
+                    .map(|(&m, &s)| (m + s * normal(&mut rng)) as f32)
+                    .collect(),
+            );
+        }
+        let flights = fly(policy, spec, &cands, knot_steps, window, horizon)?;
+        let mut scored: Vec<(f64, usize)> = flights
+            .iter()
+            .enumerate()
+            .map(|(i, f)| (f.cost(horizon), i))
+            .collect();
+        scored.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let (c0, i0) = scored[0];
+        if best.as_ref().is_none_or(|(c, _, _)| c0 < *c) {
+            best = Some((c0, cands[i0].clone(), flights[i0].clone()));
+        }
+        // Fit the next distribution to the elites.
+        let elites: Vec<&Vec<f32>> = scored[..cfg.elites]
+            .iter()
+            .map(|&(_, i)| &cands[i])
+            .collect();
+        for j in 0..dim {
+            let m = elites.iter().map(|e| f64::from(e[j])).sum::<f64>() / elites.len() as f64;
+            let v = elites
+                .iter()
+                .map(|e| (f64::from(e[j]) - m).powi(2))
+                .sum::<f64>()
+                / elites.len() as f64;
+            mean[j] = m;
+            sigma[j] = v.sqrt().max(0.02);
+        }
+        // A survivor of the scoring horizon: fly it to the episode's end.
+        if let Some((_, b, f)) = &best {
+            if !f.failed() {
+                let whole = fly(
+                    policy,
+                    spec,
+                    std::slice::from_ref(b),
+                    knot_steps,
+                    window,
+                    episode_steps,
+                )?;
+                let whole = whole.into_iter().next().context("no flight")?;
+                let completed = !whole.failed();
+                full = Some(whole);
+                if completed {
+                    break;
+                }
+            }
+        }
+    }
+    let (_, correction, window_flight) = best.context("no candidate was flown")?;
+    let whole = match full {
+        Some(f) => f,
+        None => fly(
+            policy,
+            spec,
+            std::slice::from_ref(&correction),
+            knot_steps,
+            window,
+            episode_steps,
+        )?
+        .into_iter()
+        .next()
+        .context("no flight")?,
+    };
+    let corrected = whole
+        .finished
+        .clone()
+        .context("the corrected episode did not finish")?;
+    Ok(Recovery {
+        suite: suite.to_owned(),
+        seed: spec.seed,
+        stream: spec.stream,
+        mass: stats.payload_mass,
+        length: stats.cable_length,
+        end: end_name(stats.end),
+        end_time: stats.length as f64 * dt,
+        start,
+        recovered: matches!(corrected.end, EpisodeEnd::Truncated),
+        corrected_end: end_name(corrected.end),
+        corrected_end_time: corrected.length as f64 * dt,
+        corrected_rmse: corrected.payload_rmse,
+        corrected_window_margin: window_flight.window_margin,
+        correction_max: correction
+            .iter()
+            .fold(0.0f64, |m, &x| m.max(f64::from(x).abs())),
+        iterations,
+    })
+}
+
+/// One suite's figures with every episode, and without the starts the search could not save.
+#[derive(Debug, Clone, Serialize)]
+pub struct SuiteSplit {
+    /// Suite.
+    pub suite: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Failures of the policy.
+    pub failures: usize,
+    /// Failures the search saved.
+    pub recovered: usize,
+    /// Mean total RMSE over all episodes, m.
+    pub rmse: f64,
+    /// Episodes left when the unsaved starts are set aside.
+    pub episodes_saveable: usize,
+    /// Policy failures among them (= failures − unsaved).
+    pub failures_saveable: usize,
+    /// Mean total RMSE over them, m.
+    pub rmse_saveable: f64,
+}
+
+/// Per suite (in the evaluation's order), the figures with and without the unsaved starts.
+pub fn split_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<SuiteSplit> {
+    let mut suites: Vec<String> = Vec::new();
+    for r in &ev.episodes {
+        if !suites.contains(&r.suite) {
+            suites.push(r.suite.clone());
+        }
+    }
+    suites
+        .into_iter()
+        .map(|suite| {
+            let rows: Vec<_> = ev.episodes.iter().filter(|r| r.suite == suite).collect();
+            let recs: Vec<_> = recoveries.iter().filter(|r| r.suite == suite).collect();
+            let unsaved = |stream: u64| recs.iter().any(|r| r.stream == stream && !r.recovered);
+            let kept: Vec<_> = rows.iter().filter(|r| !unsaved(r.stream)).collect();
+            let mean = |v: &[f64]| {
+                if v.is_empty() {
+                    f64::NAN
+                } else {
+                    v.iter().sum::<f64>() / v.len() as f64
+                }
+            };
+            SuiteSplit {
+                episodes: rows.len(),
+                failures: rows.iter().filter(|r| r.end != "truncated").count(),
+                recovered: recs.iter().filter(|r| r.recovered).count(),
+                rmse: mean(&rows.iter().map(|r| r.rmse).collect::<Vec<_>>()),
+                episodes_saveable: kept.len(),
+                failures_saveable: kept.iter().filter(|r| r.end != "truncated").count(),
+                rmse_saveable: mean(&kept.iter().map(|r| r.rmse).collect::<Vec<_>>()),
+                suite,
+            }
+        })
+        .collect()
+}
+
+/// Writes `recoveries.csv`, `recoveries.json` and `recoveries.md` into `dir`; returns the
+/// Markdown file's path.
+pub fn write_report(
+    dir: &std::path::Path,
+    ev: &Evaluation,
+    recoveries: &[Recovery],
+    oracle: &OracleConfig,
+    command: &str,
+) -> Result<std::path::PathBuf> {
+    use std::fmt::Write as _;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut csv = String::from(
+        "suite,seed,stream,mass,length,end,end_time,payload_error,payload_speed_error,\
+         cable_tilt_deg,quad_horizontal_offset,action_delay,recovered,corrected_end,\
+         corrected_end_time,corrected_rmse,corrected_window_margin,correction_max,iterations\n",
+    );
+    for r in recoveries {
+        let s = &r.start;
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            r.suite,
+            r.seed,
+            r.stream,
+            r.mass,
+            r.length,
+            r.end,
+            r.end_time,
+            s.payload_error,
+            s.payload_speed_error,
+            s.cable_tilt_deg,
+            s.quad_horizontal_offset,
+            s.action_delay,
+            r.recovered,
+            r.corrected_end,
+            r.corrected_end_time,
+            r.corrected_rmse,
+            r.corrected_window_margin,
+            r.correction_max,
+            r.iterations
+        );
+    }
+    let write = |name: &str, bytes: &[u8]| -> Result<()> {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
+    };
+    write("recoveries.csv", csv.as_bytes())?;
+    let splits = split_by_suite(ev, recoveries);
+    let json = serde_json::json!({
+        "oracle": oracle,
+        "protocol": ev.protocol,
+        "recoveries": recoveries,
+        "suites": splits,
+    });
+    write(
+        "recoveries.json",
+        serde_json::to_string_pretty(&json)
+            .context("cannot encode the recoveries")?
+            .as_bytes(),
+    )?;
+
+    let mut md = String::new();
+    let saved = recoveries.iter().filter(|r| r.recovered).count();
+    let _ = writeln!(
+        md,
+        "# Failed episodes: could any controller have saved them?\n"
+    );
+    let _ = writeln!(md, "Command: `{command}`\n");
+    let _ = writeln!(
+        md,
+        "Every episode the policy loses is searched with the true simulator (the episode's own \
+         draws and state): the cross-entropy method over an additive correction of the policy's \
+         action, piecewise constant over {:.0} ms knots, from the start to {:.1} s past the \
+         failure, scored over a further {:.1} s with the policy alone; {} candidates × up to {} \
+         iterations, stopping once a corrected episode completes. *Recovered*: the corrected \
+         episode completes, so a controller that saves the start exists. *Not recovered*: the \
+         search found none (evidence, not proof).\n",
+        oracle.knot_seconds * 1000.0,
+        oracle.margin_seconds,
+        oracle.settle_seconds,
+        oracle.population,
+        oracle.iterations
+    );
+    let _ = writeln!(
+        md,
+        "{} failures, {saved} recovered, {} not.\n",
+        recoveries.len(),
+        recoveries.len() - saved
+    );
+    let _ = writeln!(
+        md,
+        "| suite | episodes | failures | recovered | RMSE all [cm] | without unsaved starts: episodes | failures | RMSE [cm] |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
+    for s in &splits {
+        if s.failures == 0 {
+            continue;
+        }
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {:.2} | {} | {} | {:.2} |",
+            s.suite,
+            s.episodes,
+            s.failures,
+            s.recovered,
+            100.0 * s.rmse,
+            s.episodes_saveable,
+            s.failures_saveable,
+            100.0 * s.rmse_saveable
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\n| suite | stream | m_P | l | end | t [s] | e₀ [cm] | ‖v_P − v_P^d‖₀ [m/s] | cable tilt [°] | quad offset [cm] | delay [ms] | recovered | corrected end | t [s] | window margin | max δ |"
+    );
+    let _ = writeln!(
+        md,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for r in recoveries {
+        let s = &r.start;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.2} | {:.1} | {:.1} | {:.0} | {} | {} | {:.2} | {:.2} | {:.2} |",
+            r.suite,
+            r.stream,
+            r.mass,
+            r.length,
+            r.end,
+            r.end_time,
+            100.0 * s.payload_error,
+            s.payload_speed_error,
+            s.cable_tilt_deg,
+            100.0 * s.quad_horizontal_offset,
+            1000.0 * s.action_delay,
+            if r.recovered { "yes" } else { "**no**" },
+            r.corrected_end,
+            r.corrected_end_time,
+            r.corrected_window_margin,
+            r.correction_max
+        );
+    }
+    let path = dir.join("recoveries.md");
+    write("recoveries.md", md.as_bytes())?;
+    Ok(path)
+}

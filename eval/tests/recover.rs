@@ -1,0 +1,131 @@
+//! The failure search (`roverfly-eval recover`) with the published reference policy, whose
+//! payload episodes in the reference profile often end within the first half second.
+
+use std::path::PathBuf;
+
+use roverfly_eval::policy;
+use roverfly_eval::protocol::ProtocolConfig;
+use roverfly_eval::recover::{recover_failures, split_by_suite, OracleConfig};
+
+fn reference_policy() -> policy::LoadedPolicy {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/payload_tvec_filter_11.onnx");
+    policy::from_path(&p, false).expect("the reference policy")
+}
+
+fn protocol(threads: usize) -> ProtocolConfig {
+    ProtocolConfig {
+        episodes: 6,
+        tracking: true,
+        impulses: false,
+        hover: false,
+        grid: false,
+        tracking_seconds: Some(1.5),
+        threads,
+        ..ProtocolConfig::default()
+    }
+}
+
+fn oracle(threads: usize) -> OracleConfig {
+    OracleConfig {
+        population: 12,
+        elites: 3,
+        iterations: 4,
+        margin_seconds: 0.5,
+        settle_seconds: 0.5,
+        threads,
+        ..OracleConfig::default()
+    }
+}
+
+#[test]
+fn every_failure_is_searched_and_the_split_figures_add_up_for_any_thread_count() {
+    let p = reference_policy();
+    let (ev, recs) = recover_failures(&p, &protocol(2), &oracle(2), &|_, _| {}).expect("search");
+    let failed: Vec<_> = ev
+        .episodes
+        .iter()
+        .filter(|r| r.end != "truncated")
+        .collect();
+    assert!(
+        !failed.is_empty(),
+        "the reference policy is expected to lose some payload starts"
+    );
+    assert_eq!(recs.len(), failed.len());
+    for (r, row) in recs.iter().zip(&failed) {
+        assert_eq!(
+            (r.suite.as_str(), r.stream),
+            (row.suite.as_str(), row.stream)
+        );
+        assert_eq!(r.end, row.end);
+        assert!((r.end_time - row.end_time).abs() < 1e-9);
+        // A recovered episode completes; an unrecovered one ends early.
+        assert_eq!(r.recovered, r.corrected_end == "truncated", "{r:?}");
+        if r.recovered {
+            assert!((r.corrected_end_time - 1.5).abs() < 1e-9, "{r:?}");
+        } else {
+            assert!(r.corrected_end_time < 1.5, "{r:?}");
+        }
+        assert!(r.start.payload_error.is_finite() && r.start.payload_error >= 0.0);
+        assert!((0.0..=40.0).contains(&r.start.cable_tilt_deg), "{r:?}");
+        assert!(r.iterations >= 1 && r.iterations <= 4);
+    }
+    for s in split_by_suite(&ev, &recs) {
+        let unsaved = recs
+            .iter()
+            .filter(|r| r.suite == s.suite && !r.recovered)
+            .count();
+        assert_eq!(s.episodes_saveable, s.episodes - unsaved);
+        assert_eq!(s.failures_saveable, s.failures - unsaved);
+        assert_eq!(s.failures - s.recovered, unsaved);
+    }
+    // The search's draws are its own: one thread finds exactly the same.
+    let (_, again) = recover_failures(&p, &protocol(1), &oracle(1), &|_, _| {}).expect("search");
+    assert_eq!(format!("{recs:?}"), format!("{again:?}"));
+}
+
+#[test]
+fn a_start_already_outside_the_bounds_is_not_recovered() {
+    let mut p = reference_policy();
+    // The payload starts up to 17 cm from its reference: a 1 mm bound is broken before any
+    // action can act, whatever the controller does.
+    p.env.termination.max_payload_position_error = 0.001;
+    let (ev, recs) = recover_failures(&p, &protocol(2), &oracle(2), &|_, _| {}).expect("search");
+    assert_eq!(recs.len(), ev.episodes.len(), "every episode fails");
+    for r in &recs {
+        assert!(!r.recovered, "{r:?}");
+        assert!(r.corrected_window_margin > 1.0, "{r:?}");
+        assert!(r.end_time <= 0.02 + 1e-9, "{r:?}");
+    }
+}
+
+#[test]
+fn nonsense_search_settings_are_refused_by_name() {
+    let p = reference_policy();
+    for (bad, name) in [
+        (
+            OracleConfig {
+                elites: 12,
+                ..oracle(1)
+            },
+            "elites",
+        ),
+        (
+            OracleConfig {
+                knot_seconds: 0.0,
+                ..oracle(1)
+            },
+            "knot_seconds",
+        ),
+        (
+            OracleConfig {
+                sigma: f64::NAN,
+                ..oracle(1)
+            },
+            "sigma",
+        ),
+    ] {
+        let e = recover_failures(&p, &protocol(1), &bad, &|_, _| {}).expect_err("refused");
+        assert!(format!("{e:#}").contains(name), "{e:#}");
+    }
+}
