@@ -4,7 +4,9 @@
 use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
-use roverfly_common::env::{euler_zyx, ActionKind, Butterworth, Env, EnvConfig, ObsLayout};
+use roverfly_common::env::{
+    euler_zyx, ActionKind, Butterworth, Env, EnvConfig, ObsLayout, QuadPoint,
+};
 
 #[test]
 fn length_matches_the_formula_for_every_h_and_f() {
@@ -132,9 +134,15 @@ fn check_layout(mut cfg: EnvConfig, steps: usize) {
         let out = env.step(&act, &mut obs).expect("step");
         assert!(out.terminated.is_none(), "{:?} at {n}", out.terminated);
 
-        let s = *env.sim().state();
+        let mut s = *env.sim().state();
         let rot = s.rotation();
         let r: Matrix3<f64> = *rot.matrix();
+        if o.quad_point == QuadPoint::BodyOrigin {
+            // The body origin, −c from the centre of mass in the body frame.
+            let com = Vector3::from(env.episode().params.quad.com_offset_body);
+            s.pos_world -= r * com;
+            s.vel_world -= r * s.omega_body.cross(&com);
+        }
         let rt = r.transpose();
         let ep = env.episode();
         let c = n as i64 - lag;
@@ -228,6 +236,39 @@ fn paper_profile_obs_index_by_index() {
     cfg.observation.history = 0;
     cfg.observation.preview = 3;
     check_layout(cfg, 10);
+}
+
+#[test]
+fn the_body_origin_is_observed_c_from_the_centre_of_mass() {
+    let mut cfg = EnvConfig::paper();
+    cfg.noise.enabled = false;
+    cfg.observation.quad_point = QuadPoint::BodyOrigin;
+    // Entry by entry, with the randomised CoM offset of the paper profile.
+    check_layout(cfg.clone(), 40);
+    // The same episode observed at the centre of mass differs in x_Q by R c exactly, and
+    // not at all without an offset.
+    let first = |cfg: &EnvConfig| {
+        let mut env = Env::new(Arc::new(cfg.clone()), 3, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let s = *env.sim().state();
+        let com = Vector3::from(env.episode().params.quad.com_offset_body);
+        (obs, s.rotation() * com)
+    };
+    let (origin, rc) = first(&cfg);
+    cfg.observation.quad_point = QuadPoint::CentreOfMass;
+    let (centre, _) = first(&cfg);
+    assert!(rc.norm() > 1e-3, "the paper profile draws an offset: {rc:?}");
+    let scale = cfg.observation.quad_position_scale;
+    for i in 0..3 {
+        let d = f64::from(centre[i]) - f64::from(origin[i]);
+        assert!((d - rc[i] / scale).abs() < 1e-6, "x_Q[{i}]: {d} vs {}", rc[i] / scale);
+    }
+    cfg.randomization.com_offset = roverfly_common::env::Range::fixed(0.0);
+    let (a, _) = first(&cfg);
+    cfg.observation.quad_point = QuadPoint::BodyOrigin;
+    let (b, _) = first(&cfg);
+    assert_eq!(a, b, "without an offset the two points are the same, bitwise");
 }
 
 #[test]

@@ -341,6 +341,24 @@ pub struct ObservationConfig {
     pub preview_from_current: bool,
     /// Reference quirk: the quadrotor preview uses x_P^d − q^d (no cable length).
     pub preview_quad_omits_length: bool,
+    /// Which point of the quadrotor its observed position and velocity (x_Q, v_Q and their
+    /// errors) belong to.
+    pub quad_point: QuadPoint,
+}
+
+/// The point of the quadrotor that its observed position and velocity belong to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QuadPoint {
+    /// The true centre of mass, randomised offset included (what the presets observe). A
+    /// real sensor does not see it: with a randomised CoM offset c, a policy that holds the
+    /// observed point on its reference holds the body origin, where the rotors and the hook are
+    /// fixed, c away from it, and so the payload too.
+    CentreOfMass,
+    /// The body-frame origin, the point a motion-capture marker or the flight controller's
+    /// estimate tracks, and the one the rotor hubs and the cable hook are fixed to: x_Q − R c and
+    /// v_Q − R (Ω × c). The same as [`QuadPoint::CentreOfMass`] without a CoM offset.
+    BodyOrigin,
 }
 
 impl Default for ObservationConfig {
@@ -356,6 +374,7 @@ impl Default for ObservationConfig {
             reference_lag: 0,
             preview_from_current: false,
             preview_quad_omits_length: false,
+            quad_point: QuadPoint::CentreOfMass,
         }
     }
 }

@@ -39,8 +39,8 @@ pub use action::{
 pub use config::{
     ActionConfig, ActionKind, ActionRateWeighting, ClippedGaussian, DelayModel, DisturbanceConfig,
     EnvConfig, InitialStateConfig, InnerLoopState, NoiseConfig, ObservationConfig, Profile,
-    RandomizationConfig, Range, RewardConfig, RewardGrouping, RewardTermValues, TaskConfig,
-    TaskKind, TerminationConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
+    QuadPoint, RandomizationConfig, Range, RewardConfig, RewardGrouping, RewardTermValues,
+    TaskConfig, TaskKind, TerminationConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
     REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
 pub use observation::{ObsBlock, ObsLayout, ERROR_DIM, REFERENCE_ROW_DIM, STATE_DIM};
@@ -614,8 +614,14 @@ impl Env {
     /// Reads the sensors: the true state plus clipped Gaussian noise (positions, velocities,
     /// ZYX Euler angles before rebuilding R, body rates).
     fn measure(&mut self, euler: Option<Vector3<f64>>) -> Measured {
-        let s = *self.sim.state();
+        let mut s = *self.sim.state();
         let rot = s.rotation();
+        let com = Vector3::from(self.episode.params.quad.com_offset_body);
+        if self.cfg.observation.quad_point == QuadPoint::BodyOrigin && com != Vector3::zeros() {
+            // The body origin is −c from the centre of mass, in the body frame.
+            s.pos_world -= rot * com;
+            s.vel_world -= rot * s.omega_body.cross(&com);
+        }
         let n = &self.cfg.noise;
         if !n.enabled {
             return Measured {
