@@ -258,17 +258,27 @@ fn the_body_origin_is_observed_c_from_the_centre_of_mass() {
     let (origin, rc) = first(&cfg);
     cfg.observation.quad_point = QuadPoint::CentreOfMass;
     let (centre, _) = first(&cfg);
-    assert!(rc.norm() > 1e-3, "the paper profile draws an offset: {rc:?}");
+    assert!(
+        rc.norm() > 1e-3,
+        "the paper profile draws an offset: {rc:?}"
+    );
     let scale = cfg.observation.quad_position_scale;
     for i in 0..3 {
         let d = f64::from(centre[i]) - f64::from(origin[i]);
-        assert!((d - rc[i] / scale).abs() < 1e-6, "x_Q[{i}]: {d} vs {}", rc[i] / scale);
+        assert!(
+            (d - rc[i] / scale).abs() < 1e-6,
+            "x_Q[{i}]: {d} vs {}",
+            rc[i] / scale
+        );
     }
     cfg.randomization.com_offset = roverfly_common::env::Range::fixed(0.0);
     let (a, _) = first(&cfg);
     cfg.observation.quad_point = QuadPoint::BodyOrigin;
     let (b, _) = first(&cfg);
-    assert_eq!(a, b, "without an offset the two points are the same, bitwise");
+    assert_eq!(
+        a, b,
+        "without an offset the two points are the same, bitwise"
+    );
 }
 
 #[test]
@@ -289,15 +299,20 @@ fn noise_is_clipped_at_the_stated_bounds() {
             continue;
         }
         let s = env.sim().state();
+        // The observed quadrotor point is the body origin, −c from the centre of mass.
+        let com = Vector3::from(env.episode().params.quad.com_offset_body);
+        let rot = *s.rotation().matrix();
+        let origin = s.pos_world - rot * com;
+        let origin_vel = s.vel_world - rot * s.omega_body.cross(&com);
         let get = |name: &str, scale: f64| {
             let b = l.block(name).expect(name);
             Vector3::from_fn(|i, _| f64::from(obs[b.offset + i]) * scale)
         };
         let o = &cfg.observation;
-        let dp = (get("x_q", o.quad_position_scale) - s.pos_world)
+        let dp = (get("x_q", o.quad_position_scale) - origin)
             .amax()
             .max((get("x_p", o.payload_position_scale) - s.payload_pos_world).amax());
-        let dv = (get("v_q", o.quad_velocity_scale) - s.vel_world)
+        let dv = (get("v_q", o.quad_velocity_scale) - origin_vel)
             .amax()
             .max((get("v_p", o.payload_velocity_scale) - s.payload_vel_world).amax());
         let rb = l.block("rotation").expect("rotation");

@@ -350,14 +350,15 @@ pub struct ObservationConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum QuadPoint {
-    /// The true centre of mass, randomised offset included (what the presets observe). A
-    /// real sensor does not see it: with a randomised CoM offset c, a policy that holds the
-    /// observed point on its reference holds the body origin, where the rotors and the hook are
-    /// fixed, c away from it, and so the payload too.
+    /// The true centre of mass, randomised offset included (what runs written before this
+    /// option observed; their `config.toml` files name it). No sensor sees it: with a randomised
+    /// CoM offset c, a policy that holds the observed point on its reference leaves the body
+    /// origin, where the rotors and the hook are fixed, and so the payload, c away.
     CentreOfMass,
-    /// The body-frame origin, the point a motion-capture marker or the flight controller's
-    /// estimate tracks, and the one the rotor hubs and the cable hook are fixed to: x_Q − R c and
-    /// v_Q − R (Ω × c). The same as [`QuadPoint::CentreOfMass`] without a CoM offset.
+    /// The body-frame origin (the presets' choice): the point a motion-capture marker or the
+    /// flight controller's estimate tracks, and the one the rotor hubs and the cable hook are
+    /// fixed to: x_Q − R c and v_Q − R (Ω × c). The same as [`QuadPoint::CentreOfMass`],
+    /// bitwise, without a CoM offset (the reference profile).
     BodyOrigin,
 }
 
@@ -374,7 +375,7 @@ impl Default for ObservationConfig {
             reference_lag: 0,
             preview_from_current: false,
             preview_quad_omits_length: false,
-            quad_point: QuadPoint::CentreOfMass,
+            quad_point: QuadPoint::BodyOrigin,
         }
     }
 }

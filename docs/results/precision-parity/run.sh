@@ -5,6 +5,7 @@
 # machine's load (synchronous local mode is deterministic for a seed).
 #   bash docs/results/precision-parity/run.sh [RUNS_DIR]
 # then: python3 docs/results/precision-parity/summarise.py RUNS_DIR
+# The runs observed the centre of mass (before observation.quad_point existed), hence the --set.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 runs=${1:-runs/precision-parity}
@@ -15,6 +16,6 @@ for seed in 1 2 3; do
     [ -e "$runs/$name/checkpoints" ] && continue
     target/release/roverfly-learner --local --config configs/hover.toml --runs-dir "$runs" \
       --set run_name="$name" --set seed="$seed" --set total_env_steps=4000000 \
-      --set ppo.precision="$prec" --quiet
+      --set ppo.precision="$prec" --set env.observation.quad_point=centre_of_mass --quiet
   done
 done
