@@ -5,9 +5,9 @@
 //! before the first action acts).
 //!
 //! The search is the cross-entropy method over an additive, piecewise-constant correction δ
-//! of the policy's own closed-loop action, `a_t = clip(π(o_t) + δ_⌊t/K⌋, −1, 1)`, over a window
-//! from the start to a margin past the policy's failure; after the window the policy flies
-//! alone. δ is not bounded (the clip is the action's own), so over the window the searched
+//! of the policy's own closed-loop action, `a_t = clip(π(o_t) + δ_⌊(t − t₀)/K⌋, −1, 1)`, over a
+//! window from t₀ (the start, or a look-back before a later failure) to a margin past the
+//! policy's failure; outside the window the policy flies alone. δ is not bounded (the clip is the action's own), so over the window the searched
 //! family contains every open-loop action sequence at the knot resolution, and δ = 0 is the
 //! policy itself. A candidate is scored on the window plus a settling span; the best one is then
 //! flown to the episode's end. "Recovered" means that the corrected episode completes: a
@@ -32,6 +32,9 @@ use crate::runner::EpisodeSpec;
 pub struct OracleConfig {
     /// The correction window ends this long after the policy's failure, s.
     pub margin_seconds: f64,
+    /// The correction window starts this long before the policy's failure (or at the start),
+    /// s: a failure late in an episode is searched where it is decided.
+    pub lookback_seconds: f64,
     /// Candidates are scored this long past the window (the policy alone), s.
     pub settle_seconds: f64,
     /// Length of one correction knot, s.
@@ -56,6 +59,7 @@ impl Default for OracleConfig {
     fn default() -> Self {
         Self {
             margin_seconds: 1.0,
+            lookback_seconds: 2.0,
             settle_seconds: 2.0,
             knot_seconds: 0.05,
             population: 64,
@@ -73,6 +77,7 @@ impl OracleConfig {
     pub fn validate(&self) -> Result<()> {
         for (name, v) in [
             ("margin_seconds", self.margin_seconds),
+            ("lookback_seconds", self.lookback_seconds),
             ("settle_seconds", self.settle_seconds),
         ] {
             ensure!(
@@ -136,6 +141,8 @@ pub struct Recovery {
     pub end_time: f64,
     /// The start.
     pub start: StartFacts,
+    /// The correction window's start, s (0, or the look-back before a later failure).
+    pub correction_from: f64,
     /// The corrected episode completed.
     pub recovered: bool,
     /// How the best corrected episode ended.
@@ -295,13 +302,13 @@ fn start_facts(env: &Env) -> StartFacts {
 
 /// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
 /// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
-/// `k·knot_steps ..`), for at most `horizon` steps.
+/// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps.
 fn fly(
     policy: &mut dyn EvalPolicy,
     spec: &EpisodeSpec,
     corrections: &[Vec<f32>],
     knot_steps: usize,
-    window: usize,
+    window: std::ops::Range<usize>,
     horizon: usize,
 ) -> Result<Vec<Flight>> {
     let tm = spec.env.termination.clone();
@@ -342,10 +349,11 @@ fn fly(
             actions.len(),
             active.len()
         );
-        let knot = t / knot_steps;
+        let inside = window.contains(&t);
+        let knot = t.saturating_sub(window.start) / knot_steps;
         for (k, &i) in active.iter().enumerate() {
             a.copy_from_slice(&actions[k * act_dim..(k + 1) * act_dim]);
-            if t < window {
+            if inside {
                 let d = &corrections[i][knot * act_dim..(knot + 1) * act_dim];
                 for (x, dx) in a.iter_mut().zip(d) {
                     *x = (*x + dx).clamp(-1.0, 1.0);
@@ -363,7 +371,7 @@ fn fly(
             f.steps = t + 1;
             f.mean_error += ep;
             f.last_errors = (ep, ev);
-            if t < window {
+            if inside {
                 f.window_margin = f
                     .window_margin
                     .max(ep / tm.max_payload_position_error)
@@ -410,7 +418,7 @@ fn search(
     let knot_steps = steps_of(cfg.knot_seconds).max(1);
 
     // The policy alone: where and how it fails.
-    let plain = fly(policy, spec, &[Vec::new()], knot_steps, 0, episode_steps)?;
+    let plain = fly(policy, spec, &[Vec::new()], knot_steps, 0..0, episode_steps)?;
     let plain = plain.first().context("no flight")?;
     let Some(stats) = plain.finished.clone() else {
         bail!("the episode did not finish");
@@ -425,9 +433,10 @@ fn search(
         stats.length
     );
     let fail_step = stats.length as usize;
-    let window = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
-    let horizon = (window + steps_of(cfg.settle_seconds)).min(episode_steps);
-    let knots = window.div_ceil(knot_steps);
+    let end = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
+    let window = fail_step.saturating_sub(steps_of(cfg.lookback_seconds))..end;
+    let horizon = (end + steps_of(cfg.settle_seconds)).min(episode_steps);
+    let knots = window.len().div_ceil(knot_steps);
     let dim = knots * act_dim;
 
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ spec.stream.rotate_left(17));
@@ -452,7 +461,7 @@ fn search(
                     .collect(),
             );
         }
-        let flights = fly(policy, spec, &cands, knot_steps, window, horizon)?;
+        let flights = fly(policy, spec, &cands, knot_steps, window.clone(), horizon)?;
         let mut scored: Vec<(f64, usize)> = flights
             .iter()
             .enumerate()
@@ -486,7 +495,7 @@ fn search(
                     spec,
                     std::slice::from_ref(b),
                     knot_steps,
-                    window,
+                    window.clone(),
                     episode_steps,
                 )?;
                 let whole = whole.into_iter().next().context("no flight")?;
@@ -506,7 +515,7 @@ fn search(
             spec,
             std::slice::from_ref(&correction),
             knot_steps,
-            window,
+            window.clone(),
             episode_steps,
         )?
         .into_iter()
@@ -526,6 +535,7 @@ fn search(
         end: end_name(stats.end),
         end_time: stats.length as f64 * dt,
         start,
+        correction_from: window.start as f64 * dt,
         recovered: matches!(corrected.end, EpisodeEnd::Truncated),
         corrected_end: end_name(corrected.end),
         corrected_end_time: corrected.length as f64 * dt,
@@ -608,14 +618,14 @@ pub fn write_report(
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut csv = String::from(
         "suite,seed,stream,mass,length,end,end_time,payload_error,payload_speed_error,\
-         cable_tilt_deg,quad_horizontal_offset,action_delay,recovered,corrected_end,\
+         cable_tilt_deg,quad_horizontal_offset,action_delay,correction_from,recovered,corrected_end,\
          corrected_end_time,corrected_rmse,corrected_window_margin,correction_max,iterations\n",
     );
     for r in recoveries {
         let s = &r.start;
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.suite,
             r.seed,
             r.stream,
@@ -628,6 +638,7 @@ pub fn write_report(
             s.cable_tilt_deg,
             s.quad_horizontal_offset,
             s.action_delay,
+            r.correction_from,
             r.recovered,
             r.corrected_end,
             r.corrected_end_time,
@@ -667,12 +678,14 @@ pub fn write_report(
         md,
         "Every episode the policy loses is searched with the true simulator (the episode's own \
          draws and state): the cross-entropy method over an additive correction of the policy's \
-         action, piecewise constant over {:.0} ms knots, from the start to {:.1} s past the \
-         failure, scored over a further {:.1} s with the policy alone; {} candidates × up to {} \
+         action, piecewise constant over {:.0} ms knots, from the start (or {:.1} s before a later \
+         failure) to {:.1} s past the failure, scored over a further {:.1} s with the policy \
+         alone; {} candidates × up to {} \
          iterations, stopping once a corrected episode completes. *Recovered*: the corrected \
          episode completes, so a controller that saves the start exists. *Not recovered*: the \
          search found none (evidence, not proof).\n",
         oracle.knot_seconds * 1000.0,
+        oracle.lookback_seconds,
         oracle.margin_seconds,
         oracle.settle_seconds,
         oracle.population,
@@ -718,7 +731,7 @@ pub fn write_report(
         let s = &r.start;
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.2} | {:.1} | {:.1} | {:.0} | {} | {} | {:.2} | {:.2} | {:.2} |",
+            "| {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.2} | {:.1} | {:.1} | {:.0} | {:.2} | {} | {} | {:.2} | {:.2} | {:.2} |",
             r.suite,
             r.stream,
             r.mass,
@@ -730,6 +743,7 @@ pub fn write_report(
             s.cable_tilt_deg,
             100.0 * s.quad_horizontal_offset,
             1000.0 * s.action_delay,
+            r.correction_from,
             if r.recovered { "yes" } else { "**no**" },
             r.corrected_end,
             r.corrected_end_time,

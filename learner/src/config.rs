@@ -35,7 +35,7 @@ pub struct RolloutConfig {
 impl Default for RolloutConfig {
     fn default() -> Self {
         Self {
-            num_envs: 32,
+            num_envs: 64,
             actors: 1,
             steps_per_env: 64,
             max_policy_lag: 1,
@@ -81,8 +81,8 @@ pub struct EvalConfig {
 impl Default for EvalConfig {
     fn default() -> Self {
         Self {
-            every_updates: 25,
-            episodes: 8,
+            every_updates: 10,
+            episodes: 16,
             seed: 1_000_003,
             env: Vec::new(),
         }
@@ -129,7 +129,7 @@ impl Default for Settings {
         Self {
             run_name: "default".to_owned(),
             seed: 1,
-            total_env_steps: 20_000_000,
+            total_env_steps: 8_000_000,
             rollout: RolloutConfig::default(),
             ppo: PpoConfig::default(),
             policy: PolicyConfig::default(),
@@ -168,6 +168,14 @@ pub struct TrainConfig {
     pub env: EnvConfig,
 }
 
+/// The `[env]` table of the embedded `configs/default.toml`.
+fn default_env_table() -> Result<toml::Table, ConfigError> {
+    match config::parse_table(DEFAULT_CONFIG)?.remove("env") {
+        Some(toml::Value::Table(t)) => Ok(t),
+        _ => Ok(toml::Table::new()),
+    }
+}
+
 /// Prefixes the field (or override) an error names with where it sits.
 fn located(e: ConfigError, at: &str) -> ConfigError {
     match e {
@@ -192,6 +200,11 @@ impl TrainConfig {
     /// Parses TOML `text` (empty: all defaults) with `overrides` on top, and validates.
     pub fn from_toml_str(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
         let mut table = config::parse_table(text)?;
+        // Without an [env] table: the default file's environment (the recipe's changes to the
+        // paper profile), under the overrides. With one: that table on its profile's preset.
+        if !table.contains_key("env") {
+            table.insert("env".to_owned(), toml::Value::Table(default_env_table()?));
+        }
         for spec in overrides {
             config::apply_override(&mut table, spec)?;
         }

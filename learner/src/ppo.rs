@@ -129,20 +129,22 @@ pub struct PpoConfig {
 
 impl Default for PpoConfig {
     fn default() -> Self {
-        // The reference code's settings (docs/reference-profile.md).
+        // The study's recipe (configs/default.toml, docs/results/study/STUDY.md); the reference
+        // code's own settings (lr 1e-4, clip 0.05 decaying, 10 epochs, no target KL) are in
+        // docs/reference-profile.md.
         Self {
-            lr: 1e-4,
-            lr_schedule: Schedule::Constant,
+            lr: 3e-4,
+            lr_schedule: Schedule::Linear,
             gamma: 0.99,
             gae_lambda: 0.98,
-            clip: 0.05,
-            clip_schedule: Schedule::Linear,
-            epochs: 10,
+            clip: 0.1,
+            clip_schedule: Schedule::Constant,
+            epochs: 5,
             minibatch_size: 1024,
             ent_coef: 0.001,
             vf_coef: 0.5,
             max_grad_norm: 0.5,
-            target_kl: None,
+            target_kl: Some(0.03),
             normalize_advantages: true,
             value_clip: None,
             adam: AdamConfig::default(),
