@@ -236,6 +236,32 @@ fn randomised_parameters_stay_in_their_ranges() {
 }
 
 #[test]
+fn a_complete_observation_table_from_before_quad_point_keeps_the_centre_of_mass() {
+    use roverfly_common::env::QuadPoint;
+    // A run's config.toml written before the option: every other observation field.
+    let mut full = roverfly_common::config::to_table(&EnvConfig::paper()).expect("table");
+    if let Some(toml::Value::Table(o)) = full.get_mut("observation") {
+        o.remove("quad_point");
+    }
+    let old = EnvConfig::from_table_with_overrides(full.clone(), &[]).expect("old");
+    assert_eq!(old.observation.quad_point, QuadPoint::CentreOfMass);
+    // A hand-written partial table, or none, takes the preset's body origin.
+    let partial = EnvConfig::from_toml_str("[observation]\nhistory = 10\n").expect("partial");
+    assert_eq!(partial.observation.quad_point, QuadPoint::BodyOrigin);
+    assert_eq!(
+        EnvConfig::paper().observation.quad_point,
+        QuadPoint::BodyOrigin
+    );
+    // Named, it is what it says.
+    let named = EnvConfig::from_table_with_overrides(
+        full,
+        &["observation.quad_point=\"body_origin\"".to_owned()],
+    )
+    .expect("named");
+    assert_eq!(named.observation.quad_point, QuadPoint::BodyOrigin);
+}
+
+#[test]
 fn the_corner_emphasis_draws_that_share_of_heavy_long_payloads_and_nothing_else_moves() {
     let mut cfg = EnvConfig::paper();
     let draw = |cfg: &EnvConfig, seed: u64| {

@@ -194,6 +194,9 @@ pub struct EpisodeRow {
     pub settling_ratio: Option<f64>,
     /// Steady-state error over the last 0.5 s, m (hover episodes).
     pub steady_state_error: Option<f64>,
+    /// Total payload RMSE after the reference's initial hover segment (`task.hover_start`,
+    /// where the initial perturbation plays out), m (completed tracking episodes).
+    pub rmse_after_start: Option<f64>,
 }
 
 /// A group of episodes summarised.
@@ -237,6 +240,9 @@ pub struct Summary {
     pub settling_ratio_median: Option<f64>,
     /// Hover: mean steady-state error, m.
     pub steady_state_error: Option<f64>,
+    /// Tracking: mean over the completed episodes of the RMSE after the initial hover
+    /// segment, m.
+    pub rmse_after_start: Option<f64>,
 }
 
 /// An episode's position trace and per-axis error, for plots.
@@ -329,8 +335,22 @@ fn end_name(e: &EpisodeEnd) -> String {
     }
 }
 
-fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64, p: &ProtocolConfig) -> EpisodeRow {
+fn row(
+    suite: &str,
+    r: &EpisodeResult,
+    hover: bool,
+    start_seconds: f64,
+    dt: f64,
+    p: &ProtocolConfig,
+) -> EpisodeRow {
     let s = &r.stats;
+    // Sample k is the state after k steps; the tracking phase starts after the hover segment.
+    let first = (start_seconds / dt).round() as usize + 1;
+    let rmse_after_start = (!hover && s.end == EpisodeEnd::Truncated && first < r.error.len())
+        .then(|| {
+            let tail = &r.error[first..];
+            (tail.iter().map(|e| e * e).sum::<f64>() / tail.len() as f64).sqrt()
+        });
     // T_n belongs to the episode; the settling figures only to completed ones (a crash after
     // settling is not a settling).
     let tn =
@@ -361,6 +381,7 @@ fn row(suite: &str, r: &EpisodeResult, hover: bool, dt: f64, p: &ProtocolConfig)
         natural_period: tn,
         settling_ratio: ratio,
         steady_state_error: ess,
+        rmse_after_start,
     }
 }
 
@@ -386,6 +407,7 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
     let settled: Vec<f64> = rows.iter().filter_map(|r| r.settling_time).collect();
     let ratios: Vec<f64> = rows.iter().filter_map(|r| r.settling_ratio).collect();
     let ess: Vec<f64> = rows.iter().filter_map(|r| r.steady_state_error).collect();
+    let after: Vec<f64> = rows.iter().filter_map(|r| r.rmse_after_start).collect();
     let mean_of = |v: &[f64]| metrics::mean_std(v).map(|m| m.0);
     Summary {
         suite: b.suite.clone(),
@@ -407,6 +429,7 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
         settling_ratio: mean_of(&ratios),
         settling_ratio_median: metrics::median(&ratios),
         steady_state_error: mean_of(&ess),
+        rmse_after_start: mean_of(&after),
     }
 }
 
@@ -571,7 +594,10 @@ pub fn evaluate(
         let rs: Vec<EpisodeResult> = it.by_ref().take(b.specs.len()).collect();
         let rows: Vec<EpisodeRow> = rs
             .iter()
-            .map(|r| row(&b.suite, r, b.hover, dt, p))
+            .map(|r| {
+                let start = b.specs.first().map_or(0.0, |s| s.env.task.hover_start);
+                row(&b.suite, r, b.hover, start, dt, p)
+            })
             .collect();
         for (r, spec) in rs.into_iter().zip(&b.specs) {
             if let (true, Some(t)) = (spec.trace, r.trace) {

@@ -103,12 +103,12 @@ fn csv_opt(v: Option<f64>) -> String {
 
 fn summaries_csv(rows: &[&Summary]) -> String {
     let mut s = String::from(
-        "suite,mass,length,seed,first_stream,episodes,completed,failures,rmse_x,rmse_y,rmse_z,rmse,rmse_std,rmse_completed,rmse_max,settled,settling_time,natural_period,settling_ratio,settling_ratio_median,steady_state_error\n",
+        "suite,mass,length,seed,first_stream,episodes,completed,failures,rmse_x,rmse_y,rmse_z,rmse,rmse_std,rmse_completed,rmse_max,settled,settling_time,natural_period,settling_ratio,settling_ratio_median,steady_state_error,rmse_after_start\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.suite,
             r.mass,
             r.length,
@@ -130,6 +130,7 @@ fn summaries_csv(rows: &[&Summary]) -> String {
             csv_opt(r.settling_ratio),
             csv_opt(r.settling_ratio_median),
             csv_opt(r.steady_state_error),
+            csv_opt(r.rmse_after_start),
         );
     }
     s
@@ -137,12 +138,12 @@ fn summaries_csv(rows: &[&Summary]) -> String {
 
 fn episodes_csv(ev: &Evaluation) -> String {
     let mut s = String::from(
-        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time\n",
+        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time,rmse_after_start\n",
     );
     for e in &ev.episodes {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             e.suite,
             e.seed,
             e.stream,
@@ -160,6 +161,7 @@ fn episodes_csv(ev: &Evaluation) -> String {
             csv_opt(e.settling_ratio),
             csv_opt(e.steady_state_error),
             e.end_time,
+            csv_opt(e.rmse_after_start),
         );
     }
     s
@@ -466,14 +468,14 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
             s,
             "Payload RMSE in cm, mean over episodes (total = sqrt(mean ||e||^2), the paper's time-averaged norm).\n"
         );
-        let _ = writeln!(s, "| suite | m_P [kg] | l [m] | streams (first + count) | completed | x | y | z | total | completed only | paper total | |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "| suite | m_P [kg] | l [m] | streams (first + count) | completed | x | y | z | total | completed only | completed, after the initial hover | paper total | |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
         for t in &ev.tracking {
             let cond = t.suite.split('/').nth(1).unwrap_or("");
             let paper = PAPER_TRACKING.iter().find(|p| p.0 == cond);
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} + {} | {}/{} | {} | {} | {} | **{}** ± {} | {} | {} | {} |",
+                "| {} | {} | {} | {} + {} | {}/{} | {} | {} | {} | **{}** ± {} | {} | {} | {} | {} |",
                 t.suite,
                 t.mass,
                 t.length,
@@ -487,6 +489,7 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
                 cm(t.rmse),
                 cm(t.rmse_std),
                 t.rmse_completed.map_or_else(|| "n/a".to_owned(), cm),
+                t.rmse_after_start.map_or_else(|| "n/a".to_owned(), cm),
                 paper.map_or_else(|| "n/a".to_owned(), |p| cm(p.2)),
                 paper.map_or_else(String::new, |p| ratio_text(t.rmse, p.2)),
             );

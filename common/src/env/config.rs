@@ -380,6 +380,37 @@ impl Default for ObservationConfig {
     }
 }
 
+/// The fields of an `[observation]` table written in full before `quad_point` existed.
+const OBSERVATION_FIELDS_BEFORE_QUAD_POINT: [&str; 10] = [
+    "history",
+    "preview",
+    "quad_position_scale",
+    "payload_position_scale",
+    "quad_velocity_scale",
+    "payload_velocity_scale",
+    "body_rate_scale",
+    "reference_lag",
+    "preview_from_current",
+    "preview_quad_omits_length",
+];
+
+/// A complete `[observation]` table without `quad_point` is a run's `config.toml` written
+/// before the option existed, when the centre of mass was observed: it keeps observing it
+/// (a hand-written, partial table takes the preset's body origin).
+fn mark_legacy_quad_point(table: &mut toml::Table) {
+    if let Some(toml::Value::Table(o)) = table.get_mut("observation") {
+        let complete = OBSERVATION_FIELDS_BEFORE_QUAD_POINT
+            .iter()
+            .all(|k| o.contains_key(*k));
+        if complete && !o.contains_key("quad_point") {
+            o.insert(
+                "quad_point".to_owned(),
+                toml::Value::String("centre_of_mass".to_owned()),
+            );
+        }
+    }
+}
+
 /// The reference profile's cable natural frequency, rad/s: 0.61 mm of static stretch under the
 /// 0.2 kg payload with the parity randomisation's inertial masses, as in the original.
 pub const REFERENCE_CABLE_NATURAL_FREQUENCY: f64 = 190.0;
@@ -821,6 +852,7 @@ impl EnvConfig {
                 }
             },
         };
+        mark_legacy_quad_point(&mut table);
         let mut base = config::to_table(&Self::preset(profile))?;
         config::merge(&mut base, table);
         let cfg: Self = config::from_table(base)?;
