@@ -52,7 +52,8 @@ def main():
         rmse = smooth([100 * p[2] for p in pts])
         a.plot(steps, rmse, label=label)
         b.plot(secs, rmse, label=label)
-    for ax, x in ((a, "env steps [M]"), (b, "wall clock [min], 2-core VM")):
+    xlabel = "wall clock [min], 2-core VM, two runs sharing it"
+    for ax, x in ((a, "env steps [M]"), (b, xlabel)):
         ax.set_xlabel(x)
         ax.grid(alpha=0.3)
         ax.axhline(1.6, color="k", ls=":", lw=1)

@@ -3,6 +3,7 @@
 grid.csv of each EVAL_DIR), as a Markdown table. Standard library only.
 
 usage: summarise.py NAME=EVAL_DIR [NAME=EVAL_DIR ...]
+       summarise.py --aggregate EVAL_DIR ...   (mean ± sd of each headline figure)
 """
 import csv
 import sys
@@ -24,7 +25,11 @@ def row(name, d):
     out = [name]
     for suite in ("tracking/no_payload", "tracking/payload", "impulses/payload"):
         r = s[suite]
-        out.append(f"{100 * num(r['rmse']):.2f} ({r['completed']}/{r['episodes']})")
+        after = num(r.get("rmse_after_start"))
+        out.append(
+            f"{100 * num(r['rmse']):.2f} ({r['completed']}/{r['episodes']})"
+            + (f"; {100 * after:.2f}" if after is not None else "")
+        )
     for suite in ("hover/no_payload", "hover/payload"):
         r = s[suite]
         ess = num(r["steady_state_error"])
@@ -45,9 +50,9 @@ def row(name, d):
 def main():
     head = [
         "run",
-        "track no payload [cm]",
-        "track payload [cm]",
-        "impulses payload [cm]",
+        "track no payload [cm] (completed); after 5 s",
+        "track payload [cm] (completed); after 5 s",
+        "impulses payload [cm] (completed); after 5 s",
         "hover no payload e_ss [cm], settled, T_s/T_n",
         "hover payload e_ss [cm], settled, T_s/T_n",
         "grid failures",
@@ -58,6 +63,45 @@ def main():
     for arg in sys.argv[1:]:
         name, _, d = arg.partition("=")
         print("| " + " | ".join(row(name, Path(d))) + " |")
+
+
+
+def headline(d):
+    """The headline figures of one evaluation, as numbers."""
+    s = {r["suite"]: r for r in read(d / "summary.csv")}
+    g = [r for r in read(d / "grid.csv") if r["suite"].startswith("grid_tracking")]
+    f = {}
+    for key, suite in (("no payload", "tracking/no_payload"), ("payload", "tracking/payload")):
+        r = s[suite]
+        f[f"tracking {key}, RMSE [cm]"] = 100 * num(r["rmse"])
+        f[f"tracking {key}, completed of 16"] = int(r["completed"])
+        f[f"tracking {key}, RMSE after 5 s (completed) [cm]"] = 100 * num(r["rmse_after_start"])
+    for key, suite in (("no payload", "hover/no_payload"), ("payload", "hover/payload")):
+        r = s[suite]
+        f[f"hover {key}, e_ss [cm]"] = 100 * num(r["steady_state_error"])
+        f[f"hover {key}, settled within 1 cm of 16"] = int(r["settled"] or 0)
+        if num(r["settling_ratio"]) is not None:
+            f[f"hover {key}, T_s/T_n"] = num(r["settling_ratio"])
+    f["grid cells with failures of 25"] = sum(1 for r in g if int(r["failures"]) > 0)
+    return f
+
+
+def aggregate(dirs):
+    """Mean ± sample standard deviation (min–max) of every headline figure over `dirs`."""
+    import statistics
+
+    rows = [headline(Path(d)) for d in dirs]
+    print(f"| figure | mean ± sd over {len(rows)} evaluations | min | max |")
+    print("|---|---|---|---|")
+    for k in rows[0]:
+        v = [r[k] for r in rows if k in r]
+        sd = statistics.stdev(v) if len(v) > 1 else 0.0
+        print(f"| {k} | {statistics.mean(v):.2f} ± {sd:.2f} | {min(v):.2f} | {max(v):.2f} |")
+
+
+if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "--aggregate":
+    aggregate(sys.argv[2:])
+    sys.exit(0)
 
 
 if __name__ == "__main__":
