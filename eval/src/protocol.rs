@@ -436,9 +436,7 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
 /// The tracking, impulse and hover environments derived from the policy's.
 fn variants(base: &EnvConfig, p: &ProtocolConfig) -> Result<(EnvConfig, EnvConfig, EnvConfig)> {
     let dt = base.policy_dt();
-    let mut tracking = base.clone();
-    // The protocol flies the paper's distribution, whatever emphasis the policy trained with.
-    tracking.randomization.payload_corner_fraction = 0.0;
+    let mut tracking = base.without_training_emphasis();
     tracking.task.kind = TaskKind::Tracking;
     tracking.disturbances.enabled = false;
     if let Some(s) = p.tracking_seconds {
@@ -592,12 +590,10 @@ pub fn evaluate(
     let mut it = results.into_iter();
     for b in &batches {
         let rs: Vec<EpisodeResult> = it.by_ref().take(b.specs.len()).collect();
+        let start = b.specs.first().map_or(0.0, |s| s.env.task.hover_start);
         let rows: Vec<EpisodeRow> = rs
             .iter()
-            .map(|r| {
-                let start = b.specs.first().map_or(0.0, |s| s.env.task.hover_start);
-                row(&b.suite, r, b.hover, start, dt, p)
-            })
+            .map(|r| row(&b.suite, r, b.hover, start, dt, p))
             .collect();
         for (r, spec) in rs.into_iter().zip(&b.specs) {
             if let (true, Some(t)) = (spec.trace, r.trace) {

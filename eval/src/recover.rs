@@ -175,18 +175,22 @@ pub fn recover_failures(
         &|_| {},
         &std::sync::atomic::AtomicBool::new(false),
     )?;
+    // The evaluation's rows are in the plan's episode order.
     let batches = protocol::plan(&policy.env, p)?;
+    let specs = batches
+        .iter()
+        .flat_map(|b| b.specs.iter().map(move |s| (&b.suite, s)));
     let mut failed: Vec<(String, EpisodeSpec, u32)> = Vec::new();
-    for b in &batches {
-        for s in &b.specs {
-            let row = ev
-                .episodes
-                .iter()
-                .find(|r| r.suite == b.suite && r.stream == s.stream)
-                .with_context(|| format!("no result for {} stream {}", b.suite, s.stream))?;
-            if row.end != "truncated" {
-                failed.push((b.suite.clone(), s.clone(), row.steps));
-            }
+    for ((suite, spec), row) in specs.zip(&ev.episodes) {
+        ensure!(
+            row.suite == *suite && row.stream == spec.stream,
+            "the evaluation's episode {} stream {} is not the plan's {suite} stream {}",
+            row.suite,
+            row.stream,
+            spec.stream
+        );
+        if row.end != "truncated" {
+            failed.push((suite.clone(), spec.clone(), row.steps));
         }
     }
     let next = AtomicUsize::new(0);
@@ -439,6 +443,20 @@ fn search(
     let knots = window.len().div_ceil(knot_steps);
     let dim = knots * act_dim;
 
+    // One candidate, corrected over the window, flown to the episode's end.
+    let fly_whole = |policy: &mut dyn EvalPolicy, correction: &Vec<f32>| -> Result<Flight> {
+        fly(
+            policy,
+            spec,
+            std::slice::from_ref(correction),
+            knot_steps,
+            window.clone(),
+            episode_steps,
+        )?
+        .into_iter()
+        .next()
+        .context("no flight")
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ spec.stream.rotate_left(17));
     let mut mean = vec![0.0f64; dim];
     let mut sigma = vec![cfg.sigma; dim];
@@ -469,7 +487,8 @@ fn search(
             .collect();
         scored.sort_by(|x, y| x.0.total_cmp(&y.0));
         let (c0, i0) = scored[0];
-        if best.as_ref().is_none_or(|(c, _, _)| c0 < *c) {
+        let improved = best.as_ref().is_none_or(|(c, _, _)| c0 < *c);
+        if improved {
             best = Some((c0, cands[i0].clone(), flights[i0].clone()));
         }
         // Fit the next distribution to the elites.
@@ -487,18 +506,10 @@ fn search(
             mean[j] = m;
             sigma[j] = v.sqrt().max(0.02);
         }
-        // A survivor of the scoring horizon: fly it to the episode's end.
-        if let Some((_, b, f)) = &best {
+        // A new best that survives the scoring horizon: fly it to the episode's end.
+        if let (true, Some((_, b, f))) = (improved, &best) {
             if !f.failed() {
-                let whole = fly(
-                    policy,
-                    spec,
-                    std::slice::from_ref(b),
-                    knot_steps,
-                    window.clone(),
-                    episode_steps,
-                )?;
-                let whole = whole.into_iter().next().context("no flight")?;
+                let whole = fly_whole(policy, b)?;
                 let completed = !whole.failed();
                 full = Some(whole);
                 if completed {
@@ -508,19 +519,10 @@ fn search(
         }
     }
     let (_, correction, window_flight) = best.context("no candidate was flown")?;
+    // `full`, when set, is the final best's (it is flown whenever a surviving best appears).
     let whole = match full {
         Some(f) => f,
-        None => fly(
-            policy,
-            spec,
-            std::slice::from_ref(&correction),
-            knot_steps,
-            window.clone(),
-            episode_steps,
-        )?
-        .into_iter()
-        .next()
-        .context("no flight")?,
+        None => fly_whole(policy, &correction)?,
     };
     let corrected = whole
         .finished

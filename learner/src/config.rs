@@ -241,9 +241,7 @@ impl TrainConfig {
     /// The evaluation environment: the training environment without its training emphasis
     /// (`randomization.payload_corner_fraction`), with `eval.env` applied.
     pub fn eval_env(&self) -> Result<EnvConfig, ConfigError> {
-        let mut env = self.env.clone();
-        env.randomization.payload_corner_fraction = 0.0;
-        let table = config::to_table(&env)?;
+        let table = config::to_table(&self.env.without_training_emphasis())?;
         EnvConfig::from_table_with_overrides(table, &self.eval.env)
             .map_err(|e| located(e, "eval.env: "))
     }

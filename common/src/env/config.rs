@@ -622,7 +622,8 @@ pub struct RandomizationConfig {
     pub cable_length: Range,
     /// Fraction of episodes whose payload mass and cable length are both drawn from the upper
     /// quarter of their ranges instead (the heavy, long-cable corner, where the initial swing is
-    /// hardest to catch): a training emphasis, set to 0 by every evaluation. At 0 (the default)
+    /// hardest to catch): a training emphasis, set to 0 by every evaluation
+    /// ([`EnvConfig::without_training_emphasis`]). At 0 (the default)
     /// no extra number is drawn, so every episode is the same as without the option.
     pub payload_corner_fraction: f64,
     /// Re-draw the near-ground push direction from the upper hemisphere every policy step
@@ -868,6 +869,14 @@ impl EnvConfig {
     /// Reads, parses and validates a TOML file.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         Self::from_table_with_overrides(config::read_table(path.as_ref())?, &[])
+    }
+
+    /// This environment as evaluations fly it: the paper's distribution, without the
+    /// training emphasis (`randomization.payload_corner_fraction`).
+    pub fn without_training_emphasis(&self) -> Self {
+        let mut env = self.clone();
+        env.randomization.payload_corner_fraction = 0.0;
+        env
     }
 
     /// The policy step, s.
