@@ -2,7 +2,9 @@
 # A learner, a zenohd router and two actors as separate "hosts": four Linux network namespaces
 # joined by a bridge that lives in a fifth namespace, so all traffic stays inside them (the
 # root namespace has no route to 10.77.0.0/24). Checks that training progresses across them:
-# both actors join, the learner's policy versions advance, and the actors act with them.
+# both actors join, the learner's policy versions advance, and the actors act with them; then
+# that one actor's link going down for 10 s (a partition, not a signal) does not stall the
+# learner or cost it the healthy actor.
 # Needs root (CAP_NET_ADMIN) and iproute2. Usage: deploy/netns-test.sh [SECONDS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -93,6 +95,28 @@ for a in 0 1; do
 done
 echo "learner: $updates updates in ${SECS}s across namespaces"
 [ "$updates" -ge 10 ] || { echo "FAIL: training did not progress"; fail=1; }
+
+# Partition: actor 1's link goes down for PART seconds (no signal: its process runs on and
+# its TCP connection to the router just stops carrying anything). The learner must go on
+# with actor 0 alone: at most 2 s between updates, and actor 0 never declared lost.
+PART=${PART:-10}
+if [ $fail -eq 0 ]; then
+  t0=$(date +%s.%N)
+  ip -n "$TAG-actor1" link set eth0 down
+  sleep "$PART"
+  t1=$(date +%s.%N)
+  ip -n "$TAG-actor1" link set eth0 up
+  sleep 3
+  gap=$(awk -F, -v t0="$t0" -v t1="$t1" '
+    $3 == "charts/SPS" { t = $2 + 0; if (t >= t0 - 2 && t <= t1 + 2) { if (p > 0 && t - p > g) g = t - p; p = t; n++ } }
+    END { printf "%.2f %d", g, n }' "$WORK/runs/netns/metrics.csv")
+  echo "partition: actor 1 cut off for ${PART}s; longest gap between updates ${gap% *} s over ${gap#* } updates"
+  awk -v g="${gap% *}" 'BEGIN { exit !(g <= 2.0) }' || { echo "FAIL: one lost host stalled the learner"; fail=1; }
+  [ "${gap#* }" -ge 10 ] || { echo "FAIL: too few updates during the partition"; fail=1; }
+  if grep -q "actor 0 (incarnation [0-9]*) lost" "$WORK/learner.log"; then
+    echo "FAIL: the healthy actor was declared lost"; fail=1
+  fi
+fi
 if [ $fail -ne 0 ]; then
   for f in "$WORK"/*.log; do echo "== $f"; tail -n 20 "$f"; done
   exit 1

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use roverfly_common::env::{EnvConfig, VecEnv};
-use roverfly_common::net::{self, NetConfig, Role, ZenohChunkSink, ZenohWeights};
+use roverfly_common::net::{self, NetConfig, Role, SnapshotFit, ZenohChunkSink, ZenohWeights};
 use roverfly_common::transport::{ChunkSink, TransportClosed, WeightSource};
 use roverfly_common::wire::TrajectoryChunk;
 
@@ -106,7 +106,14 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
         "actor {}: looking for the learner of run `{}` (connect {connect:?})",
         opts.id, opts.run
     );
-    let info = net::fetch_run_info(&session, &opts.net, &keys, opts.wait_for_learner)?;
+    if opts.net.learner_key.is_none() {
+        eprintln!(
+            "actor {}: net.learner_key is not set: weights and run info are not authenticated \
+             (anyone who reaches the network can steer this actor)",
+            opts.id
+        );
+    }
+    let info = net::fetch_run_info(&session, &opts.net, &keys, &opts.run, opts.wait_for_learner)?;
     let env_cfg = EnvConfig::from_toml_str(&info.env_toml)
         .map_err(|e| anyhow!("the learner's [env] does not parse here: {e}"))?;
     let n = opts.num_envs.unwrap_or(info.num_envs).max(1);
@@ -120,6 +127,13 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
     let env_seed = info.seed ^ incarnation.rotate_left(17);
     let envs = VecEnv::with_streams(Arc::new(env_cfg), env_seed, streams, opts.threads.max(1))
         .context("cannot build the environments")?;
+    weights.expect(
+        SnapshotFit {
+            layout: envs.envs()[0].layout().clone(),
+            policy: info.policy.clone(),
+        },
+        info.learner,
+    );
     let mut worker = RolloutWorker::new(opts.id, incarnation, envs, info.seed ^ incarnation);
     eprintln!(
         "actor {} (incarnation {incarnation}): {n} envs × {} steps per chunk, {}",

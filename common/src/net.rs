@@ -20,20 +20,23 @@
 //!   never arrived (`wire/missing_chunks`) as well as what it refused and why.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::PathBuf;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use zenoh::handlers::{RingChannel, RingChannelHandler};
+use zenoh::handlers::{FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
-use zenoh::query::Queryable;
+use zenoh::query::{ConsolidationMode, QueryTarget, Queryable, Reply};
 use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Session, Wait};
 
+use crate::auth::{self, AuthError, LearnerKey, PublicKey};
+use crate::env::ObsLayout;
 use crate::error::ConfigError;
-use crate::policy::PolicySnapshot;
+use crate::policy::{PolicyConfig, PolicySnapshot};
 use crate::transport::{ChunkSink, ChunkSource, TransportClosed, WeightSink, WeightSource};
 use crate::wire::{
     self, ChunkMessage, Keys, RunInfo, TrajectoryChunk, WeightsHeader, WireError,
@@ -100,6 +103,14 @@ pub struct NetConfig {
     pub weights_poll_ms: u64,
     /// Timeout of every query, ms.
     pub query_timeout_ms: u64,
+    /// The learner's secret signing key (a file only its owner may read, made by
+    /// `roverfly-learner keygen`): the learner signs its weights and run info with it. Unset:
+    /// unsigned, and the learner says so at start.
+    pub signing_key: Option<PathBuf>,
+    /// The run's public key (64 hex digits, `learner.pub`): actors and evaluators refuse
+    /// weights and run info it did not sign. Unset: anything well-formed is accepted, and the
+    /// actor says so at start.
+    pub learner_key: Option<String>,
 }
 
 impl Default for NetConfig {
@@ -114,8 +125,10 @@ impl Default for NetConfig {
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             inbox_messages: 32,
             inbox_block_ms: 100,
-            weights_poll_ms: 1000,
+            weights_poll_ms: 200,
             query_timeout_ms: 2000,
+            signing_key: None,
+            learner_key: None,
         }
     }
 }
@@ -145,7 +158,15 @@ pub enum NetError {
     /// Encoding failed.
     #[error(transparent)]
     Wire(#[from] WireError),
+    /// A key that cannot be used.
+    #[error(transparent)]
+    Auth(AuthError),
 }
+
+/// Largest `net.max_message_bytes` allowed.
+pub const MAX_MESSAGE_BYTES_LIMIT: usize = 1 << 30;
+/// Largest learner inbox (`net.inbox_messages × net.max_message_bytes`), bytes.
+pub const MAX_INBOX_BYTES: usize = 2 << 30;
 
 fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError {
     let what = what.into();
@@ -202,14 +223,61 @@ impl NetConfig {
                 "1..=4096",
             ));
         }
-        if self.max_message_bytes < 1024 {
+        if !(1024..=MAX_MESSAGE_BYTES_LIMIT).contains(&self.max_message_bytes) {
             return Err(ConfigError::invalid(
                 "net.max_message_bytes",
                 self.max_message_bytes,
-                ">= 1024",
+                format!("1024..={MAX_MESSAGE_BYTES_LIMIT}"),
             ));
         }
+        let inbox = self.inbox_messages.saturating_mul(self.max_message_bytes);
+        if inbox > MAX_INBOX_BYTES {
+            return Err(ConfigError::invalid(
+                "net.inbox_messages × net.max_message_bytes",
+                format!("{} × {} bytes", self.inbox_messages, self.max_message_bytes),
+                format!(
+                    "at most {} MiB in the learner's inbox",
+                    MAX_INBOX_BYTES >> 20
+                ),
+            ));
+        }
+        if let Some(k) = &self.learner_key {
+            PublicKey::from_hex(k).map_err(|e| {
+                ConfigError::invalid("net.learner_key", k, format!("a learner.pub key ({e})"))
+            })?;
+        }
         Ok(())
+    }
+
+    /// The pinned public key, if any (`net.learner_key`).
+    pub fn pinned_key(&self) -> Result<Option<PublicKey>, NetError> {
+        self.learner_key
+            .as_deref()
+            .map(PublicKey::from_hex)
+            .transpose()
+            .map_err(NetError::Auth)
+    }
+
+    /// The learner's signing key, if configured (`net.signing_key`), checked against the
+    /// pinned public key when both are set.
+    pub fn signing_key(&self) -> Result<Option<LearnerKey>, NetError> {
+        let Some(path) = &self.signing_key else {
+            return Ok(None);
+        };
+        let key = LearnerKey::load(path).map_err(NetError::Auth)?;
+        if let Some(pinned) = self.pinned_key()? {
+            if pinned != key.public() {
+                return Err(NetError::Auth(AuthError::Format {
+                    what: format!(
+                        "net.learner_key {} is not the public key of net.signing_key {}",
+                        pinned.to_hex(),
+                        path.display()
+                    ),
+                    got: key.public().to_hex(),
+                }));
+            }
+        }
+        Ok(Some(key))
     }
 
     /// The run's keys.
@@ -256,6 +324,11 @@ impl NetConfig {
             ),
             ("listen/exit_on_failure", "true".to_owned()),
             ("transport/link/tx/lease", self.lease_ms.to_string()),
+            // Zenoh's own bound on a reassembled message (default 1 GiB): ours, plus headers.
+            (
+                "transport/link/rx/max_message_size",
+                (self.max_message_bytes + 64 * 1024).to_string(),
+            ),
             // A peer-mode open may otherwise wait the whole 500 ms scouting delay (§0.8).
             ("scouting/delay", "50".to_owned()),
         ];
@@ -349,8 +422,56 @@ impl ChunkSink for ZenohChunkSink {
     }
 }
 
+/// What a snapshot must be for an actor to fly it: the run's network on this environment's
+/// observations.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SnapshotFit {
+    /// The observation layout of the actor's environment.
+    pub layout: ObsLayout,
+    /// The run's network ([`RunInfo::policy`]).
+    pub policy: PolicyConfig,
+}
+
+impl SnapshotFit {
+    /// Why `s` does not fit, if it does not.
+    pub fn misfit(&self, s: &PolicySnapshot) -> Option<String> {
+        if s.layout != self.layout {
+            return Some(format!(
+                "observation layout (H {}, F {}, A {}) vs this environment's (H {}, F {}, A {})",
+                s.layout.history,
+                s.layout.preview,
+                s.layout.action_dim,
+                self.layout.history,
+                self.layout.preview,
+                self.layout.action_dim
+            ));
+        }
+        (s.policy != self.policy).then(|| "another network than the run's [policy]".to_owned())
+    }
+}
+
+/// Most weights queries in flight at once (a responder that never answers keeps its query
+/// open until the timeout; polls go on past it).
+const MAX_PENDING_POLLS: usize = 8;
+
+/// A weights query in flight: its replies are taken as they come, between rollout steps.
+#[derive(Debug)]
+struct PendingPoll {
+    started: Instant,
+    replies: FifoChannelHandler<Reply>,
+}
+
 /// An actor's (or evaluator's) view of the learner's weights: a ring-of-one subscription
-/// plus a periodic query of the latest snapshot.
+/// plus a periodic query of the latest snapshot, neither of which ever blocks the caller
+/// longer than it asked to wait.
+///
+/// A message is flown only when it passes every check, in this order (each refusal counted
+/// by reason in [`ZenohWeights::counters`]): a header of this run (`no_header`, the wire
+/// reasons); the pinned key's signature when one is configured (`unsigned`,
+/// `bad_signature`); a learner incarnation no older than the one joined or held
+/// (`old_learner`); the payload's SHA-256 (`hash_mismatch`); a snapshot that decodes
+/// (`bad_snapshot`), of the header's version (`version_mismatch`) and of the run's network
+/// on this environment (`shape`). Whatever is refused, the held policy stays.
 #[derive(Debug)]
 pub struct ZenohWeights {
     session: Session,
@@ -361,18 +482,24 @@ pub struct ZenohWeights {
     poll_every: Duration,
     query_timeout: Duration,
     last_poll: Option<Instant>,
-    /// Refused weight messages.
+    pending: VecDeque<PendingPoll>,
+    pinned: Option<PublicKey>,
+    fit: Option<SnapshotFit>,
+    learner_floor: Option<u64>,
+    log_budget: u32,
+    /// Received and refused weight messages.
     pub counters: WireCounters,
 }
 
 impl ZenohWeights {
-    /// Subscribes to run `run`'s weights.
+    /// Subscribes to run `run`'s weights (pinning `cfg.learner_key` if set).
     pub fn new(
         session: &Session,
         cfg: &NetConfig,
         keys: &Keys,
         run: &str,
     ) -> Result<Self, NetError> {
+        let pinned = cfg.pinned_key()?;
         let sub = session
             .declare_subscriber(keys.weights())
             .with(RingChannel::new(1))
@@ -387,45 +514,91 @@ impl ZenohWeights {
             poll_every: Duration::from_millis(cfg.weights_poll_ms),
             query_timeout: Duration::from_millis(cfg.query_timeout_ms),
             last_poll: None,
+            pending: VecDeque::new(),
+            pinned,
+            fit: None,
+            learner_floor: None,
+            log_budget: 10,
             counters: WireCounters::default(),
         })
     }
 
-    /// Takes a weights message if it is newer than what is held (or from another learner
-    /// incarnation). Returns whether it was taken.
+    /// From now on accepts only snapshots that `fit`, from learner incarnation `learner` (the
+    /// one whose run info was joined) or a later one.
+    pub fn expect(&mut self, fit: SnapshotFit, learner: u64) {
+        self.fit = Some(fit);
+        self.learner_floor = Some(learner);
+    }
+
+    fn refuse(&mut self, reason: &str, detail: &dyn std::fmt::Display) -> bool {
+        self.counters.reject(reason);
+        if self.log_budget > 0 {
+            self.log_budget -= 1;
+            eprintln!(
+                "refused a weights message ({reason}): {detail}; the held policy stays{}",
+                if self.log_budget == 0 {
+                    " (further refusals are only counted)"
+                } else {
+                    ""
+                }
+            );
+        }
+        false
+    }
+
+    /// Takes a weights message if it passes every check and is newer than what is held (or
+    /// from a later learner incarnation). Returns whether it was taken.
     fn accept(&mut self, payload: &[u8], attachment: Option<Vec<u8>>) -> bool {
         self.counters.received += 1;
         self.counters.bytes += payload.len() as u64;
         let Some(att) = attachment else {
-            self.counters.reject("no_header");
-            return false;
+            return self.refuse("no_header", &"no attachment");
         };
         let h = match wire::decode_weights_header(&att, &self.run) {
             Ok(h) => h,
-            Err(e) => {
-                self.counters.reject(e.reason());
-                return false;
-            }
+            Err(e) => return self.refuse(e.reason(), &e),
         };
+        if let Some(key) = &self.pinned {
+            if let Err(e) = key.verify_weights(
+                &h.run,
+                h.learner,
+                h.version,
+                &h.payload_sha256,
+                h.signature.as_deref(),
+            ) {
+                let what = format!("v{} of learner {}: {e}", h.version, h.learner);
+                return self.refuse(e.reason(), &what);
+            }
+        }
+        let floor = self.held.as_ref().map(|h| h.0).or(self.learner_floor);
         if let Some((learner, snap)) = &self.held {
             if *learner == h.learner && h.version <= snap.version {
                 return false;
             }
         }
-        match PolicySnapshot::from_bytes(payload) {
-            Ok(s) if s.version == h.version => {
-                self.held = Some((h.learner, Arc::new(s)));
-                true
-            }
-            Ok(_) => {
-                self.counters.reject("version_mismatch");
-                false
-            }
-            Err(_) => {
-                self.counters.reject("bad_snapshot");
-                false
-            }
+        if floor.is_some_and(|f| h.learner < f) {
+            let what = format!("learner {} is older than learner {floor:?}", h.learner);
+            return self.refuse("old_learner", &what);
         }
+        if auth::sha256(payload) != h.payload_sha256 {
+            return self.refuse(
+                "hash_mismatch",
+                &"the payload is not the one the header names",
+            );
+        }
+        let s = match PolicySnapshot::from_bytes(payload) {
+            Ok(s) => s,
+            Err(e) => return self.refuse("bad_snapshot", &e),
+        };
+        if s.version != h.version {
+            let what = format!("snapshot v{} under header v{}", s.version, h.version);
+            return self.refuse("version_mismatch", &what);
+        }
+        if let Some(why) = self.fit.as_ref().and_then(|f| f.misfit(&s)) {
+            return self.refuse("shape", &why);
+        }
+        self.held = Some((h.learner, Arc::new(s)));
+        true
     }
 
     fn take_sample(&mut self, s: &Sample) -> bool {
@@ -434,22 +607,79 @@ impl ZenohWeights {
         self.accept(&payload, att)
     }
 
-    /// Asks the learner for its latest weights now (blocks up to the query timeout).
-    pub fn poll(&mut self) -> bool {
-        self.last_poll = Some(Instant::now());
-        let Ok(replies) = self
+    /// Sends a query for the latest weights; its replies are taken by later calls. The query
+    /// names the snapshot held (`?have=<learner>_<version>`), which the learner does not send
+    /// again, so frequent polls cost a round trip, not a snapshot.
+    fn start_poll(&mut self) {
+        let now = Instant::now();
+        self.last_poll = Some(now);
+        if self.pending.len() >= MAX_PENDING_POLLS {
+            self.pending.pop_front();
+        }
+        let selector = match &self.held {
+            Some((learner, s)) => format!(
+                "{}?have={learner}_{}",
+                self.keys.weights_latest(),
+                s.version
+            ),
+            None => self.keys.weights_latest(),
+        };
+        // Every responder's reply as it arrives (no consolidation): a responder that never
+        // answers cannot hold back the learner's reply. Dropped rather than blocked on a
+        // congested link (the reply takes the query's congestion control), so a router never
+        // holds up other hosts for this one; the next poll asks again.
+        if let Ok(replies) = self
             .session
-            .get(self.keys.weights_latest())
+            .get(selector)
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
+            .congestion_control(CongestionControl::Drop)
             .timeout(self.query_timeout)
             .wait()
-        else {
-            return false;
-        };
+        {
+            self.pending.push_back(PendingPoll {
+                started: now,
+                replies,
+            });
+        }
+    }
+
+    /// Takes the replies of the queries in flight that have arrived; returns whether one was
+    /// taken.
+    fn take_replies(&mut self) -> bool {
         let mut took = false;
-        while let Ok(r) = replies.recv() {
-            if let Ok(s) = r.result() {
-                took |= self.take_sample(s);
+        for _ in 0..self.pending.len() {
+            let Some(p) = self.pending.pop_front() else {
+                break;
+            };
+            let finished = loop {
+                match p.replies.try_recv() {
+                    Ok(Some(r)) => {
+                        if let Ok(s) = r.result() {
+                            took |= self.take_sample(s);
+                        }
+                    }
+                    Ok(None) => break false,
+                    Err(_) => break true,
+                }
+            };
+            // A query is over when Zenoh closes it, or a little after its timeout in any case.
+            if !finished && p.started.elapsed() < self.query_timeout + Duration::from_millis(500) {
+                self.pending.push_back(p);
             }
+        }
+        took
+    }
+
+    /// Asks the learner for its latest weights now and waits up to the query timeout for the
+    /// answers.
+    pub fn poll(&mut self) -> bool {
+        self.start_poll();
+        let deadline = Instant::now() + self.query_timeout;
+        let mut took = false;
+        while !self.pending.is_empty() && Instant::now() < deadline {
+            took |= self.take_replies();
+            std::thread::sleep(Duration::from_millis(5));
         }
         took
     }
@@ -458,11 +688,12 @@ impl ZenohWeights {
         while let Ok(Some(s)) = self.sub.try_recv() {
             self.take_sample(&s);
         }
+        self.take_replies();
         if self
             .last_poll
             .is_none_or(|t| t.elapsed() >= self.poll_every)
         {
-            self.poll();
+            self.start_poll();
         }
     }
 
@@ -489,8 +720,8 @@ impl WeightSource for ZenohWeights {
                 .filter(|h| Some(h.1.version) != version)
                 .map(|h| Arc::clone(&h.1))
         };
-        self.drain();
         loop {
+            self.drain();
             if let Some(s) = other(&self.held) {
                 return Some(s);
             }
@@ -498,50 +729,89 @@ impl WeightSource for ZenohWeights {
             if now >= deadline {
                 return None;
             }
-            let next_poll = self.last_poll.map_or(now, |t| t + self.poll_every).max(now);
-            let wait = deadline.min(next_poll).saturating_duration_since(now);
+            // Wake for the next poll, or often while a query's replies may come in.
+            let slice = if !self.pending.is_empty() {
+                Duration::from_millis(10)
+            } else {
+                self.last_poll.map_or(Duration::ZERO, |t| {
+                    (t + self.poll_every).saturating_duration_since(now)
+                })
+            };
+            let wait = deadline.saturating_duration_since(now).min(slice);
             match self.sub.recv_timeout(wait.max(Duration::from_millis(1))) {
                 Ok(Some(s)) => {
                     self.take_sample(&s);
                 }
-                Ok(None) => {
-                    if Instant::now() >= next_poll {
-                        self.poll();
-                    }
-                }
+                Ok(None) => {}
                 Err(_) => return None,
             }
         }
     }
 }
 
-/// Fetches the run's [`RunInfo`] from the learner, waiting up to `wait` for one to answer.
+/// Checks one run-info reply: bounds, JSON, run, and the pinned key's signature.
+fn check_run_info(
+    bytes: &[u8],
+    signature: Option<&[u8]>,
+    run: &str,
+    pinned: Option<&PublicKey>,
+) -> Result<RunInfo, (&'static str, String)> {
+    if let Some(key) = pinned {
+        key.verify_info(bytes, signature)
+            .map_err(|e| (e.reason(), e.to_string()))?;
+    }
+    wire::decode_run_info(bytes, run).map_err(|e| (e.reason(), e.to_string()))
+}
+
+/// Fetches run `run`'s [`RunInfo`] from its learner, waiting up to `wait` for one to answer
+/// with a usable (and, with `net.learner_key`, signed) reply. Unusable replies are counted
+/// and logged, never fatal: the wait goes on.
 pub fn fetch_run_info(
     session: &Session,
     cfg: &NetConfig,
     keys: &Keys,
+    run: &str,
     wait: Duration,
 ) -> Result<RunInfo, NetError> {
+    let pinned = cfg.pinned_key()?;
     let deadline = Instant::now() + wait;
+    let mut refused = WireCounters::default();
     loop {
         let replies = session
             .get(keys.info())
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
             .timeout(Duration::from_millis(cfg.query_timeout_ms))
             .wait()
             .map_err(zerr("query the run info"))?;
         while let Ok(r) = replies.recv() {
-            if let Ok(s) = r.result() {
-                let bytes = s.payload().to_bytes();
-                return serde_json::from_slice(&bytes).map_err(|e| NetError::Zenoh {
-                    what: "read the run info".to_owned(),
-                    message: e.to_string(),
-                });
+            let Ok(s) = r.result() else {
+                continue;
+            };
+            let bytes = s.payload().to_bytes();
+            let sig = s.attachment().map(|a| a.to_bytes().into_owned());
+            match check_run_info(&bytes, sig.as_deref(), run, pinned.as_ref()) {
+                Ok(info) => return Ok(info),
+                Err((reason, message)) => {
+                    refused.reject(reason);
+                    if refused.rejected_total() <= 5 {
+                        eprintln!(
+                            "refused a {}-byte run-info reply ({reason}): {message}",
+                            bytes.len()
+                        );
+                    }
+                }
             }
         }
         if Instant::now() >= deadline {
             return Err(NetError::Zenoh {
                 what: format!("find a learner for `{}`", keys.base()),
-                message: format!("no answer on `{}` within {wait:?}", keys.info()),
+                message: format!(
+                    "no usable answer on `{}` within {wait:?} ({} refused: {:?})",
+                    keys.info(),
+                    refused.rejected_total(),
+                    refused.rejected
+                ),
             });
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -573,11 +843,18 @@ struct Inbox {
 }
 
 /// A received message; an oversized one is not copied (`bytes` empty, `len` its size).
+/// `actor` is the actor id its key names (`traj/<actor>`), if it names one.
 #[derive(Debug)]
 struct Incoming {
     bytes: Vec<u8>,
     len: usize,
+    actor: Option<u32>,
 }
+
+/// Most actor incarnations whose sequence numbers are tracked; beyond it the table restarts
+/// (gaps are then counted from the next chunk each sends), so forged incarnations cannot grow
+/// the learner's memory.
+const MAX_TRACKED_INCARNATIONS: usize = 4096;
 
 #[derive(Debug, Default)]
 struct InboxState {
@@ -684,7 +961,7 @@ impl ChunkSource for ZenohChunkSource {
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let Some(Incoming { bytes, len }) = self.inbox.pop(left) else {
+            let Some(Incoming { bytes, len, actor }) = self.inbox.pop(left) else {
                 let o = self.inbox.take_overflow();
                 if o > 0 {
                     *self
@@ -703,12 +980,30 @@ impl ChunkSource for ZenohChunkSource {
                     max: self.max_bytes,
                 })
             } else {
-                wire::decode_chunk(&bytes, &self.run, self.max_bytes)
+                wire::decode_chunk(&bytes, &self.run, self.max_bytes).and_then(|m| {
+                    // The router's access control lets actor k put only on traj/k; the body
+                    // must name the same actor.
+                    if actor == Some(m.chunk.actor) {
+                        Ok(m)
+                    } else {
+                        Err(WireError::Invalid(format!(
+                            "a chunk of actor {} on the key of actor {actor:?}",
+                            m.chunk.actor
+                        )))
+                    }
+                })
             };
             match decoded {
                 Ok(msg) => {
+                    // Gaps are counted from the first sequence number this learner sees of
+                    // each actor incarnation: a restarted learner joins running actors.
                     let key = (msg.chunk.actor, msg.chunk.incarnation);
-                    let expect = self.next_seq.get(&key).copied().unwrap_or(0);
+                    if self.next_seq.len() >= MAX_TRACKED_INCARNATIONS
+                        && !self.next_seq.contains_key(&key)
+                    {
+                        self.next_seq.clear();
+                    }
+                    let expect = self.next_seq.get(&key).copied().unwrap_or(msg.seq);
                     if msg.seq > expect {
                         self.counters.missing += msg.seq - expect;
                     }
@@ -763,8 +1058,9 @@ impl Drop for ZenohChunkSource {
     }
 }
 
-/// The latest weights message (payload, attachment), shared with the queryable.
-type LatestWeights = Arc<Mutex<Option<(Vec<u8>, Vec<u8>)>>>;
+/// The latest weights message (payload, attachment, `<learner>_<version>`), shared with the
+/// queryable.
+type LatestWeights = Arc<Mutex<Option<(Vec<u8>, Vec<u8>, String)>>>;
 
 /// The learner's end of the weights: a blocking publisher and the latest-weights queryable.
 #[derive(Debug)]
@@ -774,6 +1070,7 @@ pub struct ZenohWeightSink {
     latest: LatestWeights,
     run: String,
     learner: u64,
+    key: Option<Arc<LearnerKey>>,
     _queryable: Queryable<()>,
     _info: Queryable<()>,
     _token: LivelinessToken,
@@ -790,6 +1087,11 @@ impl ZenohWeightSink {
     pub fn incarnation(&self) -> u64 {
         self.learner
     }
+
+    /// Whether weights and run info are signed (`net.signing_key`).
+    pub fn signed(&self) -> bool {
+        self.key.is_some()
+    }
 }
 
 impl WeightSink for ZenohWeightSink {
@@ -797,14 +1099,22 @@ impl WeightSink for ZenohWeightSink {
         let payload = snapshot
             .to_bytes()
             .map_err(|e| TransportClosed(format!("cannot encode weights: {e}")))?;
+        let payload_sha256 = auth::sha256(&payload);
+        let signature = self.key.as_ref().map(|k| {
+            k.sign_weights(&self.run, self.learner, snapshot.version, &payload_sha256)
+                .to_vec()
+        });
         let att = wire::encode_weights_header(&WeightsHeader {
             run: self.run.clone(),
             learner: self.learner,
             version: snapshot.version,
+            payload_sha256,
+            signature,
         })
         .map_err(|e| TransportClosed(e.to_string()))?;
         if let Ok(mut g) = self.latest.lock() {
-            *g = Some((payload.clone(), att.clone()));
+            let tag = format!("{}_{}", self.learner, snapshot.version);
+            *g = Some((payload.clone(), att.clone(), tag));
         }
         self.publisher
             .put(payload)
@@ -842,7 +1152,13 @@ pub fn learner_link(
                 } else {
                     p.to_bytes().into_owned()
                 };
-                inbox.push(Incoming { bytes, len }, cap, block);
+                let actor = s
+                    .key_expr()
+                    .as_str()
+                    .rsplit('/')
+                    .next()
+                    .and_then(|k| k.parse().ok());
+                inbox.push(Incoming { bytes, len, actor }, cap, block);
             })
             .wait()
             .map_err(zerr("subscribe to the trajectories"))?
@@ -896,9 +1212,14 @@ pub fn weight_board(
     incarnation: u64,
 ) -> Result<ZenohWeightSink, NetError> {
     let keys = cfg.keys(&info.run)?;
+    let key = cfg.signing_key()?.map(Arc::new);
+    // Dropped, not blocked, on a congested link: a host that stops reading must not hold up
+    // the learner (peer mode) or the router's other links (client mode) until Zenoh's
+    // `wait_before_close`. A host that missed a put gets the snapshot by its next poll of
+    // the latest-weights queryable.
     let publisher = session
         .declare_publisher(keys.weights())
-        .congestion_control(CongestionControl::Block)
+        .congestion_control(CongestionControl::Drop)
         .wait()
         .map_err(zerr("declare the weights publisher"))?;
     let stats = session
@@ -914,7 +1235,11 @@ pub fn weight_board(
             .declare_queryable(keys.weights_latest())
             .callback(move |q| {
                 let held = latest.lock().ok().and_then(|g| g.clone());
-                if let Some((payload, att)) = held {
+                if let Some((payload, att, tag)) = held {
+                    // The asker has these weights already: no reply, the query just ends.
+                    if q.parameters().get("have") == Some(tag.as_str()) {
+                        return;
+                    }
                     // A failed reply is the asker's timeout; it asks again.
                     let _ = q.reply(key.clone(), payload).attachment(att).wait();
                 }
@@ -926,12 +1251,17 @@ pub fn weight_board(
         what: "encode the run info".to_owned(),
         message: e.to_string(),
     })?;
+    let info_sig = key.as_ref().map(|k| k.sign_info(&info_json).to_vec());
     let info_q = {
         let key = keys.info();
         session
             .declare_queryable(keys.info())
             .callback(move |q| {
-                let _ = q.reply(key.clone(), info_json.clone()).wait();
+                let reply = q.reply(key.clone(), info_json.clone());
+                let _ = match &info_sig {
+                    Some(sig) => reply.attachment(sig.clone()).wait(),
+                    None => reply.wait(),
+                };
             })
             .wait()
             .map_err(zerr("declare the run-info queryable"))?
@@ -947,6 +1277,7 @@ pub fn weight_board(
         latest,
         run: info.run.clone(),
         learner: incarnation,
+        key,
         _queryable: queryable,
         _info: info_q,
         _token: token,

@@ -12,15 +12,21 @@ use bincode::Options as _;
 use serde::{Deserialize, Serialize};
 
 use crate::env::EpisodeStats;
+use crate::policy::PolicyConfig;
 
 /// Magic of a trajectory message.
 pub const CHUNK_MAGIC: [u8; 4] = *b"RVFT";
 /// Magic of a weights attachment.
 pub const WEIGHTS_MAGIC: [u8; 4] = *b"RVFW";
-/// Format version of trajectory messages and weight attachments.
-pub const WIRE_FORMAT_VERSION: u16 = 1;
-/// Largest message decoded by default, bytes.
-pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 256 << 20;
+/// Format version of trajectory messages and weight attachments (2: weights headers carry the
+/// snapshot's SHA-256 and the learner's signature; run info names the learner incarnation and
+/// the network).
+pub const WIRE_FORMAT_VERSION: u16 = 2;
+/// Largest message decoded by default, bytes: a few of the default recipe's chunks (64 envs ×
+/// 64 steps of a 5-step-history observation are about 4 MB) or snapshots (about 1 MB).
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 16 << 20;
+/// Largest run-info message decoded, bytes.
+pub const MAX_RUN_INFO_BYTES: usize = 1 << 20;
 
 /// `steps` consecutive policy steps of `num_envs` environments, collected by one actor with
 /// one policy version. Arrays are time-major: entry `[t, e]` of a per-step array is at
@@ -270,17 +276,22 @@ pub fn decode_chunk(bytes: &[u8], run: &str, max: usize) -> Result<ChunkMessage,
     Ok(msg)
 }
 
-/// The attachment of a weights message: which run, which learner incarnation, which version.
-/// The payload is the snapshot's safetensors bytes.
+/// The attachment of a weights message: which run, which learner incarnation, which version,
+/// the payload's hash and the learner's signature over all four
+/// ([`crate::auth::weights_message`]). The payload is the snapshot's safetensors bytes.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct WeightsHeader {
     /// Run name.
     pub run: String,
-    /// Learner incarnation (new at every learner start; a restarted learner may publish a
-    /// version lower than its predecessor's last).
+    /// Learner incarnation: the learner's start time in Unix nanoseconds, so a restarted
+    /// learner's is larger (it may publish a version lower than its predecessor's last).
     pub learner: u64,
     /// Policy version.
     pub version: u64,
+    /// SHA-256 of the payload.
+    pub payload_sha256: [u8; 32],
+    /// Ed25519 signature of the learner's key (none when the learner has no key).
+    pub signature: Option<Vec<u8>>,
 }
 
 /// Encodes a weights attachment.
@@ -327,6 +338,48 @@ pub struct RunInfo {
     pub seed: u64,
     /// Hash of the training configuration.
     pub config_hash: String,
+    /// The learner incarnation serving the run (as in [`WeightsHeader::learner`]).
+    pub learner: u64,
+    /// The network every snapshot of the run has.
+    pub policy: PolicyConfig,
+}
+
+/// Largest `num_envs × steps_per_env` a run info may ask an actor for (what
+/// `rollout.num_envs` and `rollout.steps_per_env` allow is checked against memory by the
+/// learner; an actor never trusts more than this many env steps per chunk).
+pub const MAX_CHUNK_ENV_STEPS: usize = 1 << 22;
+
+/// Decodes and checks a run-info reply of run `run`: size bound, JSON, run name, and a chunk
+/// shape an actor can allocate.
+pub fn decode_run_info(bytes: &[u8], run: &str) -> Result<RunInfo, WireError> {
+    if bytes.len() > MAX_RUN_INFO_BYTES {
+        return Err(WireError::Oversized {
+            len: bytes.len(),
+            max: MAX_RUN_INFO_BYTES,
+        });
+    }
+    let info: RunInfo =
+        serde_json::from_slice(bytes).map_err(|e| WireError::Body(e.to_string()))?;
+    if info.run != run {
+        return Err(WireError::UnknownRun {
+            got: info.run,
+            want: run.to_owned(),
+        });
+    }
+    let steps = info.num_envs.checked_mul(info.steps_per_env);
+    if info.num_envs == 0
+        || info.steps_per_env == 0
+        || steps.is_none_or(|s| s > MAX_CHUNK_ENV_STEPS)
+    {
+        return Err(WireError::Invalid(format!(
+            "{} envs × {} steps per chunk (at most {MAX_CHUNK_ENV_STEPS} env steps)",
+            info.num_envs, info.steps_per_env
+        )));
+    }
+    info.policy
+        .validate()
+        .map_err(|e| WireError::Invalid(format!("network: {e}")))?;
+    Ok(info)
 }
 
 /// Zenoh key expressions of one run, all under `<prefix>/<run>/`.

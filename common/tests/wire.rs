@@ -149,10 +149,10 @@ fn oversized_version_run_and_nonfinite_are_named() {
         other => panic!("expected oversized, got {other:?}"),
     }
     let mut v2 = bytes.clone();
-    v2[4] = 2;
+    v2[4] = 1;
     assert!(matches!(
         decode_chunk(&v2, "wire-test", MAX),
-        Err(WireError::Version { got: 2, .. })
+        Err(WireError::Version { got: 1, .. })
     ));
     let mut magic = bytes.clone();
     magic[0] = b'X';
@@ -195,6 +195,8 @@ fn weights_headers_round_trip_and_refuse_other_runs() {
         run: "r1".to_owned(),
         learner: 77,
         version: 1234,
+        payload_sha256: [3; 32],
+        signature: Some(vec![9; 64]),
     };
     let b = encode_weights_header(&h).expect("encode");
     assert_eq!(decode_weights_header(&b, "r1").expect("decode"), h);
@@ -226,5 +228,67 @@ fn keys_are_namespaced_and_refuse_wildcards() {
     for bad in ["a*", "a/**", "", "a//b", "a$b", "a?b", "a#b", "a b"] {
         assert!(Keys::new(bad, "r").is_err(), "prefix {bad:?}");
         assert!(Keys::new("p", bad).is_err(), "run {bad:?}");
+    }
+}
+
+#[test]
+fn run_info_is_bounded_checked_and_names_its_run() {
+    use roverfly_common::policy::PolicyConfig;
+    use roverfly_common::wire::{
+        decode_run_info, RunInfo, MAX_CHUNK_ENV_STEPS, MAX_RUN_INFO_BYTES,
+    };
+    let info = RunInfo {
+        run: "r1".to_owned(),
+        env_toml: String::new(),
+        num_envs: 64,
+        steps_per_env: 64,
+        synchronous: true,
+        max_policy_lag: 1,
+        seed: 3,
+        config_hash: "h".to_owned(),
+        learner: 42,
+        policy: PolicyConfig::default(),
+    };
+    let json = serde_json::to_vec(&info).expect("json");
+    assert_eq!(decode_run_info(&json, "r1").expect("decode"), info);
+    assert_eq!(
+        decode_run_info(&json, "r2").expect_err("run").reason(),
+        "unknown_run"
+    );
+    assert_eq!(
+        decode_run_info(b"\x00garbage", "r1")
+            .expect_err("garbage")
+            .reason(),
+        "undecodable"
+    );
+    let huge = vec![b' '; MAX_RUN_INFO_BYTES + 1];
+    assert_eq!(
+        decode_run_info(&huge, "r1").expect_err("size").reason(),
+        "oversized"
+    );
+    // A chunk shape no actor should allocate, and a network the learner would refuse.
+    for bad in [
+        RunInfo {
+            num_envs: MAX_CHUNK_ENV_STEPS,
+            steps_per_env: 2,
+            ..info.clone()
+        },
+        RunInfo {
+            num_envs: 0,
+            ..info.clone()
+        },
+        RunInfo {
+            policy: PolicyConfig {
+                actor_hidden: vec![],
+                ..PolicyConfig::default()
+            },
+            ..info.clone()
+        },
+    ] {
+        let json = serde_json::to_vec(&bad).expect("json");
+        assert_eq!(
+            decode_run_info(&json, "r1").expect_err("invalid").reason(),
+            "invalid"
+        );
     }
 }

@@ -189,7 +189,7 @@ pub fn follow(
         opts.run,
         keys.base()
     ));
-    let info = net::fetch_run_info(&session, &opts.net, &keys, opts.wait)?;
+    let info = net::fetch_run_info(&session, &opts.net, &keys, &opts.run, opts.wait)?;
     let env = EnvConfig::from_toml_str(&info.env_toml)
         .context("the learner's environment configuration does not parse")?;
     let env = if opts.env_sets.is_empty() {
@@ -222,6 +222,20 @@ pub fn follow(
             .map_err(|e| anyhow::anyhow!("cannot subscribe to the learner's progress: {e}"))?
     };
     let mut weights = ZenohWeights::new(&session, &opts.net, &keys, &opts.run)?;
+    let layout = roverfly_common::env::Env::new(Arc::new(env.clone()), 0, 0)
+        .context("the learner's environment cannot be built")?
+        .layout()
+        .clone();
+    weights.expect(
+        net::SnapshotFit {
+            layout,
+            policy: info.policy.clone(),
+        },
+        info.learner,
+    );
+    if opts.net.learner_key.is_none() {
+        log("net.learner_key is not set: the weights followed are not authenticated");
+    }
     let t0 = Instant::now();
     let mut held: Option<u64> = None;
     let mut last_eval: Option<u64> = None;

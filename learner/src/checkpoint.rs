@@ -116,6 +116,13 @@ pub struct TrainState {
     pub shuffle_rng: RngState,
     /// Hash of the configuration the run was started with.
     pub config_hash: String,
+    /// The transport's cumulative counters (`wire/...`) over every earlier learner session of
+    /// the run, which this session's are added to.
+    #[serde(default)]
+    pub wire_counters: std::collections::BTreeMap<String, f64>,
+    /// Chunks dropped by the learner over every earlier session.
+    #[serde(default)]
+    pub dropped_chunks: u64,
 }
 
 /// Everything a resume needs.

@@ -5,12 +5,17 @@ use std::path::Path;
 
 use roverfly_common::config;
 use roverfly_common::env::EnvConfig;
+use roverfly_common::env::ObsLayout;
 use roverfly_common::net::NetConfig;
-use roverfly_common::policy::PolicyConfig;
+use roverfly_common::policy::{ActorCritic, PolicyConfig};
 use roverfly_common::ConfigError;
 use serde::{Deserialize, Serialize};
 
 use crate::ppo::PpoConfig;
+
+/// Most network parameters a run may have (2^24, 64 MB in f32; the paper's network has about
+/// 0.1 M): larger ones take minutes to initialise and gigabytes to train.
+pub const MAX_PARAMETERS: usize = 1 << 24;
 
 /// The default configuration the README's first command trains (`configs/default.toml`).
 pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
@@ -307,6 +312,53 @@ impl TrainConfig {
         self.ppo.validate()?;
         self.policy.validate()?;
         self.env.validate()
+    }
+
+    /// Refuses, by name, a run that cannot fit: a network over [`MAX_PARAMETERS`], or a
+    /// batch, environments, network and (distributed) inbox over the memory this process may
+    /// still use ([`roverfly_common::resources`]). Called before anything large is allocated.
+    pub fn check_resources(
+        &self,
+        layout: &ObsLayout,
+        distributed: bool,
+    ) -> Result<(), ConfigError> {
+        let params: usize = ActorCritic::parameter_shapes(&self.policy, layout)
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum();
+        if params > MAX_PARAMETERS {
+            return Err(ConfigError::invalid(
+                "policy (actor_hidden, critic_hidden, encoders)",
+                format!("{params} parameters"),
+                format!("at most {MAX_PARAMETERS} parameters"),
+            ));
+        }
+        let r = &self.rollout;
+        let per_step = (layout.dim + layout.action_dim + 8) as u64 * 4;
+        let batch = (self.batch_steps() as u64).saturating_mul(per_step);
+        // The actors' chunks in flight and in the channel, the batch, its flattened copy and
+        // the update's buffers: about six batches; every parameter about eight times (weights,
+        // gradients, two Adam moments, bf16 copies, snapshots); each environment 64 KiB.
+        let envs = (r.actors as u64) * (r.num_envs as u64) * 65_536;
+        let mut need = batch
+            .saturating_mul(6)
+            .saturating_add((params as u64).saturating_mul(32))
+            .saturating_add(envs);
+        let mut what = format!(
+            "rollout.actors × num_envs × steps_per_env = {} × {} × {} env steps of {} observation \
+             entries, with a {params}-parameter network",
+            r.actors, r.num_envs, r.steps_per_env, layout.dim
+        );
+        if distributed {
+            let inbox = (self.net.inbox_messages as u64) * (self.net.max_message_bytes as u64);
+            need = need.saturating_add(inbox);
+            what.push_str(&format!(
+                " and a net.inbox_messages × net.max_message_bytes = {} × {} byte inbox",
+                self.net.inbox_messages, self.net.max_message_bytes
+            ));
+        }
+        roverfly_common::resources::check_memory(&what, need)
+            .map_err(|m| ConfigError::invalid("memory", format!("{:.2} GB", need as f64 / 1e9), m))
     }
 
     /// Env steps in one batch (one chunk from every actor).

@@ -159,7 +159,7 @@ pub enum Transport {
 }
 
 /// What actors and evaluators learn about the run from the learner.
-fn run_info(cfg: &TrainConfig, state: &TrainState, hash: &str) -> Result<RunInfo> {
+fn run_info(cfg: &TrainConfig, state: &TrainState, hash: &str, learner: u64) -> Result<RunInfo> {
     let r = &cfg.rollout;
     Ok(RunInfo {
         run: cfg.run_name.clone(),
@@ -170,6 +170,8 @@ fn run_info(cfg: &TrainConfig, state: &TrainState, hash: &str) -> Result<RunInfo
         max_policy_lag: r.max_policy_lag,
         seed: cfg.seed ^ state.resumes.wrapping_mul(0x9E37_79B9_7F4A_7C15),
         config_hash: hash.to_owned(),
+        learner,
+        policy: cfg.policy.clone(),
     })
 }
 
@@ -189,6 +191,10 @@ enum Link {
         live: std::collections::BTreeSet<(u32, u64)>,
         seen: std::collections::BTreeSet<u32>,
         seen_incarnations: std::collections::BTreeSet<(u32, u64)>,
+        /// Actor incarnations that delivered a usable chunk to this learner.
+        delivered: std::collections::BTreeSet<(u32, u64)>,
+        /// Join and loss lines still to print (then they are only counted).
+        log_budget: u32,
         _session: zenoh::Session,
     },
 }
@@ -234,15 +240,28 @@ impl Link {
                 live,
                 seen,
                 seen_incarnations,
+                log_budget,
                 ..
             } => {
                 for e in source.take_events() {
+                    let say = *log_budget > 0;
+                    if say {
+                        *log_budget -= 1;
+                        if *log_budget == 0 {
+                            eprintln!(
+                                "many actor joins and losses: further ones are only counted \
+                                 (charts/actor_tokens, charts/actors)"
+                            );
+                        }
+                    }
                     match e {
                         ActorEvent::Joined { actor, incarnation } => {
                             if live.contains(&(actor, incarnation)) {
                                 continue;
                             }
-                            if seen.insert(actor) {
+                            if !say {
+                                seen.insert(actor);
+                            } else if seen.insert(actor) {
                                 eprintln!("actor {actor} joined (incarnation {incarnation})");
                             } else {
                                 eprintln!(
@@ -254,6 +273,9 @@ impl Link {
                                     }
                                 );
                             }
+                            if seen_incarnations.len() >= 4096 {
+                                seen_incarnations.clear();
+                            }
                             seen_incarnations.insert((actor, incarnation));
                             live.insert((actor, incarnation));
                         }
@@ -264,6 +286,9 @@ impl Link {
                             let discarded = before - pending.len();
                             for _ in 0..discarded {
                                 source.reject("lost_actor");
+                            }
+                            if !say {
+                                continue;
                             }
                             eprintln!(
                                 "actor {actor} (incarnation {incarnation}) lost; {} actor(s) \
@@ -278,10 +303,29 @@ impl Link {
         Ok(())
     }
 
+    /// Live actor incarnations that have delivered a usable chunk (a liveliness token alone
+    /// is only a claim).
     fn actors(&self) -> Option<usize> {
         match self {
             Link::Local { .. } => None,
+            Link::Zenoh {
+                live, delivered, ..
+            } => Some(live.intersection(delivered).count()),
+        }
+    }
+
+    /// Live liveliness tokens of actors.
+    fn actor_tokens(&self) -> Option<usize> {
+        match self {
+            Link::Local { .. } => None,
             Link::Zenoh { live, .. } => Some(live.len()),
+        }
+    }
+
+    /// Notes that `c`'s actor incarnation delivered a usable chunk.
+    fn delivered(&mut self, c: &TrajectoryChunk) {
+        if let Link::Zenoh { delivered, .. } = self {
+            delivered.insert((c.actor, c.incarnation));
         }
     }
 
@@ -317,12 +361,54 @@ impl Link {
     }
 }
 
-/// A learner incarnation id: distinct across restarts of the same run.
+/// Set while [`train_with`] builds the network, environments and transport, cleared when its
+/// loop starts: a signal handler exits at once during initialisation (nothing to save yet)
+/// instead of waiting for an update that is minutes away.
+pub static INITIALISING: AtomicBool = AtomicBool::new(true);
+
+/// How long the learner refuses everything it receives before it says so.
+const REFUSING_WARN_AFTER: Duration = Duration::from_secs(5);
+
+/// Refusals so far: the transport's (which include the learner's own when it counts them)
+/// or, for the in-process transport, the learner's.
+fn refused_total(link: &mut Link, dropped: u64) -> u64 {
+    let transport = link
+        .source()
+        .counters()
+        .into_iter()
+        .find(|(k, _)| k == "wire/rejected")
+        .map_or(0, |(_, v)| v as u64);
+    transport.max(dropped)
+}
+
+/// The transport's counters of this session added to those of earlier sessions.
+fn cumulative(
+    prior: &std::collections::BTreeMap<String, f64>,
+    source: &mut dyn ChunkSource,
+) -> std::collections::BTreeMap<String, f64> {
+    let mut out = prior.clone();
+    for (tag, v) in source.counters() {
+        *out.entry(tag).or_default() += v;
+    }
+    out
+}
+
+/// A learner incarnation id: its start time in Unix nanoseconds, so a restarted learner's is
+/// larger than its predecessor's (actors follow only later incarnations; see
+/// `roverfly_common::net::ZenohWeights`).
 fn incarnation_id() -> u64 {
-    let t = std::time::SystemTime::now()
+    std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64);
-    t ^ (u64::from(std::process::id()) << 32)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+fn warn_unsigned(board: &ZenohWeightSink) {
+    if !board.signed() {
+        eprintln!(
+            "net.signing_key is not set: weights and run info go out unsigned, and anyone who \
+             reaches the network can publish weights to the actors (`roverfly-learner keygen`)"
+        );
+    }
 }
 
 /// Trains `cfg` in one process into `run_dir`, from scratch or from `resume`. Stops at
@@ -355,6 +441,7 @@ pub fn train_with(
     let layout = Env::new(Arc::clone(&env_cfg), cfg.seed, 0)?
         .layout()
         .clone();
+    cfg.check_resources(&layout, matches!(transport, Transport::Zenoh(_)))?;
     let mut ppo_cfg = cfg.ppo.clone();
     if let (PrecisionSetting::Auto, Some(ck)) = (ppo_cfg.precision, &resume) {
         // `auto` continues a run in the arithmetic its checkpoint was trained in.
@@ -382,7 +469,10 @@ pub fn train_with(
         resumes: 0,
         shuffle_rng: RngState::of(ppo.rng()),
         config_hash: hash.clone(),
+        wire_counters: std::collections::BTreeMap::new(),
+        dropped_chunks: 0,
     };
+    let resumed = resume.is_some();
     if let Some(ck) = resume {
         if ck.snapshot.layout != layout {
             bail!(
@@ -419,8 +509,18 @@ pub fn train_with(
         .and_then(|()| std::fs::rename(&tmp, run_dir.join("config.toml")))
         .with_context(|| format!("cannot write {}/config.toml", run_dir.display()))?;
 
-    let mut metrics = Metrics::open(run_dir)
+    let (mut metrics, removed) = Metrics::open_at(run_dir, resumed.then_some(state.env_steps))
         .with_context(|| format!("cannot open metrics in {}", run_dir.display()))?;
+    if removed > 0 {
+        eprintln!(
+            "resuming at env step {}: removed {removed} metrics.csv row(s) written after that \
+             checkpoint (their updates are redone)",
+            state.env_steps
+        );
+    }
+    // Counters of earlier sessions, which this session's add to.
+    let prior_counters = state.wire_counters.clone();
+    let prior_dropped = state.dropped_chunks;
     let r = &cfg.rollout;
     let mut link = match transport {
         Transport::Local | Transport::LocalPublished(_) => {
@@ -432,9 +532,11 @@ pub fn train_with(
                     let session = net_cfg
                         .open(Role::Learner)
                         .context("cannot open the learner's Zenoh session")?;
-                    let info = run_info(cfg, &state, &hash)?;
-                    let mut m = net::weight_board(&session, net_cfg, &info, incarnation_id())
+                    let incarnation = incarnation_id();
+                    let info = run_info(cfg, &state, &hash, incarnation)?;
+                    let mut m = net::weight_board(&session, net_cfg, &info, incarnation)
                         .context("cannot set up the learner's Zenoh keys")?;
+                    warn_unsigned(&m);
                     m.publish(first)?;
                     let (connect, listen) = net_cfg.endpoints(Role::Learner);
                     eprintln!(
@@ -488,9 +590,11 @@ pub fn train_with(
             let session = net_cfg
                 .open(Role::Learner)
                 .context("cannot open the learner's Zenoh session")?;
-            let info = run_info(cfg, &state, &hash)?;
-            let (source, mut board) = net::learner_link(&session, net_cfg, &info, incarnation_id())
+            let incarnation = incarnation_id();
+            let info = run_info(cfg, &state, &hash, incarnation)?;
+            let (source, mut board) = net::learner_link(&session, net_cfg, &info, incarnation)
                 .context("cannot set up the learner's Zenoh keys")?;
+            warn_unsigned(&board);
             board.publish(Arc::new(ppo.snapshot()?))?;
             let (connect, listen) = net_cfg.endpoints(Role::Learner);
             eprintln!(
@@ -503,6 +607,8 @@ pub fn train_with(
                 live: std::collections::BTreeSet::new(),
                 seen: std::collections::BTreeSet::new(),
                 seen_incarnations: std::collections::BTreeSet::new(),
+                delivered: std::collections::BTreeSet::new(),
+                log_budget: 64,
                 _session: session,
             }
         }
@@ -529,9 +635,13 @@ pub fn train_with(
         ..RunSummary::default()
     };
     let mut dropped = 0u64;
+    let mut last_accepted = Instant::now();
+    let mut refused_at_accept = 0u64;
+    let mut last_refusal_warning = Instant::now() - REFUSING_WARN_AFTER;
     let mut by_actor: std::collections::BTreeMap<u32, u64> = std::collections::BTreeMap::new();
     let mut last_ckpt = state.update;
     let mut best = checkpoint::read_best(run_dir);
+    INITIALISING.store(false, Ordering::Relaxed);
     let result: Result<()> = (|| {
         while state.env_steps < cfg.total_env_steps {
             if stop.load(Ordering::Relaxed) {
@@ -582,9 +692,31 @@ pub fn train_with(
                             continue;
                         }
                         lags.push(lag);
+                        link.delivered(&c);
+                        last_accepted = Instant::now();
+                        refused_at_accept = refused_total(&mut link, dropped);
                         chunks.push(c);
                     }
                     Ok(None) => {
+                        let refused = refused_total(&mut link, dropped);
+                        if last_accepted.elapsed() >= REFUSING_WARN_AFTER
+                            && refused > refused_at_accept
+                            && last_refusal_warning.elapsed() >= REFUSING_WARN_AFTER
+                        {
+                            last_refusal_warning = Instant::now();
+                            let secs = last_accepted.elapsed().as_secs_f64();
+                            eprintln!(
+                                "the learner has refused every one of the {} trajectory chunk(s) \
+                                 it received in the last {secs:.0} s (update {}); refusals by \
+                                 reason are in metrics.csv as wire/rejected_*",
+                                refused - refused_at_accept,
+                                ppo.version
+                            );
+                            metrics
+                                .scalar("health/refusing_all_seconds", secs, state.env_steps)
+                                .and_then(|()| metrics.flush())
+                                .context("cannot write metrics")?;
+                        }
                         if idle_since.elapsed() > Duration::from_secs(10) {
                             idle_since = Instant::now();
                             match link.actors() {
@@ -635,7 +767,7 @@ pub fn train_with(
                     &eps,
                     sps,
                     &lags,
-                    dropped,
+                    prior_dropped + dropped,
                 )
                 .context("cannot write metrics")?;
                 // Where this update's wall time went: waiting for the batch (acting and env
@@ -649,15 +781,20 @@ pub fn train_with(
                         .scalar(tag, v, state.env_steps)
                         .context("cannot write metrics")?;
                 }
-                for (tag, v) in link.source().counters() {
+                for (tag, v) in cumulative(&prior_counters, link.source()) {
                     metrics
                         .scalar(&tag, v, state.env_steps)
                         .context("cannot write metrics")?;
                 }
-                if let Some(n) = link.actors() {
-                    metrics
-                        .scalar("charts/actors", n as f64, state.env_steps)
-                        .context("cannot write metrics")?;
+                for (tag, n) in [
+                    ("charts/actors", link.actors()),
+                    ("charts/actor_tokens", link.actor_tokens()),
+                ] {
+                    if let Some(n) = n {
+                        metrics
+                            .scalar(tag, n as f64, state.env_steps)
+                            .context("cannot write metrics")?;
+                    }
                 }
             }
             link.stats(
@@ -725,6 +862,8 @@ pub fn train_with(
             if state.update - last_ckpt >= cfg.checkpoint.every_updates {
                 state.wall_seconds = wall0 + start.elapsed().as_secs_f64();
                 state.shuffle_rng = RngState::of(ppo.rng());
+                state.wire_counters = cumulative(&prior_counters, link.source());
+                state.dropped_chunks = prior_dropped + dropped;
                 let ck = Checkpoint {
                     snapshot: ppo.snapshot()?,
                     adam: ppo.opt.clone(),
@@ -739,6 +878,8 @@ pub fn train_with(
     })();
 
     // Always: stop the actors, write the final checkpoint, the plot.
+    state.wire_counters = cumulative(&prior_counters, link.source());
+    state.dropped_chunks = prior_dropped + dropped;
     link.shutdown();
     if let Some(b) = &bar {
         b.finish();

@@ -51,9 +51,31 @@ struct Cli {
     /// Redraw RUN_DIR/learning_curve.png from its metrics.csv and exit.
     #[arg(long, value_name = "RUN_DIR")]
     plot: Option<PathBuf>,
+    /// Make a new signing key pair in DIR (`learner.key`, readable by its owner only, never
+    /// overwritten; `learner.pub`) and exit. The learner signs with `net.signing_key`; actors
+    /// and evaluators pin `net.learner_key`.
+    #[arg(long, value_name = "DIR")]
+    keygen: Option<PathBuf>,
 }
 
 fn run(cli: Cli) -> Result<()> {
+    if let Some(dir) = &cli.keygen {
+        let public = roverfly_common::auth::LearnerKey::create(dir)
+            .with_context(|| format!("cannot make a key pair in {}", dir.display()))?;
+        let secret = dir.join(roverfly_common::auth::SECRET_KEY_FILE);
+        println!(
+            "secret key: {} (keep it on the learner's host; never copy it elsewhere)\n\
+             public key: {} ({})\n\n\
+             learner's [net]:            signing_key = \"{}\"\n\
+             every actor's and evaluator's [net]: learner_key = \"{}\"",
+            secret.display(),
+            public.to_hex(),
+            dir.join(roverfly_common::auth::PUBLIC_KEY_FILE).display(),
+            secret.display(),
+            public.to_hex()
+        );
+        return Ok(());
+    }
     if let Some(dir) = &cli.plot {
         roverfly_learner::plot::learning_curve(dir)
             .with_context(|| format!("cannot draw {}/learning_curve.png", dir.display()))?;
@@ -97,6 +119,10 @@ fn run(cli: Cli) -> Result<()> {
     {
         let stop = Arc::clone(&stop);
         ctrlc::set_handler(move || {
+            if local::INITIALISING.load(Ordering::Relaxed) {
+                eprintln!("interrupted while initialising: nothing to save yet; exiting");
+                std::process::exit(130);
+            }
             if stop.swap(true, Ordering::Relaxed) {
                 eprintln!("second Ctrl-C: exiting without a final checkpoint");
                 std::process::exit(130);

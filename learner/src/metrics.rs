@@ -130,6 +130,14 @@ impl EventWriter {
         self.record(&event(now(), step as i64, None, Some((tag, value as f32))))
     }
 
+    /// A `SessionLog { status: START }` event at `step` (Event field 6): TensorBoard drops
+    /// the events of earlier files with a later step (a restart's orphaned data).
+    pub fn session_start(&mut self, step: u64) -> std::io::Result<()> {
+        let mut e = event(now(), step as i64, None, None);
+        e.extend_from_slice(&[0x32, 0x02, 0x08, 0x01]);
+        self.record(&e)
+    }
+
     /// Flushes to disk.
     pub fn flush(&mut self) -> std::io::Result<()> {
         self.out.flush()
@@ -147,16 +155,48 @@ impl Metrics {
     /// Opens `metrics.csv` (appending, header written when new) and a new event file in
     /// `run_dir`.
     pub fn open(run_dir: &Path) -> std::io::Result<Self> {
+        Self::open_at(run_dir, None).map(|(m, _)| m)
+    }
+
+    /// Opens a run's metrics to continue from env step `resume` (a resumed run): rows of
+    /// metrics.csv after that step (written by updates after the checkpoint, which the resumed
+    /// run redoes) are removed first, atomically, and the new event file starts with a
+    /// TensorBoard `SessionLog.START` at that step, which makes TensorBoard discard the old
+    /// files' later events. Returns the metrics and the number of rows removed.
+    pub fn open_at(run_dir: &Path, resume: Option<u64>) -> std::io::Result<(Self, usize)> {
         let path = run_dir.join("metrics.csv");
+        let mut removed = 0;
+        if let (Some(step), true) = (resume, path.exists()) {
+            let text = std::fs::read_to_string(&path)?;
+            let mut kept = String::with_capacity(text.len());
+            for (i, line) in text.lines().enumerate() {
+                // A row cut short by a crash has fewer than four fields: removed too.
+                let row_step = (line.split(',').count() == 4)
+                    .then(|| line.split(',').next().and_then(|f| f.parse::<u64>().ok()))
+                    .flatten();
+                if i == 0 || row_step.is_some_and(|s| s <= step) {
+                    kept.push_str(line);
+                    kept.push('\n');
+                } else {
+                    removed += 1;
+                }
+            }
+            if removed > 0 || !text.ends_with('\n') {
+                let tmp = run_dir.join("metrics.csv.tmp");
+                std::fs::write(&tmp, kept)?;
+                std::fs::rename(&tmp, &path)?;
+            }
+        }
         let fresh = !path.exists();
         let mut csv = BufWriter::new(OpenOptions::new().create(true).append(true).open(&path)?);
         if fresh {
             writeln!(csv, "step,wall_time,tag,value")?;
         }
-        Ok(Self {
-            csv,
-            tb: EventWriter::create(run_dir)?,
-        })
+        let mut tb = EventWriter::create(run_dir)?;
+        if let Some(step) = resume {
+            tb.session_start(step)?;
+        }
+        Ok((Self { csv, tb }, removed))
     }
 
     /// Records `tag` = `value` at env step `step` (non-finite values are skipped).
@@ -178,6 +218,34 @@ impl Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resume_removes_the_rows_after_its_checkpoint_and_cut_rows() {
+        let dir = std::env::temp_dir().join(format!("roverfly-metrics-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("metrics.csv");
+        std::fs::write(
+            &path,
+            "step,wall_time,tag,value\n10,1.0,a,1\n20,2.0,a,2\n30,3.0,a,3\n40,4.0,a",
+        )
+        .expect("write");
+        let (mut m, removed) = Metrics::open_at(&dir, Some(20)).expect("open");
+        assert_eq!(removed, 2);
+        m.scalar("a", 3.5, 30).expect("scalar");
+        m.flush().expect("flush");
+        let text = std::fs::read_to_string(&path).expect("read");
+        let steps: Vec<&str> = text
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').next())
+            .collect();
+        assert_eq!(steps, ["10", "20", "30"], "{text}");
+        // A fresh run and a resume with nothing to remove leave the file alone.
+        let (_, removed) = Metrics::open_at(&dir, Some(30)).expect("open");
+        assert_eq!(removed, 0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn crc32c_matches_the_standard_check_value() {

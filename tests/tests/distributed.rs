@@ -235,13 +235,16 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     // counted; training goes on.
     let k = obs.keys.traj(999);
     let mut valid_header = b"RVFT".to_vec();
-    valid_header.extend_from_slice(&1u16.to_le_bytes());
+    valid_header.extend_from_slice(&roverfly_common::wire::WIRE_FORMAT_VERSION.to_le_bytes());
     for payload in [
         b"definitely not a chunk".to_vec(),
         vec![0u8; 3],
         valid_header.clone(),
         [valid_header.clone(), vec![0xff; 64]].concat(),
-        vec![7u8; 5_000_000],
+        // Over the learner's 4 MB bound, under Zenoh's (ours plus 64 KiB for headers): counted.
+        vec![7u8; 4_030_000],
+        // Over Zenoh's receive bound too: Zenoh drops it before it is reassembled.
+        vec![7u8; 10_000_000],
     ] {
         obs.session
             .put(k.clone(), payload)
@@ -272,7 +275,7 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     }
     assert!(learner
         .output()
-        .contains("refused a 5000000-byte trajectory message"));
+        .contains("refused a 4030000-byte trajectory message"));
 
     // Crash the learner; resume it from its checkpoint; the running actors follow.
     let v_old = obs.version().expect("a version");
@@ -309,6 +312,37 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     );
     let out = learner2.output();
     assert!(out.contains("stopped at update"), "{out}");
+    // Honest counters across the restart: gaps are counted from the first chunk the new
+    // learner sees of each running actor (before, the running actors' whole histories counted
+    // as missing: hundreds to thousands of chunks).
+    let missing = last_metric(&run_dir, "wire/missing_chunks").unwrap_or(0.0);
+    assert!(
+        missing <= 10.0,
+        "wire/missing_chunks {missing} after a resume"
+    );
+    // The counters of the killed session's last checkpoint carry over.
+    let rejected = last_metric(&run_dir, "wire/rejected").unwrap_or(0.0);
+    assert!(
+        rejected >= 5.0,
+        "wire/rejected {rejected}: the garbage refusals were forgotten"
+    );
+    assert_no_duplicate_rows(&run_dir);
+}
+
+/// Every (env step, tag) of metrics.csv once: a resumed run's redone updates replace the
+/// rows the crashed session wrote after its checkpoint instead of appearing twice.
+fn assert_no_duplicate_rows(run_dir: &Path) {
+    let text = std::fs::read_to_string(run_dir.join("metrics.csv")).expect("metrics.csv");
+    let mut seen = std::collections::BTreeSet::new();
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        assert!(
+            seen.insert((f[0].to_owned(), f[2].to_owned())),
+            "metrics.csv has step {} of `{}` twice",
+            f[0],
+            f[2]
+        );
+    }
 }
 
 /// Peer mode, no router: the learner listens, two actors connect; both contribute.
@@ -396,8 +430,9 @@ fn frozen_actor_with_large_weights_catches_up() {
     std::thread::sleep(Duration::from_secs(7));
     let (v_during, _) = obs.wait_until("the learner goes on", T, |_, _| true);
     a1.signal("CONT");
+    eprintln!("7 s with actor 1 frozen: v{v_stop} → v{v_during}");
     assert!(
-        v_during >= v_stop + 3,
+        v_during >= v_stop + 20,
         "the learner stalled behind the frozen actor: v{v_stop} → v{v_during}"
     );
     // Both actors end up with the newest weights.

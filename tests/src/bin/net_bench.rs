@@ -48,6 +48,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         max_policy_lag: 1,
         seed: 1,
         config_hash: "bench".to_owned(),
+        learner: 1,
+        policy: PolicyConfig::default(),
     };
     let ls = learner_cfg.open(Role::Learner)?;
     let (mut source, mut board) = net::learner_link(&ls, &learner_cfg, &info, 1)?;
