@@ -125,6 +125,33 @@ fn info_message(json: &[u8]) -> Vec<u8> {
     m
 }
 
+/// Checks that `path` is a regular file that only its owner may read (a secret key: the
+/// learner's signing key, a TLS private key). Returns its metadata.
+pub fn check_private_file(path: &Path) -> Result<std::fs::Metadata, AuthError> {
+    let meta = std::fs::metadata(path).map_err(|e| AuthError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    if !meta.is_file() {
+        return Err(AuthError::Io {
+            path: path.to_path_buf(),
+            message: "not a regular file".to_owned(),
+        });
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        let mode = meta.permissions().mode() & 0o777;
+        if mode & 0o077 != 0 {
+            return Err(AuthError::Permissions {
+                path: path.to_path_buf(),
+                mode,
+            });
+        }
+    }
+    Ok(meta)
+}
+
 /// The learner's secret signing key.
 pub struct LearnerKey(SigningKey);
 
@@ -183,24 +210,7 @@ impl LearnerKey {
             path: path.to_path_buf(),
             message: e.to_string(),
         };
-        let meta = std::fs::metadata(path).map_err(io)?;
-        if !meta.is_file() {
-            return Err(AuthError::Io {
-                path: path.to_path_buf(),
-                message: "not a regular file".to_owned(),
-            });
-        }
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt as _;
-            let mode = meta.permissions().mode() & 0o777;
-            if mode & 0o077 != 0 {
-                return Err(AuthError::Permissions {
-                    path: path.to_path_buf(),
-                    mode,
-                });
-            }
-        }
+        let meta = check_private_file(path)?;
         if meta.len() > 1024 {
             return Err(AuthError::Format {
                 what: format!("secret key {}", path.display()),

@@ -111,6 +111,23 @@ pub struct NetConfig {
     /// weights and run info it did not sign. Unset: anything well-formed is accepted, and the
     /// actor says so at start.
     pub learner_key: Option<String>,
+    /// Mutual TLS (`[net.tls]`): every endpoint is `tls/…` and this process presents its
+    /// certificate, whose common name is its role (deploy/make-certs.sh). Unset: plain TCP,
+    /// neither authenticated nor encrypted (one host, tests), and the process says so.
+    pub tls: Option<TlsConfig>,
+}
+
+/// `[net.tls]`: this process's identity on a mutual-TLS network.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsConfig {
+    /// The cluster's certificate authority (`ca.pem`), which every peer's certificate must
+    /// be signed by.
+    pub ca: PathBuf,
+    /// This process's certificate (`learner.pem`, `actor-<id>.pem`, `eval-<name>.pem`).
+    pub certificate: PathBuf,
+    /// Its private key: a file only its owner may read.
+    pub private_key: PathBuf,
 }
 
 impl Default for NetConfig {
@@ -129,6 +146,7 @@ impl Default for NetConfig {
             query_timeout_ms: 2000,
             signing_key: None,
             learner_key: None,
+            tls: None,
         }
     }
 }
@@ -241,6 +259,35 @@ impl NetConfig {
                 ),
             ));
         }
+        let tls_endpoint = |e: &String| e.starts_with("tls/");
+        let all = self.connect.iter().chain(&self.listen);
+        match &self.tls {
+            Some(_) => {
+                if let Some(e) = all.clone().find(|e| !tls_endpoint(e)) {
+                    return Err(ConfigError::invalid(
+                        "net.connect / net.listen",
+                        e,
+                        "tls/<host>:<port> endpoints with [net.tls]",
+                    ));
+                }
+                if self.connect.is_empty() && self.listen.is_empty() {
+                    return Err(ConfigError::invalid(
+                        "net.connect / net.listen",
+                        "[]",
+                        "explicit tls/<host>:<port> endpoints with [net.tls]",
+                    ));
+                }
+            }
+            None => {
+                if let Some(e) = all.clone().find(|e| tls_endpoint(e)) {
+                    return Err(ConfigError::invalid(
+                        "net.tls",
+                        "unset",
+                        format!("ca, certificate and private_key for the endpoint {e}"),
+                    ));
+                }
+            }
+        }
         if let Some(k) = &self.learner_key {
             PublicKey::from_hex(k).map_err(|e| {
                 ConfigError::invalid("net.learner_key", k, format!("a learner.pub key ({e})"))
@@ -332,6 +379,31 @@ impl NetConfig {
             // A peer-mode open may otherwise wait the whole 500 ms scouting delay (§0.8).
             ("scouting/delay", "50".to_owned()),
         ];
+        let mut entries = entries;
+        if let Some(t) = &self.tls {
+            let path =
+                |p: &PathBuf| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
+            entries.extend([
+                ("transport/link/tls/root_ca_certificate", path(&t.ca)),
+                ("transport/link/tls/enable_mtls", "true".to_owned()),
+                (
+                    "transport/link/tls/connect_certificate",
+                    path(&t.certificate),
+                ),
+                (
+                    "transport/link/tls/connect_private_key",
+                    path(&t.private_key),
+                ),
+                (
+                    "transport/link/tls/listen_certificate",
+                    path(&t.certificate),
+                ),
+                (
+                    "transport/link/tls/listen_private_key",
+                    path(&t.private_key),
+                ),
+            ]);
+        }
         for (key, value) in entries {
             c.insert_json5(key, &value).map_err(|e| NetError::Config {
                 key: key.to_owned(),
@@ -341,8 +413,26 @@ impl NetConfig {
         Ok(c)
     }
 
-    /// Opens a session for `role`.
+    /// Opens a session for `role`, after checking that a TLS private key is private.
     pub fn open(&self, role: Role) -> Result<Session, NetError> {
+        match &self.tls {
+            Some(t) => {
+                auth::check_private_file(&t.private_key).map_err(NetError::Auth)?;
+                for p in [&t.ca, &t.certificate] {
+                    std::fs::metadata(p).map_err(|e| {
+                        NetError::Auth(AuthError::Io {
+                            path: p.clone(),
+                            message: e.to_string(),
+                        })
+                    })?;
+                }
+            }
+            None => eprintln!(
+                "net: plain TCP ({:?} mode): connections are neither authenticated nor \
+                 encrypted; across hosts use [net.tls] (deploy/README.md)",
+                self.mode
+            ),
+        }
         let c = self.zenoh_config(role)?;
         zenoh::open(c).wait().map_err(zerr("open a session"))
     }

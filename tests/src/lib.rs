@@ -24,7 +24,22 @@ pub fn bin(name: &str) -> PathBuf {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let built = BUILT.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_owned());
-        let status = Command::new(cargo)
+        let mut cmd = Command::new(cargo);
+        // The variables `cargo test` sets for this test process (CARGO_MANIFEST_DIR,
+        // CARGO_PKG_NAME, ...) must not reach the nested cargo: build scripts that declare
+        // `rerun-if-env-changed` on them (ring's) would rerun, and every crate above them
+        // (rustls, zenoh, all of ours) would be rebuilt, twice per test run.
+        for (k, _) in std::env::vars_os() {
+            let k = k.to_string_lossy().into_owned();
+            let keep = matches!(k.as_str(), "CARGO_HOME" | "CARGO_TARGET_DIR")
+                || k.starts_with("CARGO_BUILD_")
+                || k.starts_with("CARGO_PROFILE_")
+                || k.starts_with("CARGO_TERM_");
+            if (k.starts_with("CARGO_") && !keep) || k == "LD_LIBRARY_PATH" {
+                cmd.env_remove(&k);
+            }
+        }
+        let status = cmd
             .current_dir(root())
             .args([
                 "build",
@@ -305,7 +320,6 @@ pub struct Observer {
 impl Observer {
     /// Connects to `endpoint` (client mode through a router, or peer mode to a listener).
     pub fn new(endpoint: &str, client: bool, prefix: &str, run: &str) -> Observer {
-        use zenoh::Wait as _;
         let net = roverfly_common::net::NetConfig {
             mode: if client {
                 roverfly_common::net::Mode::Client
@@ -316,6 +330,12 @@ impl Observer {
             prefix: prefix.to_owned(),
             ..Default::default()
         };
+        Self::with_net(&net, run)
+    }
+
+    /// Connects with `net` (e.g. with `[net.tls]`).
+    pub fn with_net(net: &roverfly_common::net::NetConfig, run: &str) -> Observer {
+        use zenoh::Wait as _;
         let session = net
             .open(roverfly_common::net::Role::Actor)
             .expect("observer session");
