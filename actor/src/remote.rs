@@ -117,6 +117,27 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
     let env_cfg = EnvConfig::from_toml_str(&info.env_toml)
         .map_err(|e| anyhow!("the learner's [env] does not parse here: {e}"))?;
     let n = opts.num_envs.unwrap_or(info.num_envs).max(1);
+    // A chunk being collected and one being sent, each env's state: refused by name when the
+    // host cannot hold them.
+    let obs_dim = roverfly_common::env::ObsLayout::new(
+        env_cfg.observation.history,
+        env_cfg.observation.preview,
+        env_cfg.action.dim(),
+    )
+    .dim;
+    let per_step = (obs_dim + env_cfg.action.dim() + 8) as u64 * 4;
+    let need = (n as u64 * info.steps_per_env as u64)
+        .saturating_mul(per_step)
+        .saturating_mul(2)
+        .saturating_add(n as u64 * 65_536);
+    roverfly_common::resources::check_memory(
+        &format!(
+            "{n} environments × {} steps per chunk of {obs_dim} observation entries",
+            info.steps_per_env
+        ),
+        need,
+    )
+    .map_err(|m| anyhow!("{m} (--envs, or the run's rollout.num_envs)"))?;
     let incarnation = incarnation_id();
     let _token = net::actor_token(&session, &keys, opts.id, incarnation)?;
     let sink = ZenohChunkSink::new(&session, &keys, &opts.run, opts.id)?;

@@ -2,14 +2,21 @@
 //! [`WeightSink`] traits as the in-process one, over a Zenoh session (peer mode on one host,
 //! client mode through a `zenohd` router across hosts).
 //!
-//! Delivery (candle-zenoh-notes.md §0.7, §2):
-//! - Weights and trajectories are put reliable with [`CongestionControl::Block`]; `Drop` loses
-//!   large fragmented messages under load.
-//! - Actors receive weights into a [`RingChannel`] of one: a slow actor never stalls the
-//!   learner's receive path and always holds the newest snapshot it saw. Because a stalled link
-//!   can still be closed by Zenoh (after `wait_before_close`), an actor also asks the learner's
-//!   queryable for the latest weights every `weights_poll_ms`, so it always ends up with the
-//!   newest weights even when a put was lost.
+//! Delivery:
+//! - Trajectories are put reliable with [`CongestionControl::Block`]: an actor waits for its
+//!   own link, which is the backpressure.
+//! - Weights are put with [`CongestionControl::Drop`], and the queries for the latest weights
+//!   ask for dropped replies: a host that stops reading (frozen, or cut off) must never hold
+//!   up the learner's publisher or the router's other links until Zenoh's `wait_before_close`
+//!   (measured on a 10 s partition of one actor in `deploy/netns-test.sh`: a 5.1 s stall and
+//!   the healthy actor declared lost with `Block`, at most 0.03 s between updates with
+//!   `Drop`). Whatever a host misses it gets from its next poll of the learner's
+//!   latest-weights queryable, every `weights_poll_ms`; a poll names the snapshot held, which
+//!   the learner does not send again, so polls are cheap, and they never block the rollout.
+//! - Actors receive weights into a [`RingChannel`] of one and always hold the newest snapshot
+//!   they accepted. What they accept is checked first ([`ZenohWeights`]): the learner's
+//!   signature when `net.learner_key` is pinned ([`crate::auth`]), the payload's hash, the
+//!   learner incarnation, and that the snapshot fits the run.
 //! - Flow control is by policy version: an actor sends at most `max_policy_lag + 1` chunks
 //!   (one, when synchronous) acted with one version, then waits for the next (see
 //!   `RolloutWorker::run`), so the actors can never flood a learner that falls behind.

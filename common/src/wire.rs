@@ -347,7 +347,7 @@ pub struct RunInfo {
 /// Largest `num_envs × steps_per_env` a run info may ask an actor for (what
 /// `rollout.num_envs` and `rollout.steps_per_env` allow is checked against memory by the
 /// learner; an actor never trusts more than this many env steps per chunk).
-pub const MAX_CHUNK_ENV_STEPS: usize = 1 << 22;
+pub const MAX_CHUNK_ENV_STEPS: usize = 1 << 20;
 
 /// Decodes and checks a run-info reply of run `run`: size bound, JSON, run name, and a chunk
 /// shape an actor can allocate.

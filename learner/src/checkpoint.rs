@@ -302,19 +302,37 @@ pub fn read_latest(run_dir: &Path) -> Result<Checkpoint, CheckpointError> {
 
 /// Reads one checkpoint folder.
 pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
-    let p = path.join("policy.safetensors");
-    let bytes = fs::read(&p).map_err(io(&p))?;
-    let snapshot = PolicySnapshot::from_bytes(&bytes).map_err(|e| corrupt(&p, e.to_string()))?;
-    let o = path.join("optimizer.safetensors");
-    let bytes = fs::read(&o).map_err(io(&o))?;
-    let adam = optimizer_from(&bytes, &snapshot).map_err(|e| corrupt(&o, e))?;
-    let s = path.join("state.json");
-    let bytes = fs::read(&s).map_err(io(&s))?;
+    let file = |name: &str| {
+        let p = path.join(name);
+        fs::read(&p).map_err(io(&p))
+    };
+    let (policy, optimizer, state) = (
+        file("policy.safetensors")?,
+        file("optimizer.safetensors")?,
+        file("state.json")?,
+    );
+    let c = path.join("config.toml");
+    let config_toml = fs::read_to_string(&c).map_err(io(&c))?;
+    decode(&policy, &optimizer, &state, config_toml)
+        .map_err(|(name, message)| corrupt(&path.join(name), message))
+}
+
+/// Decodes and cross-checks a checkpoint's files (untrusted bytes): the error names the file
+/// at fault.
+pub fn decode(
+    policy: &[u8],
+    optimizer: &[u8],
+    state: &[u8],
+    config_toml: String,
+) -> Result<Checkpoint, (&'static str, String)> {
+    let snapshot =
+        PolicySnapshot::from_bytes(policy).map_err(|e| ("policy.safetensors", e.to_string()))?;
+    let adam = optimizer_from(optimizer, &snapshot).map_err(|e| ("optimizer.safetensors", e))?;
     let state: TrainState =
-        serde_json::from_slice(&bytes).map_err(|e| corrupt(&s, e.to_string()))?;
+        serde_json::from_slice(state).map_err(|e| ("state.json", e.to_string()))?;
     if state.format_version != CHECKPOINT_FORMAT_VERSION {
-        return Err(corrupt(
-            &s,
+        return Err((
+            "state.json",
             format!(
                 "format_version {}, this build reads {CHECKPOINT_FORMAT_VERSION}",
                 state.format_version
@@ -322,8 +340,8 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
         ));
     }
     if state.update != snapshot.version {
-        return Err(corrupt(
-            &s,
+        return Err((
+            "state.json",
             format!(
                 "update {} but the policy is version {}",
                 state.update, snapshot.version
@@ -331,10 +349,8 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
         ));
     }
     if state.shuffle_rng.restore().is_none() {
-        return Err(corrupt(&s, "unreadable shuffle_rng"));
+        return Err(("state.json", "unreadable shuffle_rng".to_owned()));
     }
-    let c = path.join("config.toml");
-    let config_toml = fs::read_to_string(&c).map_err(io(&c))?;
     Ok(Checkpoint {
         snapshot,
         adam,

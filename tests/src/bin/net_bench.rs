@@ -59,6 +59,33 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut sink = ZenohChunkSink::new(&as_, &keys, "bench", 0)?;
     std::thread::sleep(Duration::from_millis(500));
 
+    // What authenticating a snapshot costs: SHA-256 of the payload and the Ed25519 signature
+    // (learner), the same hash and the verification (actor).
+    {
+        let key = roverfly_common::auth::LearnerKey::from_bytes(&[5; 32]);
+        let public = key.public();
+        let (net, _) = ActorCritic::init(&PolicyConfig::default(), &layout, 1)?;
+        let snap = PolicySnapshot::capture(&net, &layout, &Normalizer::new(layout.dim, 10.0), 1, "b")?;
+        let bytes = snap.to_bytes()?;
+        let n = 50;
+        let t = Instant::now();
+        let mut sig = [0u8; 64];
+        for v in 0..n {
+            let h = roverfly_common::auth::sha256(&bytes);
+            sig = key.sign_weights("bench", 1, v, &h);
+        }
+        let sign_ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
+        let t = Instant::now();
+        for _ in 0..n {
+            let h = roverfly_common::auth::sha256(&bytes);
+            let _ = public.verify_weights("bench", 1, n - 1, &h, Some(&sig));
+        }
+        let verify_ms = t.elapsed().as_secs_f64() * 1e3 / n as f64;
+        println!(
+            "authentication of a {:.2} MB snapshot: hash + sign {sign_ms:.2} ms, hash + verify {verify_ms:.2} ms",
+            bytes.len() as f64 / 1e6
+        );
+    }
     println!("weight broadcast, publish → decoded snapshot in the subscriber (100 versions, 30 ms apart)");
     let big = PolicyConfig {
         actor_hidden: vec![640, 640],
