@@ -235,6 +235,28 @@ pub fn dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints")
 }
 
+/// Removes what a crash mid-write left in a run's checkpoint folder (`*.tmp` folders and
+/// files, never a complete checkpoint); returns how many.
+pub fn remove_stale(run_dir: &Path) -> Result<usize, CheckpointError> {
+    let root = dir(run_dir);
+    let Ok(entries) = fs::read_dir(&root) else {
+        return Ok(0);
+    };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "tmp") {
+            if p.is_dir() {
+                fs::remove_dir_all(&p).map_err(io(&p))?;
+            } else {
+                fs::remove_file(&p).map_err(io(&p))?;
+            }
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
 /// Writes `ckpt` atomically and keeps the newest `keep`; returns its folder.
 pub fn write(run_dir: &Path, ckpt: &Checkpoint, keep: usize) -> Result<PathBuf, CheckpointError> {
     let root = dir(run_dir);

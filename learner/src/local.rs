@@ -509,6 +509,10 @@ pub fn train_with(
         .and_then(|()| std::fs::rename(&tmp, run_dir.join("config.toml")))
         .with_context(|| format!("cannot write {}/config.toml", run_dir.display()))?;
 
+    let stale = checkpoint::remove_stale(run_dir)?;
+    if stale > 0 {
+        eprintln!("removed {stale} unfinished checkpoint write(s) (*.tmp) left by a crash");
+    }
     let (mut metrics, removed) = Metrics::open_at(run_dir, resumed.then_some(state.env_steps))
         .with_context(|| format!("cannot open metrics in {}", run_dir.display()))?;
     if removed > 0 {

@@ -146,6 +146,11 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     assert!(!o.status.success());
     assert!(text(&o).contains("--resume"), "{}", text(&o));
 
+    // A crash mid-write leaves a `.tmp` folder: the resume removes it and says so.
+    let stale = dir.join("checkpoints/update-00000050.tmp");
+    std::fs::create_dir_all(&stale).expect("stale folder");
+    std::fs::write(stale.join("policy.safetensors"), b"half a file").expect("stale file");
+
     // Resume for 20 more updates: counters and the metrics log continue.
     let d = dir.to_str().expect("utf-8");
     let o = run(&[
@@ -157,6 +162,15 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
         "--quiet",
     ]);
     assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        !stale.exists(),
+        "the stale .tmp checkpoint folder is still there"
+    );
+    assert!(
+        text(&o).contains("removed 1 unfinished checkpoint write"),
+        "{}",
+        text(&o)
+    );
     let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
     assert_eq!(latest.trim(), "update-00000060");
     let csv2 = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");

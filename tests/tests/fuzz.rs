@@ -10,10 +10,22 @@ fn every_target_runs_clean_on_a_short_budget() {
         .output()
         .expect("run the fuzzer");
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
-    for t in ["chunk", "weights-header", "snapshot", "run-info", "checkpoint", "onnx"] {
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for t in [
+        "chunk",
+        "weights-header",
+        "snapshot",
+        "run-info",
+        "checkpoint",
+        "onnx",
+    ] {
         assert!(
-            text.lines().any(|l| l.starts_with(t) && l.contains("3000 inputs")),
+            text.lines()
+                .any(|l| l.starts_with(t) && l.contains("3000 inputs")),
             "target {t} did not run:\n{text}"
         );
     }
@@ -25,7 +37,10 @@ fn the_allocation_bound_aborts_the_run() {
         .arg("--self-test-allocation")
         .output()
         .expect("run the fuzzer");
-    assert!(!out.status.success(), "an oversized allocation went through");
+    assert!(
+        !out.status.success(),
+        "an oversized allocation went through"
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("an allocation of"), "{err}");
 }

@@ -244,14 +244,9 @@ fn onnx_seeds() -> Vec<Vec<u8>> {
         ..PolicyConfig::default()
     };
     let (net, _) = ActorCritic::init(&policy, &layout, 7).expect("network");
-    let snap = PolicySnapshot::capture(
-        &net,
-        &layout,
-        &Normalizer::new(layout.dim, 10.0),
-        1,
-        "fuzz",
-    )
-    .expect("snapshot");
+    let snap =
+        PolicySnapshot::capture(&net, &layout, &Normalizer::new(layout.dim, 10.0), 1, "fuzz")
+            .expect("snapshot");
     let model = roverfly_eval::export::export_model(&snap, &env, &[1]).expect("export");
     vec![model.encode_to_vec()]
 }
@@ -354,7 +349,9 @@ fn mutate(rng: &mut ChaCha8Rng, seeds: &[Vec<u8>]) -> Vec<u8> {
                 let i = rng.random_range(0..=len - width);
                 let mut v = INTERESTING[rng.random_range(0..INTERESTING.len())];
                 if rng.random_bool(0.3) {
-                    v = v.wrapping_add(len as u64).wrapping_sub(rng.random_range(0..16));
+                    v = v
+                        .wrapping_add(len as u64)
+                        .wrapping_sub(rng.random_range(0..16));
                 }
                 b[i..i + width].copy_from_slice(&v.to_le_bytes()[..width]);
             }
@@ -466,7 +463,11 @@ fn main() -> std::process::ExitCode {
     println!(
         "all: {total} inputs in {:.1} s (seed {seed}); {}",
         t_all.elapsed().as_secs_f64(),
-        if failed { "FAILED" } else { "no panics, no oversized allocation" }
+        if failed {
+            "FAILED"
+        } else {
+            "no panics, no oversized allocation"
+        }
     );
     if failed {
         std::process::ExitCode::FAILURE

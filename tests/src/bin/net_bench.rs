@@ -65,7 +65,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let key = roverfly_common::auth::LearnerKey::from_bytes(&[5; 32]);
         let public = key.public();
         let (net, _) = ActorCritic::init(&PolicyConfig::default(), &layout, 1)?;
-        let snap = PolicySnapshot::capture(&net, &layout, &Normalizer::new(layout.dim, 10.0), 1, "b")?;
+        let snap =
+            PolicySnapshot::capture(&net, &layout, &Normalizer::new(layout.dim, 10.0), 1, "b")?;
         let bytes = snap.to_bytes()?;
         let n = 50;
         let t = Instant::now();
