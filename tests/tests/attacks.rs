@@ -85,7 +85,9 @@ struct Cluster {
     prefix: String,
     run: String,
     runs: PathBuf,
-    _router: Proc,
+    peer: bool,
+    extra_connect: Vec<String>,
+    _router: Option<Proc>,
     learner: Proc,
     actors: Vec<Proc>,
     actor_sets: Vec<String>,
@@ -94,12 +96,34 @@ struct Cluster {
 impl Cluster {
     /// A router, a learner with `learner_sets` and one actor with `actor_sets`.
     fn start(name: &str, learner_sets: &[String], actor_sets: &[String]) -> Cluster {
+        Self::start_in(name, false, learner_sets, actor_sets, &[])
+    }
+
+    /// The same in peer mode (`peer`: no router; the learner listens, everyone connects to it)
+    /// or through a router (client mode).
+    fn start_in(
+        name: &str,
+        peer: bool,
+        learner_sets: &[String],
+        actor_sets: &[String],
+        actor_extra_connect: &[String],
+    ) -> Cluster {
         let dir = scratch(name);
         let port = free_port();
         let ep = format!("tcp/127.0.0.1:{port}");
         let prefix = unique_prefix(name);
         let run = "atk".to_owned();
-        let router = router(&dir, port);
+        let router = (!peer).then(|| router(&dir, port));
+        let net: Vec<String> = if peer {
+            vec!["--listen".to_owned(), ep.clone()]
+        } else {
+            vec![
+                "--mode".to_owned(),
+                "client".to_owned(),
+                "--connect".to_owned(),
+                ep.clone(),
+            ]
+        };
         let config = write_config(&dir, &run, 1);
         let runs = dir.join("runs");
         let mut args = vec![
@@ -108,13 +132,10 @@ impl Cluster {
             "--runs-dir".to_owned(),
             runs.display().to_string(),
             "--quiet".to_owned(),
-            "--mode".to_owned(),
-            "client".to_owned(),
-            "--connect".to_owned(),
-            ep.clone(),
             "--set".to_owned(),
             format!("net.prefix=\"{prefix}\""),
         ];
+        args.extend(net);
         for s in learner_sets {
             args.extend(["--set".to_owned(), s.clone()]);
         }
@@ -125,6 +146,8 @@ impl Cluster {
             prefix,
             run,
             runs,
+            peer,
+            extra_connect: actor_extra_connect.to_vec(),
             _router: router,
             learner,
             actors: Vec::new(),
@@ -145,13 +168,17 @@ impl Cluster {
             "0.3".to_owned(),
             "--wait".to_owned(),
             "60".to_owned(),
-            "--mode".to_owned(),
-            "client".to_owned(),
             "--connect".to_owned(),
             self.ep.clone(),
             "--set".to_owned(),
             format!("net.prefix=\"{}\"", self.prefix),
         ];
+        if !self.peer {
+            args.extend(["--mode".to_owned(), "client".to_owned()]);
+        }
+        for e in &self.extra_connect {
+            args.extend(["--connect".to_owned(), e.clone()]);
+        }
         for s in &self.actor_sets {
             args.extend(["--set".to_owned(), s.clone()]);
         }
@@ -215,6 +242,16 @@ fn capture_weights(obs: &Observer) -> (WeightsHeader, PolicySnapshot) {
 /// Publishes `snap` as weights with a header claiming `learner` and the snapshot's version,
 /// with a correct payload hash and the given signature.
 fn put_weights(obs: &Observer, snap: &PolicySnapshot, learner: u64, signature: Option<Vec<u8>>) {
+    put_weights_on((&obs.session, &obs.keys), snap, learner, signature);
+}
+
+/// [`put_weights`] from any session.
+fn put_weights_on(
+    (session, keys): (&zenoh::Session, &wire::Keys),
+    snap: &PolicySnapshot,
+    learner: u64,
+    signature: Option<Vec<u8>>,
+) {
     let payload = snap.to_bytes().expect("encode snapshot");
     let h = WeightsHeader {
         run: "atk".to_owned(),
@@ -224,8 +261,8 @@ fn put_weights(obs: &Observer, snap: &PolicySnapshot, learner: u64, signature: O
         signature,
     };
     let att = wire::encode_weights_header(&h).expect("encode header");
-    obs.session
-        .put(obs.keys.weights(), payload)
+    session
+        .put(keys.weights(), payload)
         .attachment(att)
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
@@ -474,6 +511,67 @@ fn an_unsigned_cluster_survives_unusable_messages_and_reports_refusing_everythin
             a.output()
         );
     }
+    c.learner.signal("INT");
+    assert!(c.learner.wait_exit(T), "{}", c.learner.output());
+}
+
+/// Peer mode, no router to enforce anything: a hostile peer that the actor is connected to
+/// (here: one more endpoint in the actor's `net.connect`) publishes well-formed forged
+/// weights (unsigned, or signed by another key) straight to it, and the actor refuses them by
+/// signature; training goes on.
+#[test]
+fn in_peer_mode_forged_weights_are_refused_by_signature() {
+    let keydir = scratch("attack-peer-keys");
+    let (secret, public) = keygen(&keydir);
+    let hostile = format!("tcp/127.0.0.1:{}", free_port());
+    let mut c = Cluster::start_in(
+        "attack-peer",
+        true,
+        &[format!("net.signing_key=\"{}\"", secret.display())],
+        &[format!("net.learner_key=\"{public}\"")],
+        std::slice::from_ref(&hostile),
+    );
+    // The hostile peer, listening where the actor also connects (it keeps retrying).
+    let hostile_net = roverfly_common::net::NetConfig {
+        listen: vec![hostile.clone()],
+        prefix: c.prefix.clone(),
+        ..Default::default()
+    };
+    let h_session = hostile_net
+        .open(roverfly_common::net::Role::Learner)
+        .expect("hostile peer");
+    let h_keys = hostile_net.keys(&c.run).expect("keys");
+    let mut obs = Observer::new(&c.ep, false, &c.prefix, &c.run);
+    let (v0, _) = obs.wait_until("training starts", T, |v, _| v >= 3);
+    wait_actor_version(&c.actors[0], v0);
+    let (h, snap) = capture_weights(&obs);
+    let intruder = LearnerKey::from_bytes(&[0x24; 32]);
+    for _ in 0..3 {
+        let hostile_obs = (&h_session, &h_keys);
+        put_weights_on(
+            hostile_obs,
+            &zeroed(&snap, h.version + 500),
+            h.learner,
+            None,
+        );
+        let forged = zeroed(&snap, h.version + 501);
+        let payload = forged.to_bytes().expect("encode");
+        let sig = intruder.sign_weights("atk", h.learner, forged.version, &auth::sha256(&payload));
+        put_weights_on(hostile_obs, &forged, h.learner, Some(sig.to_vec()));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (v1, _) = obs.wait_until("training goes on", T, |v, _| v >= v0 + 20);
+    wait_actor_version(&c.actors[0], v1);
+    let a0 = c.actors[0].output();
+    assert!(a0.contains("refused a weights message (unsigned)"), "{a0}");
+    assert!(
+        a0.contains("refused a weights message (bad_signature)"),
+        "{a0}"
+    );
+    assert!(
+        actor_version(&c.actors[0]).is_some_and(|v| v < h.version + 500),
+        "the actor flew a forged version:\n{a0}"
+    );
     c.learner.signal("INT");
     assert!(c.learner.wait_exit(T), "{}", c.learner.output());
 }

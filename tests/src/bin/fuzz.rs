@@ -68,9 +68,9 @@ fn oversized(size: usize) -> ! {
         .unwrap_or("?");
     let mut buf = [0u8; 160];
     let mut cur = std::io::Cursor::new(&mut buf[..]);
-    let _ = write!(
+    let _ = writeln!(
         cur,
-        "FAIL: target {t}, input {}: an allocation of {size} bytes\n",
+        "FAIL: target {t}, input {}: an allocation of {size} bytes",
         CURRENT_INPUT.load(Ordering::Relaxed)
     );
     let n = cur.position() as usize;
