@@ -77,7 +77,7 @@ enum Cmd {
 fn main() -> ExitCode {
     roverfly_actor::cli::tune_allocator();
     // One gemm thread: actors share the cores with each other and the learner
-    // (candle-zenoh-notes.md §0.1).
+    // (measured: spinning pools slow a 2-core machine, BENCHMARKS.md).
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }

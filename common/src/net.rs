@@ -98,7 +98,7 @@ pub struct NetConfig {
     pub multicast_scouting: bool,
     /// Key-expression prefix; every key is `<prefix>/<run>/...`.
     pub prefix: String,
-    /// Link lease, ms: how soon a hung process is declared gone (candle-zenoh-notes.md §0.9).
+    /// Link lease, ms: how soon a hung process is declared gone.
     pub lease_ms: u64,
     /// Largest message accepted, bytes.
     pub max_message_bytes: usize,

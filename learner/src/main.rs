@@ -180,7 +180,7 @@ fn run(cli: Cli) -> Result<()> {
 
 fn main() -> ExitCode {
     roverfly_actor::cli::tune_allocator();
-    // candle's thread pools spin on a busy 2-core machine (candle-zenoh-notes.md §0.1): one
+    // candle's thread pools spin on a busy 2-core machine (BENCHMARKS.md): one
     // thread unless the user asks otherwise. Set before candle reads it.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");

@@ -385,3 +385,31 @@ impl Observer {
         }
     }
 }
+
+/// The newest policy version an actor process reported (`policy vN` in its log).
+pub fn actor_version(p: &Proc) -> Option<u64> {
+    p.output()
+        .lines()
+        .rev()
+        .find_map(|l| l.split("policy v").nth(1))
+        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|d| d.parse().ok())
+}
+
+/// Waits until an actor reports policy `at_least` or later; returns the version.
+pub fn wait_actor_version(p: &Proc, at_least: u64, timeout: Duration) -> u64 {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(v) = actor_version(p).filter(|&v| v >= at_least) {
+            return v;
+        }
+        if Instant::now() > deadline {
+            panic!(
+                "{} never reported policy v{at_least} or later:\n{}",
+                p.name,
+                p.output()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}

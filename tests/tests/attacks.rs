@@ -11,7 +11,9 @@ use roverfly_common::auth::{self, LearnerKey};
 use roverfly_common::env::ObsLayout;
 use roverfly_common::policy::PolicySnapshot;
 use roverfly_common::wire::{self, WeightsHeader};
-use roverfly_tests::{bin, free_port, last_metric, router, scratch, unique_prefix, Observer, Proc};
+use roverfly_tests::{
+    actor_version, bin, free_port, last_metric, router, scratch, unique_prefix, Observer, Proc,
+};
 use zenoh::Wait as _;
 
 const T: Duration = Duration::from_secs(60);
@@ -196,30 +198,8 @@ impl Cluster {
     }
 }
 
-/// The newest policy version an actor reported.
-fn actor_version(p: &Proc) -> Option<u64> {
-    p.output()
-        .lines()
-        .rev()
-        .find_map(|l| l.split("policy v").nth(1))
-        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
-        .and_then(|d| d.parse().ok())
-}
-
 fn wait_actor_version(p: &Proc, at_least: u64) -> u64 {
-    let deadline = Instant::now() + T;
-    loop {
-        if let Some(v) = actor_version(p).filter(|&v| v >= at_least) {
-            return v;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "{} never reported policy v{at_least} or later:\n{}",
-            p.name,
-            p.output()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    roverfly_tests::wait_actor_version(p, at_least, T)
 }
 
 /// One real weights message of the run: (header, snapshot).

@@ -6,7 +6,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use roverfly_tests::{
-    bin, chunks_by_actor, free_port, last_metric, router, scratch, unique_prefix, Observer, Proc,
+    bin, chunks_by_actor, free_port, last_metric, router, scratch, unique_prefix,
+    wait_actor_version, Observer, Proc,
 };
 use zenoh::Wait as _;
 
@@ -95,33 +96,6 @@ fn actor_args(run: &str, id: u32, prefix: &str, net: &[String]) -> Vec<String> {
     ];
     a.extend_from_slice(net);
     a
-}
-
-/// The newest policy version an actor reported.
-fn actor_version(p: &Proc) -> Option<u64> {
-    p.output()
-        .lines()
-        .rev()
-        .find_map(|l| l.split("policy v").nth(1))
-        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
-        .and_then(|d| d.parse().ok())
-}
-
-fn wait_actor_version(p: &Proc, at_least: u64, timeout: Duration) -> u64 {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(v) = actor_version(p).filter(|&v| v >= at_least) {
-            return v;
-        }
-        if Instant::now() > deadline {
-            panic!(
-                "{} never reported policy v{at_least} or later:\n{}",
-                p.name,
-                p.output()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
 }
 
 const T: Duration = Duration::from_secs(60);

@@ -99,10 +99,11 @@ kind = "hover"
     p
 }
 
-/// The learner's `wire/rejected` and `wire/received_messages` so far.
+/// The learner's `wire/rejected_bad_magic` (what the garbage below is refused as: nothing
+/// else in this run makes it) and `wire/received_messages` so far.
 fn learner_counts(run_dir: &Path) -> (f64, f64) {
     (
-        last_metric(run_dir, "wire/rejected").unwrap_or(0.0),
+        last_metric(run_dir, "wire/rejected_bad_magic").unwrap_or(0.0),
         last_metric(run_dir, "wire/received_messages").unwrap_or(0.0),
     )
 }
@@ -300,11 +301,20 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         .expect("open");
     let k = intruder.keys(run).expect("keys");
     std::thread::sleep(Duration::from_secs(1));
+    // The control: garbage on its own key reaches the learner (and is refused by it). Put
+    // again until it counts: a new client sends nothing until the router has told it of the
+    // learner's `traj/*` subscriber, which also covers `traj/0` below.
     let (r0, _) = learner_counts(&run_dir);
-    put(&s1, k.traj(1), b"garbage on its own key".to_vec());
-    wait_metrics(&run_dir, "actor 1's own key is open to it", |r, _| {
-        r >= r0 + 1.0
-    });
+    let deadline = Instant::now() + T;
+    while learner_counts(&run_dir).0 < r0 + 1.0 {
+        assert!(
+            Instant::now() < deadline,
+            "actor 1's own key is not open to it: {:?}",
+            learner_counts(&run_dir)
+        );
+        put(&s1, k.traj(1), b"garbage on its own key".to_vec());
+        std::thread::sleep(Duration::from_millis(500));
+    }
     let (r1, _) = learner_counts(&run_dir);
     for _ in 0..5 {
         put(&s1, k.traj(0), b"garbage on actor 0's key".to_vec());
