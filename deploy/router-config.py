@@ -145,7 +145,7 @@ def config(c):
         "plugins_loading": {"enabled": False},
         "transport": {
             "link": {
-                "tx": {"lease": 1000},
+                "tx": {"lease": int(c.get("lease_ms", 1000))},
                 "tls": {
                     "root_ca_certificate": c["ca"],
                     "listen_certificate": c["certificate"],

@@ -56,6 +56,16 @@ pub enum AuthError {
         /// What was found (its length, never the secret).
         got: String,
     },
+    /// The signing key is not the pinned public key's.
+    #[error("net.learner_key {pinned} is not the public key of net.signing_key {path} ({actual})")]
+    Mismatch {
+        /// The pinned public key.
+        pinned: String,
+        /// The signing key's file.
+        path: PathBuf,
+        /// Its public key.
+        actual: String,
+    },
     /// The message carries no signature.
     #[error("unsigned")]
     Unsigned,

@@ -111,7 +111,7 @@ pub struct NetConfig {
     /// Timeout of every query, ms.
     pub query_timeout_ms: u64,
     /// The learner's secret signing key (a file only its owner may read, made by
-    /// `roverfly-learner keygen`): the learner signs its weights and run info with it. Unset:
+    /// `roverfly-learner --keygen`): the learner signs its weights and run info with it. Unset:
     /// unsigned, and the learner says so at start.
     pub signing_key: Option<PathBuf>,
     /// The run's public key (64 hex digits, `learner.pub`): actors and evaluators refuse
@@ -321,13 +321,10 @@ impl NetConfig {
         let key = LearnerKey::load(path).map_err(NetError::Auth)?;
         if let Some(pinned) = self.pinned_key()? {
             if pinned != key.public() {
-                return Err(NetError::Auth(AuthError::Format {
-                    what: format!(
-                        "net.learner_key {} is not the public key of net.signing_key {}",
-                        pinned.to_hex(),
-                        path.display()
-                    ),
-                    got: key.public().to_hex(),
+                return Err(NetError::Auth(AuthError::Mismatch {
+                    pinned: pinned.to_hex(),
+                    path: path.clone(),
+                    actual: key.public().to_hex(),
                 }));
             }
         }

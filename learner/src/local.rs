@@ -406,7 +406,7 @@ fn warn_unsigned(board: &ZenohWeightSink) {
     if !board.signed() {
         eprintln!(
             "net.signing_key is not set: weights and run info go out unsigned, and anyone who \
-             reaches the network can publish weights to the actors (`roverfly-learner keygen`)"
+             reaches the network can publish weights to the actors (`roverfly-learner --keygen`)"
         );
     }
 }

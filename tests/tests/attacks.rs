@@ -526,7 +526,20 @@ fn in_peer_mode_forged_weights_are_refused_by_signature() {
     wait_actor_version(&c.actors[0], v0);
     let (h, snap) = capture_weights(&obs);
     let intruder = LearnerKey::from_bytes(&[0x24; 32]);
-    for _ in 0..3 {
+    // Until both kinds were seen and refused: the actor connects to the hostile peer on its
+    // retry schedule, which under load can take a while.
+    let deadline = Instant::now() + T;
+    loop {
+        let out = c.actors[0].output();
+        if out.contains("refused a weights message (unsigned)")
+            && out.contains("refused a weights message (bad_signature)")
+        {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the hostile peer never reached the actor:\n{out}"
+        );
         let hostile_obs = (&h_session, &h_keys);
         put_weights_on(
             hostile_obs,
@@ -538,7 +551,7 @@ fn in_peer_mode_forged_weights_are_refused_by_signature() {
         let payload = forged.to_bytes().expect("encode");
         let sig = intruder.sign_weights("atk", h.learner, forged.version, &auth::sha256(&payload));
         put_weights_on(hostile_obs, &forged, h.learner, Some(sig.to_vec()));
-        std::thread::sleep(Duration::from_millis(100));
+        std::thread::sleep(Duration::from_millis(200));
     }
     let (v1, _) = obs.wait_until("training goes on", T, |v, _| v >= v0 + 20);
     wait_actor_version(&c.actors[0], v1);

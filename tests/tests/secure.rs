@@ -185,7 +185,8 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         &cluster,
         format!(
             "prefix = \"{prefix}\"\nrun = \"{run}\"\nlisten = \"{ep}\"\nca = \"{}\"\n\
-             certificate = \"{}\"\nprivate_key = \"{}\"\nactors = [0, 1]\nevaluators = [\"lab\"]\n",
+             certificate = \"{}\"\nprivate_key = \"{}\"\nactors = [0, 1]\nevaluators = [\"lab\"]\n\
+             lease_ms = 3000\n",
             pki.join("ca.pem").display(),
             pki.join("router.pem").display(),
             pki.join("router.key").display()
@@ -229,6 +230,10 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         ep.clone(),
         "--set".to_owned(),
         format!("net.prefix=\"{prefix}\""),
+        // A 3 s lease: the whole suite loads the 2 cores, and a link that flaps under load is
+        // not what this test is about.
+        "--set".to_owned(),
+        "net.lease_ms=3000".to_owned(),
         "--set".to_owned(),
         format!(
             "net.signing_key=\"{}\"",
@@ -253,6 +258,8 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         ep.clone(),
         "--set".to_owned(),
         format!("net.prefix=\"{prefix}\""),
+        "--set".to_owned(),
+        "net.lease_ms=3000".to_owned(),
         "--set".to_owned(),
         format!("net.learner_key=\"{public}\""),
     ];
