@@ -117,6 +117,55 @@ if [ $fail -eq 0 ]; then
     echo "FAIL: the healthy actor was declared lost"; fail=1
   fi
 fi
+# Secured: the same hosts on mutual TLS with the router's access control and signed weights
+# (the recipe of deploy/README.md). The cluster trains; a host without a certificate finds no
+# learner; a host with actor 1's certificate posing as actor 0 is not let in as actor 0.
+if [ $fail -eq 0 ] && command -v openssl >/dev/null 2>&1; then
+  for h in router learner actor0 actor1; do ip netns pids "$TAG-$h" | xargs -r kill -9 || true; done
+  sleep 1
+  PKI=$WORK/pki
+  bash deploy/make-certs.sh "$PKI" 10.77.0.1 learner actor-0 actor-1 > /dev/null
+  SROUTER=tls/10.77.0.1:7448
+  printf 'prefix = "roverfly"\nrun = "netns-tls"\nlisten = "%s"\nca = "%s"\ncertificate = "%s"\nprivate_key = "%s"\nactors = [0, 1]\nlease_ms = 3000\n' \
+    "$SROUTER" "$PKI/ca.pem" "$PKI/router.pem" "$PKI/router.key" > "$WORK/cluster.toml"
+  python3 deploy/router-config.py "$WORK/cluster.toml" > "$WORK/zenohd-secure.json5"
+  "$BIN/roverfly-learner" --keygen "$WORK/keys" > "$WORK/keygen.log"
+  PUB=$(cat "$WORK/keys/learner.pub")
+  tls() { echo --set "net.tls.ca=\"$PKI/ca.pem\"" --set "net.tls.certificate=\"$PKI/$1.pem\"" \
+    --set "net.tls.private_key=\"$PKI/$1.key\"" --set net.lease_ms=3000; }
+  ip netns exec "$TAG-router" "$ZENOHD" -c "$WORK/zenohd-secure.json5" > "$WORK/router-tls.log" 2>&1 &
+  sleep 1
+  # shellcheck disable=SC2046
+  ip netns exec "$TAG-learner" "$BIN/roverfly-learner" --config "$WORK/run.toml" --runs-dir "$WORK/runs" \
+    --set run_name='"netns-tls"' --quiet --mode client --connect "$SROUTER" \
+    --set "net.signing_key=\"$WORK/keys/learner.key\"" $(tls learner) > "$WORK/learner-tls.log" 2>&1 &
+  # shellcheck disable=SC2046
+  ip netns exec "$TAG-actor0" "$BIN/roverfly-actor" run --run netns-tls --id 0 --report-every 1 \
+    --mode client --connect "$SROUTER" --set "net.learner_key=\"$PUB\"" $(tls actor-0) \
+    > "$WORK/actor0-tls.log" 2>&1 &
+  # shellcheck disable=SC2046
+  ip netns exec "$TAG-actor1" "$BIN/roverfly-actor" run --run netns-tls --id 0 --report-every 1 \
+    --mode client --connect "$SROUTER" --set "net.learner_key=\"$PUB\"" $(tls actor-1) \
+    > "$WORK/impostor-tls.log" 2>&1 &
+  if [ "${NOCERT:-1}" = 1 ]; then
+    ip netns exec "$TAG-actor1" "$BIN/roverfly-actor" run --run netns-tls --id 1 --wait 6 \
+      --mode client --connect "tcp/10.77.0.1:7448" > "$WORK/nocert.log" 2>&1 &
+  fi
+  sleep "$SECS"
+  tls_updates=$(grep -c ',charts/SPS,' "$WORK/runs/netns-tls/metrics.csv" 2>/dev/null || echo 0)
+  v=$(grep -o 'policy v[0-9]*' "$WORK/actor0-tls.log" | tail -1 | tr -dc 0-9)
+  echo "secured: $tls_updates updates in ${SECS}s; actor 0 acting with policy v${v:-none}"
+  [ "$tls_updates" -ge 10 ] || { echo "FAIL: the secured cluster did not train"; fail=1; }
+  [ "${v:-0}" -ge 5 ] || { echo "FAIL: the secured actor did not receive new weights"; fail=1; }
+  if grep -q "policy v" "$WORK/nocert.log"; then
+    echo "FAIL: a host without a certificate joined the run"; fail=1
+  fi
+  if grep -q "a restarted process" "$WORK/learner-tls.log"; then
+    echo "FAIL: a host with actor 1's certificate was let in as actor 0"; fail=1
+  fi
+  echo "secured: actor 0's link dropped $(grep -c 'lost;' "$WORK/learner-tls.log") time(s)"
+  grep -q "plain TCP" "$WORK/learner-tls.log" && { echo "FAIL: the secured learner ran on plain TCP"; fail=1; }
+fi
 if [ $fail -ne 0 ]; then
   for f in "$WORK"/*.log; do echo "== $f"; tail -n 20 "$f"; done
   exit 1
