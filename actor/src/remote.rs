@@ -119,13 +119,9 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
     let n = opts.num_envs.unwrap_or(info.num_envs).max(1);
     // A chunk being collected and one being sent, each env's state: refused by name when the
     // host cannot hold them.
-    let obs_dim = roverfly_common::env::ObsLayout::new(
-        env_cfg.observation.history,
-        env_cfg.observation.preview,
-        env_cfg.action.dim(),
-    )
-    .dim;
-    let per_step = (obs_dim + env_cfg.action.dim() + 8) as u64 * 4;
+    let layout = env_cfg.layout();
+    let obs_dim = layout.dim;
+    let per_step = TrajectoryChunk::bytes_per_env_step(obs_dim, layout.action_dim);
     let need = (n as u64 * info.steps_per_env as u64)
         .saturating_mul(per_step)
         .saturating_mul(2)

@@ -75,13 +75,9 @@ impl RolloutWorker {
             return Err(RolloutError::Mismatch {
                 version: snapshot.version,
                 message: format!(
-                    "observation layout (H {}, F {}, A {}) vs the environment's (H {}, F {}, A {})",
-                    snapshot.layout.history,
-                    snapshot.layout.preview,
-                    snapshot.layout.action_dim,
-                    env.layout().history,
-                    env.layout().preview,
-                    env.layout().action_dim
+                    "observation layout {} vs the environment's {}",
+                    snapshot.layout,
+                    env.layout()
                 ),
             });
         }

@@ -531,13 +531,8 @@ impl SnapshotFit {
     pub fn misfit(&self, s: &PolicySnapshot) -> Option<String> {
         if s.layout != self.layout {
             return Some(format!(
-                "observation layout (H {}, F {}, A {}) vs this environment's (H {}, F {}, A {})",
-                s.layout.history,
-                s.layout.preview,
-                s.layout.action_dim,
-                self.layout.history,
-                self.layout.preview,
-                self.layout.action_dim
+                "observation layout {} vs this environment's {}",
+                s.layout, self.layout
             ));
         }
         (s.policy != self.policy).then(|| "another network than the run's [policy]".to_owned())
@@ -761,19 +756,6 @@ impl ZenohWeights {
             if !finished && p.started.elapsed() < self.query_timeout + Duration::from_millis(500) {
                 self.pending.push_back(p);
             }
-        }
-        took
-    }
-
-    /// Asks the learner for its latest weights now and waits up to the query timeout for the
-    /// answers.
-    pub fn poll(&mut self) -> bool {
-        self.start_poll();
-        let deadline = Instant::now() + self.query_timeout;
-        let mut took = false;
-        while !self.pending.is_empty() && Instant::now() < deadline {
-            took |= self.take_replies();
-            std::thread::sleep(Duration::from_millis(5));
         }
         took
     }
@@ -1143,6 +1125,10 @@ impl ChunkSource for ZenohChunkSource {
 
     fn reject(&mut self, reason: &str) {
         self.counters.reject(reason);
+    }
+
+    fn rejected_total(&self) -> u64 {
+        self.counters.rejected_total()
     }
 }
 

@@ -32,6 +32,11 @@ pub trait ChunkSource: Send {
 
     /// Counts a chunk the learner refused after receiving it (`stale`, `shape`, ...).
     fn reject(&mut self, _reason: &str) {}
+
+    /// Refusals counted so far, every reason together (the in-process transport counts none).
+    fn rejected_total(&self) -> u64 {
+        0
+    }
 }
 
 /// Where an actor gets weights.

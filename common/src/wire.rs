@@ -71,6 +71,12 @@ pub struct TrajectoryChunk {
 }
 
 impl TrajectoryChunk {
+    /// Bytes a chunk holds per env step, about (observation, action, and six per-step
+    /// scalars and flags, as f32).
+    pub fn bytes_per_env_step(obs_dim: usize, action_dim: usize) -> u64 {
+        (obs_dim as u64 + action_dim as u64 + 8) * 4
+    }
+
     /// Env steps in the chunk.
     pub fn len(&self) -> usize {
         self.steps.saturating_mul(self.num_envs)

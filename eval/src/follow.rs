@@ -222,13 +222,9 @@ pub fn follow(
             .map_err(|e| anyhow::anyhow!("cannot subscribe to the learner's progress: {e}"))?
     };
     let mut weights = ZenohWeights::new(&session, &opts.net, &keys, &opts.run)?;
-    let layout = roverfly_common::env::Env::new(Arc::new(env.clone()), 0, 0)
-        .context("the learner's environment cannot be built")?
-        .layout()
-        .clone();
     weights.expect(
         net::SnapshotFit {
-            layout,
+            layout: env.layout(),
             policy: info.policy.clone(),
         },
         info.learner,

@@ -4,10 +4,10 @@
 use std::path::Path;
 
 use roverfly_common::config;
-use roverfly_common::env::EnvConfig;
-use roverfly_common::env::ObsLayout;
+use roverfly_common::env::{EnvConfig, ObsLayout};
 use roverfly_common::net::NetConfig;
 use roverfly_common::policy::{ActorCritic, PolicyConfig};
+use roverfly_common::wire::TrajectoryChunk;
 use roverfly_common::ConfigError;
 use serde::{Deserialize, Serialize};
 
@@ -334,7 +334,7 @@ impl TrainConfig {
             ));
         }
         let r = &self.rollout;
-        let per_step = (layout.dim + layout.action_dim + 8) as u64 * 4;
+        let per_step = TrajectoryChunk::bytes_per_env_step(layout.dim, layout.action_dim);
         let batch = (self.batch_steps() as u64).saturating_mul(per_step);
         // The actors' chunks in flight and in the channel, the batch, its flattened copy and
         // the update's buffers: about six batches; every parameter about eight times (weights,

@@ -372,13 +372,7 @@ const REFUSING_WARN_AFTER: Duration = Duration::from_secs(5);
 /// Refusals so far: the transport's (which include the learner's own when it counts them)
 /// or, for the in-process transport, the learner's.
 fn refused_total(link: &mut Link, dropped: u64) -> u64 {
-    let transport = link
-        .source()
-        .counters()
-        .into_iter()
-        .find(|(k, _)| k == "wire/rejected")
-        .map_or(0, |(_, v)| v as u64);
-    transport.max(dropped)
+    link.source().rejected_total().max(dropped)
 }
 
 /// The transport's counters of this session added to those of earlier sessions.
@@ -476,14 +470,9 @@ pub fn train_with(
     if let Some(ck) = resume {
         if ck.snapshot.layout != layout {
             bail!(
-                "checkpoint observation layout (H {}, F {}, A {}) does not match the configured \
-                 environment's (H {}, F {}, A {})",
-                ck.snapshot.layout.history,
-                ck.snapshot.layout.preview,
-                ck.snapshot.layout.action_dim,
-                layout.history,
-                layout.preview,
-                layout.action_dim
+                "checkpoint observation layout {} does not match the configured environment's {}",
+                ck.snapshot.layout,
+                layout
             );
         }
         if ck.snapshot.policy != cfg.policy {

@@ -249,6 +249,18 @@ fn put_weights_on(
         .expect("publish forged weights");
 }
 
+/// Publishes `snap` signed by `key` (not the run's) as learner incarnation `learner`.
+fn put_signed_by(
+    on: (&zenoh::Session, &wire::Keys),
+    key: &LearnerKey,
+    snap: &PolicySnapshot,
+    learner: u64,
+) {
+    let payload = snap.to_bytes().expect("encode");
+    let sig = key.sign_weights("atk", learner, snap.version, &auth::sha256(&payload));
+    put_weights_on(on, snap, learner, Some(sig.to_vec()));
+}
+
 /// A snapshot with zero weights and log-std −20 (a policy that would fly nothing).
 fn zeroed(snap: &PolicySnapshot, version: u64) -> PolicySnapshot {
     let mut z = snap.clone();
@@ -351,15 +363,12 @@ fn a_signed_cluster_refuses_forged_weights_and_survives_hostile_responders() {
     let intruder = LearnerKey::from_bytes(&[0x42; 32]);
     for _ in 0..3 {
         put_weights(&obs, &zeroed(&snap, h.version + 1000), h.learner, None);
-        let forged = zeroed(&snap, h.version + 1001);
-        let payload = forged.to_bytes().expect("encode");
-        let sig = intruder.sign_weights(
-            "atk",
+        put_signed_by(
+            (&obs.session, &obs.keys),
+            &intruder,
+            &zeroed(&snap, h.version + 1001),
             h.learner + 1,
-            forged.version,
-            &auth::sha256(&payload),
         );
-        put_weights(&obs, &forged, h.learner + 1, Some(sig.to_vec()));
         put_weights(
             &obs,
             &other_layout(&snap, h.version + 1002),
@@ -547,10 +556,12 @@ fn in_peer_mode_forged_weights_are_refused_by_signature() {
             h.learner,
             None,
         );
-        let forged = zeroed(&snap, h.version + 501);
-        let payload = forged.to_bytes().expect("encode");
-        let sig = intruder.sign_weights("atk", h.learner, forged.version, &auth::sha256(&payload));
-        put_weights_on(hostile_obs, &forged, h.learner, Some(sig.to_vec()));
+        put_signed_by(
+            hostile_obs,
+            &intruder,
+            &zeroed(&snap, h.version + 501),
+            h.learner,
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
     let (v1, _) = obs.wait_until("training goes on", T, |v, _| v >= v0 + 20);

@@ -17,6 +17,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::ObsLayout;
 use crate::config;
 use crate::error::ConfigError;
 use crate::sim::{LagDiscretisation, Params};
@@ -743,6 +744,15 @@ impl Default for EnvConfig {
 }
 
 impl EnvConfig {
+    /// The observation layout of this environment (history, preview and action size).
+    pub fn layout(&self) -> ObsLayout {
+        ObsLayout::new(
+            self.observation.history,
+            self.observation.preview,
+            self.action.dim(),
+        )
+    }
+
     /// The paper's problem (the default).
     pub fn paper() -> Self {
         Self {

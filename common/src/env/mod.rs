@@ -300,8 +300,7 @@ impl Env {
         cfg.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(stream);
-        let a = cfg.action.dim();
-        let layout = ObsLayout::new(cfg.observation.history, cfg.observation.preview, a);
+        let layout = cfg.layout();
         let nominal_mixer = Mixer::from_params(&cfg.sim)?;
         let episode = sample_episode(&cfg, &EpisodeOverrides::default(), &mut rng);
         let sim = Simulator::with_mixer(episode.params.clone(), nominal_mixer.clone())
@@ -350,7 +349,7 @@ impl Env {
         if r.action_rate_weighting == ActionRateWeighting::NewestFirst {
             action_rate_weights.reverse();
         }
-        let row_dim = STATE_DIM + REFERENCE_ROW_DIM + a;
+        let row_dim = STATE_DIM + REFERENCE_ROW_DIM + layout.action_dim;
         let h = cfg.observation.history;
         let mut env = Self {
             layout,

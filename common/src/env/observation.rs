@@ -75,6 +75,17 @@ pub struct ObsLayout {
     pub blocks: Vec<ObsBlock>,
 }
 
+/// `(H <history>, F <preview>, A <action entries>)`, as error messages name a layout.
+impl std::fmt::Display for ObsLayout {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "(H {}, F {}, A {})",
+            self.history, self.preview, self.action_dim
+        )
+    }
+}
+
 impl ObsLayout {
     /// The layout for history `h`, preview `f` and `action_dim` entries per action.
     pub fn new(h: usize, f: usize, action_dim: usize) -> Self {

@@ -87,14 +87,19 @@ const TARGETS: [&str; 6] = [
     "onnx",
 ];
 
-fn snapshot(hidden: usize, version: u64) -> PolicySnapshot {
-    let policy = PolicyConfig {
+/// A small network (the decoders' work does not depend on its size).
+fn tiny_policy(hidden: usize) -> PolicyConfig {
+    PolicyConfig {
         history_encoder: vec![8],
         preview_encoder: vec![4],
         actor_hidden: vec![hidden],
         critic_hidden: vec![hidden],
         ..PolicyConfig::default()
-    };
+    }
+}
+
+fn snapshot(hidden: usize, version: u64) -> PolicySnapshot {
+    let policy = tiny_policy(hidden);
     let layout = ObsLayout::new(2, 3, 4);
     let (net, _) = ActorCritic::init(&policy, &layout, 7).expect("network");
     let norm = Normalizer::new(layout.dim, 10.0);
@@ -179,13 +184,7 @@ fn run_info_seeds() -> Vec<Vec<u8>> {
 fn checkpoint_seeds() -> Vec<Vec<u8>> {
     use roverfly_learner::checkpoint::{self, Checkpoint, RngState, TrainState};
     let layout = ObsLayout::new(2, 3, 4);
-    let policy = PolicyConfig {
-        history_encoder: vec![8],
-        preview_encoder: vec![4],
-        actor_hidden: vec![8],
-        critic_hidden: vec![8],
-        ..PolicyConfig::default()
-    };
+    let policy = tiny_policy(8);
     let ppo = roverfly_learner::ppo::Ppo::new(
         roverfly_learner::ppo::PpoConfig::default(),
         &policy,
@@ -232,17 +231,8 @@ fn checkpoint_seeds() -> Vec<Vec<u8>> {
 fn onnx_seeds() -> Vec<Vec<u8>> {
     use prost::Message as _;
     let env = EnvConfig::default();
-    let layout = roverfly_common::env::Env::new(std::sync::Arc::new(env.clone()), 1, 0)
-        .expect("env")
-        .layout()
-        .clone();
-    let policy = PolicyConfig {
-        history_encoder: vec![8],
-        preview_encoder: vec![4],
-        actor_hidden: vec![8],
-        critic_hidden: vec![8],
-        ..PolicyConfig::default()
-    };
+    let layout = env.layout();
+    let policy = tiny_policy(8);
     let (net, _) = ActorCritic::init(&policy, &layout, 7).expect("network");
     let snap =
         PolicySnapshot::capture(&net, &layout, &Normalizer::new(layout.dim, 10.0), 1, "fuzz")
