@@ -9,7 +9,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SECS=${1:-20}
-BIN=target/release
+BIN=${BIN:-target/release}
 ZENOHD=${ZENOHD:-target/tools/bin/zenohd}
 TAG=rv$$
 WORK=target/netns-test

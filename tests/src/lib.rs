@@ -1,4 +1,4 @@
-//! Helpers of the cross-process tests: the real binaries (built in release once), a real
+//! Helpers of the cross-process tests: the real binaries (built optimised once), a real
 //! `zenohd`, free ports, processes whose output goes to log files and which die with the
 //! test, and a Zenoh observer of a run's progress. Every wait has a deadline.
 
@@ -19,7 +19,23 @@ fn target_dir() -> PathBuf {
     std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), PathBuf::from)
 }
 
-/// Path of a release binary of the workspace, built on first use (`cargo build --release`).
+/// The cargo profile the binaries are built with: the test's own profile (`ci` in `.ci/test`,
+/// so that tests and binaries share one build), or `release` when the test itself is a dev
+/// build (the cross-process tests train and need optimised binaries).
+fn bin_profile() -> String {
+    let own = std::env::current_exe().ok().and_then(|exe| {
+        // target/<profile>/deps/<test>-<hash>
+        let dir = exe.parent()?.parent()?;
+        Some(dir.file_name()?.to_string_lossy().into_owned())
+    });
+    match own.as_deref() {
+        None | Some("debug") => "release".to_owned(),
+        Some(p) => p.to_owned(),
+    }
+}
+
+/// Path of an optimised binary of the workspace, built on first use (`cargo build --profile`
+/// [`bin_profile`]).
 pub fn bin(name: &str) -> PathBuf {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let built = BUILT.get_or_init(|| {
@@ -43,7 +59,8 @@ pub fn bin(name: &str) -> PathBuf {
             .current_dir(root())
             .args([
                 "build",
-                "--release",
+                "--profile",
+                &bin_profile(),
                 "-q",
                 "-p",
                 "roverfly-learner",
@@ -64,7 +81,7 @@ pub fn bin(name: &str) -> PathBuf {
     if let Err(e) = built {
         panic!("{e}");
     }
-    target_dir().join("release").join(name)
+    target_dir().join(bin_profile()).join(name)
 }
 
 /// The real router: `$ZENOHD`, else `target/tools/bin/zenohd` (where `.ci/test` installs
