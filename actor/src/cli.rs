@@ -85,3 +85,22 @@ pub fn tune_allocator() {
     // SAFETY: sets a plain integer option; mimalloc reads it when it next decides to purge.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 1000) };
 }
+
+/// The binaries' log subscriber: `tracing` events of the RoVerFly crates at `info` and of
+/// everything else (Zenoh) at `warn`, to stderr, with the time and the span (learner, actor)
+/// they come from; colour only on a terminal. `RUST_LOG` replaces the filter
+/// (`RUST_LOG=roverfly_common=debug,zenoh=info`). Call once, first thing in `main`.
+pub fn init_logging() {
+    use std::io::IsTerminal as _;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(
+            "warn,roverfly_common=info,roverfly_actor=info,roverfly_learner=info,roverfly_eval=info",
+        )
+    });
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(false)
+        .init();
+}

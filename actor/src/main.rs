@@ -81,7 +81,9 @@ fn main() -> ExitCode {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    roverfly_actor::cli::init_logging();
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -113,7 +115,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     if stop.swap(true, Ordering::Relaxed) {
                         std::process::exit(130);
                     }
-                    eprintln!("stopping after this chunk (Ctrl-C again to abort)");
+                    tracing::warn!("stopping after this chunk (Ctrl-C again to abort)");
                 })
                 .context("cannot install the Ctrl-C handler")?;
             }

@@ -11,6 +11,7 @@ use roverfly_common::env::{EnvConfig, VecEnv};
 use roverfly_common::net::{self, NetConfig, Role, SnapshotFit, ZenohChunkSink, ZenohWeights};
 use roverfly_common::transport::{ChunkSink, TransportClosed, WeightSource};
 use roverfly_common::wire::TrajectoryChunk;
+use tracing::{info, info_span, warn};
 
 use crate::rollout::{RolloutError, RolloutWorker};
 
@@ -70,7 +71,7 @@ impl ChunkSink for Reporting<'_> {
         r.versions = Some(r.versions.map_or((v, v), |(a, _)| (a, v)));
         if !self.every.is_zero() && self.last.elapsed() >= self.every {
             self.last = Instant::now();
-            eprintln!(
+            info!(
                 "actor {}: {} chunks, {} env steps, {:.1} MB sent, policy v{v}",
                 self.id,
                 r.chunks,
@@ -95,6 +96,7 @@ fn incarnation_id() -> u64 {
 
 /// Joins run `opts.run` and acts until `stop`.
 pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
+    let _span = info_span!("actor", id = opts.id, run = %opts.run).entered();
     opts.net.validate().context("invalid [net] settings")?;
     let keys = opts.net.keys(&opts.run)?;
     let session = opts
@@ -102,12 +104,12 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
         .open(Role::Actor)
         .context("cannot open the actor's Zenoh session")?;
     let (connect, _) = opts.net.endpoints(Role::Actor);
-    eprintln!(
+    info!(
         "actor {}: looking for the learner of run `{}` (connect {connect:?})",
         opts.id, opts.run
     );
     if opts.net.learner_key.is_none() {
-        eprintln!(
+        warn!(
             "actor {}: net.learner_key is not set: weights and run info are not authenticated \
              (anyone who reaches the network can steer this actor)",
             opts.id
@@ -152,7 +154,7 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
         info.learner,
     );
     let mut worker = RolloutWorker::new(opts.id, incarnation, envs, info.seed ^ incarnation);
-    eprintln!(
+    info!(
         "actor {} (incarnation {incarnation}): {n} envs × {} steps per chunk, {}",
         opts.id,
         info.steps_per_env,
@@ -175,7 +177,7 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
     worker
         .set_policy(&first)
         .context("the learner's weights do not fit its own environment")?;
-    eprintln!(
+    info!(
         "actor {}: policy v{} in hand {:.1} ms after joining",
         opts.id,
         first.version,

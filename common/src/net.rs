@@ -44,9 +44,11 @@ use crate::auth::{self, AuthError, LearnerKey, PublicKey};
 use crate::env::ObsLayout;
 use crate::error::ConfigError;
 use crate::policy::{PolicyConfig, PolicySnapshot};
-use crate::transport::{ChunkSink, ChunkSource, TransportClosed, WeightSink, WeightSource};
+use crate::transport::{
+    ActorEvent, ChunkSink, ChunkSource, TransportClosed, WeightSink, WeightSource,
+};
 use crate::wire::{
-    self, ChunkMessage, Keys, RunInfo, TrajectoryChunk, WeightsHeader, WireError,
+    self, ChunkMessage, Keys, LearnerProgress, RunInfo, TrajectoryChunk, WeightsHeader, WireError,
     DEFAULT_MAX_MESSAGE_BYTES,
 };
 
@@ -431,7 +433,7 @@ impl NetConfig {
                     })?;
                 }
             }
-            None => eprintln!(
+            None => tracing::warn!(
                 "net: plain TCP ({:?} mode): connections are neither authenticated nor \
                  encrypted; across hosts use [net.tls] (deploy/README.md)",
                 self.mode
@@ -623,7 +625,7 @@ impl ZenohWeights {
         self.counters.reject(reason);
         if self.log_budget > 0 {
             self.log_budget -= 1;
-            eprintln!(
+            tracing::warn!(
                 "refused a weights message ({reason}): {detail}; the held policy stays{}",
                 if self.log_budget == 0 {
                     " (further refusals are only counted)"
@@ -871,7 +873,7 @@ pub fn fetch_run_info(
                 Err((reason, message)) => {
                     refused.reject(reason);
                     if refused.rejected_total() <= 5 {
-                        eprintln!(
+                        tracing::warn!(
                             "refused a {}-byte run-info reply ({reason}): {message}",
                             bytes.len()
                         );
@@ -987,25 +989,6 @@ impl Inbox {
     }
 }
 
-/// An actor joining or leaving (liveliness).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ActorEvent {
-    /// A token appeared.
-    Joined {
-        /// Actor id.
-        actor: u32,
-        /// Incarnation.
-        incarnation: u64,
-    },
-    /// A token vanished (the process exited, was killed, or hung past its lease).
-    Lost {
-        /// Actor id.
-        actor: u32,
-        /// Incarnation.
-        incarnation: u64,
-    },
-}
-
 /// The learner's end of the trajectory stream.
 #[derive(Debug)]
 pub struct ZenohChunkSource {
@@ -1022,17 +1005,18 @@ pub struct ZenohChunkSource {
     _alive: Subscriber<()>,
 }
 
-impl ZenohChunkSource {
-    /// Liveliness events since the last call.
-    pub fn take_events(&mut self) -> Vec<ActorEvent> {
+impl ChunkSource for ZenohChunkSource {
+    fn tracks_membership(&self) -> bool {
+        true
+    }
+
+    fn take_events(&mut self) -> Vec<ActorEvent> {
         self.events
             .lock()
             .map(|mut g| std::mem::take(&mut *g))
             .unwrap_or_default()
     }
-}
 
-impl ChunkSource for ZenohChunkSource {
     fn recv(&mut self, timeout: Duration) -> Result<Option<TrajectoryChunk>, TransportClosed> {
         let deadline = Instant::now() + timeout;
         loop {
@@ -1090,7 +1074,7 @@ impl ChunkSource for ZenohChunkSource {
                     self.counters.reject(e.reason());
                     if self.log_budget > 0 {
                         self.log_budget -= 1;
-                        eprintln!(
+                        tracing::warn!(
                             "refused a {len}-byte trajectory message: {e}{}",
                             if self.log_budget == 0 {
                                 " (further refusals are only counted)"
@@ -1157,12 +1141,6 @@ pub struct ZenohWeightSink {
 }
 
 impl ZenohWeightSink {
-    /// Publishes a progress record on the stats key (best effort: a lost record is replaced
-    /// by the next).
-    pub fn publish_stats(&self, json: &str) {
-        let _ = self.stats.put(json.as_bytes().to_vec()).wait();
-    }
-
     /// This learner's incarnation.
     pub fn incarnation(&self) -> u64 {
         self.learner
@@ -1175,6 +1153,11 @@ impl ZenohWeightSink {
 }
 
 impl WeightSink for ZenohWeightSink {
+    fn publish_progress(&mut self, progress: &LearnerProgress) {
+        // Best effort on the stats key: a lost record is replaced by the next.
+        let _ = self.stats.put(progress.to_json()).wait();
+    }
+
     fn publish(&mut self, snapshot: Arc<PolicySnapshot>) -> Result<(), TransportClosed> {
         let payload = snapshot
             .to_bytes()

@@ -6,7 +6,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 use crate::policy::PolicySnapshot;
-use crate::wire::TrajectoryChunk;
+use crate::wire::{LearnerProgress, TrajectoryChunk};
 
 /// The other side is gone.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -37,6 +37,36 @@ pub trait ChunkSource: Send {
     fn rejected_total(&self) -> u64 {
         0
     }
+
+    /// Whether the transport reports actors joining and leaving ([`Self::take_events`]); the
+    /// in-process transport's actors are the learner's own threads and it reports none.
+    fn tracks_membership(&self) -> bool {
+        false
+    }
+
+    /// Actors that joined or left since the last call.
+    fn take_events(&mut self) -> Vec<ActorEvent> {
+        Vec::new()
+    }
+}
+
+/// An actor joining or leaving (Zenoh: its liveliness token).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActorEvent {
+    /// A token appeared.
+    Joined {
+        /// Actor id.
+        actor: u32,
+        /// Incarnation.
+        incarnation: u64,
+    },
+    /// A token vanished (the process exited, was killed, or hung past its lease).
+    Lost {
+        /// Actor id.
+        actor: u32,
+        /// Incarnation.
+        incarnation: u64,
+    },
 }
 
 /// Where an actor gets weights.
@@ -56,6 +86,10 @@ pub trait WeightSource: Send {
 pub trait WeightSink: Send {
     /// Publishes a snapshot (subscribers keep only the newest).
     fn publish(&mut self, snapshot: Arc<PolicySnapshot>) -> Result<(), TransportClosed>;
+
+    /// Publishes the learner's progress after an update, for whoever follows the run (the
+    /// in-process board has no followers and drops it).
+    fn publish_progress(&mut self, _progress: &LearnerProgress) {}
 }
 
 /// The in-process weight board: the newest snapshot, with a condition variable.

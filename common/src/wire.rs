@@ -3,7 +3,8 @@
 //!
 //! The in-process transport moves [`TrajectoryChunk`]s as values; the Zenoh transport encodes
 //! them with [`encode_chunk`] / [`decode_chunk`]: a 4-byte magic, a little-endian `u16` format
-//! version, then the bincode body (fixed-width integers, little-endian). Weights travel as the
+//! version, for chunks the episode statistics' schema ([`EPISODE_STATS_SCHEMA`], a little-endian
+//! `u32`), then the bincode body (fixed-width integers, little-endian). Weights travel as the
 //! snapshot's safetensors bytes (readable by Python's `safetensors` as they are), with a small
 //! [`WeightsHeader`] as the Zenoh attachment. Decoding untrusted bytes never panics, bounds
 //! every length by the message size before allocating, and names what is wrong.
@@ -11,7 +12,7 @@
 use bincode::Options as _;
 use serde::{Deserialize, Serialize};
 
-use crate::env::EpisodeStats;
+use crate::env::{EpisodeStats, RewardTerm, TerminationCause};
 use crate::policy::PolicyConfig;
 
 /// Magic of a trajectory message.
@@ -20,8 +21,58 @@ pub const CHUNK_MAGIC: [u8; 4] = *b"RVFT";
 pub const WEIGHTS_MAGIC: [u8; 4] = *b"RVFW";
 /// Format version of trajectory messages and weight attachments (2: weights headers carry the
 /// snapshot's SHA-256 and the learner's signature; run info names the learner incarnation and
-/// the network).
-pub const WIRE_FORMAT_VERSION: u16 = 2;
+/// the network; 3: chunks carry the episode statistics' schema).
+pub const WIRE_FORMAT_VERSION: u16 = 3;
+
+/// Layout version of [`EpisodeStats`]' own fields. Bump it when a field is added, removed or
+/// changes type (`tests/wire.rs` pins the encoded size to catch a forgotten bump); the reward
+/// terms and termination causes are hashed into [`EPISODE_STATS_SCHEMA`] by themselves.
+pub const EPISODE_STATS_LAYOUT: u32 = 1;
+
+/// Fingerprint of the episode statistics every chunk carries: FNV-1a over
+/// [`EPISODE_STATS_LAYOUT`], the names of [`RewardTerm::ALL`] and of [`TerminationCause::ALL`]
+/// in order. A learner refuses chunks from an actor whose environment has other reward terms or
+/// termination causes by name, instead of misreading their statistics.
+pub const EPISODE_STATS_SCHEMA: u32 = episode_stats_schema();
+
+const fn fnv1a(mut h: u32, bytes: &[u8]) -> u32 {
+    let mut i = 0;
+    while i < bytes.len() {
+        h ^= bytes[i] as u32;
+        h = h.wrapping_mul(0x0100_0193);
+        i += 1;
+    }
+    h
+}
+
+const fn episode_stats_schema() -> u32 {
+    let mut h = fnv1a(0x811c_9dc5, &EPISODE_STATS_LAYOUT.to_le_bytes());
+    let mut i = 0;
+    while i < RewardTerm::COUNT {
+        h = fnv1a(h, RewardTerm::ALL[i].name().as_bytes());
+        h = fnv1a(h, b",");
+        i += 1;
+    }
+    h = fnv1a(h, b";");
+    let mut i = 0;
+    while i < TerminationCause::ALL.len() {
+        h = fnv1a(h, TerminationCause::ALL[i].name().as_bytes());
+        h = fnv1a(h, b",");
+        i += 1;
+    }
+    h
+}
+
+/// The reward terms and termination causes [`EPISODE_STATS_SCHEMA`] stands for, for messages.
+pub fn episode_stats_schema_names() -> String {
+    let terms: Vec<_> = RewardTerm::ALL.iter().map(|k| k.name()).collect();
+    let causes: Vec<_> = TerminationCause::ALL.iter().map(|c| c.name()).collect();
+    format!(
+        "reward terms {}; termination causes {}",
+        terms.join(", "),
+        causes.join(", ")
+    )
+}
 /// Largest message decoded by default, bytes: a few of the default recipe's chunks (64 envs ×
 /// 64 steps of a 5-step-history observation are about 4 MB) or snapshots (about 1 MB).
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 16 << 20;
@@ -159,6 +210,19 @@ pub enum WireError {
         /// This build's.
         want: u16,
     },
+    /// A chunk whose episode statistics have another schema: its sender was built with other
+    /// reward terms or termination causes.
+    #[error(
+        "episode statistics schema {got:#010x}, this build's is {want:#010x} ({}): actor and \
+         learner were built from different environments",
+        episode_stats_schema_names()
+    )]
+    Schema {
+        /// The message's schema.
+        got: u32,
+        /// This build's.
+        want: u32,
+    },
     /// Larger than the configured bound.
     #[error("message of {len} bytes exceeds the {max}-byte limit")]
     Oversized {
@@ -190,6 +254,7 @@ impl WireError {
             WireError::Truncated(_) => "truncated",
             WireError::Magic { .. } => "bad_magic",
             WireError::Version { .. } => "bad_version",
+            WireError::Schema { .. } => "bad_schema",
             WireError::Oversized { .. } => "oversized",
             WireError::Body(_) => "undecodable",
             WireError::UnknownRun { .. } => "unknown_run",
@@ -252,16 +317,27 @@ pub struct ChunkMessage {
 /// Encodes a chunk message.
 pub fn encode_chunk(msg: &ChunkMessage) -> Result<Vec<u8>, WireError> {
     let mut out = header(CHUNK_MAGIC);
+    out.extend_from_slice(&EPISODE_STATS_SCHEMA.to_le_bytes());
     codec(usize::MAX)
         .serialize_into(&mut out, msg)
         .map_err(|e| WireError::Body(e.to_string()))?;
     Ok(out)
 }
 
-/// Decodes and checks a chunk message of run `run`: header, size bound, body, run name, and
-/// [`TrajectoryChunk::validate`].
+/// Decodes and checks a chunk message of run `run`: header, size bound, episode statistics'
+/// schema, body, run name, and [`TrajectoryChunk::validate`].
 pub fn decode_chunk(bytes: &[u8], run: &str, max: usize) -> Result<ChunkMessage, WireError> {
-    let body = check_header(bytes, CHUNK_MAGIC, max)?;
+    let rest = check_header(bytes, CHUNK_MAGIC, max)?;
+    let (schema, body) = rest
+        .split_first_chunk::<4>()
+        .ok_or(WireError::Truncated(bytes.len()))?;
+    let schema = u32::from_le_bytes(*schema);
+    if schema != EPISODE_STATS_SCHEMA {
+        return Err(WireError::Schema {
+            got: schema,
+            want: EPISODE_STATS_SCHEMA,
+        });
+    }
     let msg: ChunkMessage = codec(body.len())
         .deserialize(body)
         .map_err(|e| WireError::Body(e.to_string()))?;
@@ -322,6 +398,44 @@ pub fn decode_weights_header(bytes: &[u8], run: &str) -> Result<WeightsHeader, W
         });
     }
     Ok(h)
+}
+
+/// The learner's progress after an update (JSON on the `stats/learner` key), for evaluators
+/// and tests that follow a run.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct LearnerProgress {
+    /// The policy version after the update.
+    pub version: u64,
+    /// Env steps trained on in total.
+    pub env_steps: u64,
+    /// Env steps per second of this session.
+    pub sps: f64,
+    /// Episodes finished in total.
+    pub episodes: u64,
+    /// Chunks trained on this session, by actor id.
+    pub chunks_by_actor: std::collections::BTreeMap<u32, u64>,
+}
+
+/// Largest progress message decoded, bytes (a record names at most a few thousand actors).
+pub const MAX_PROGRESS_BYTES: usize = 256 << 10;
+
+impl LearnerProgress {
+    /// The JSON the learner publishes.
+    pub fn to_json(&self) -> Vec<u8> {
+        // A struct of numbers and a map with integer keys always serialises.
+        serde_json::to_vec(self).unwrap_or_default()
+    }
+
+    /// Decodes a progress message: size bound, then JSON.
+    pub fn from_json(bytes: &[u8]) -> Result<Self, WireError> {
+        if bytes.len() > MAX_PROGRESS_BYTES {
+            return Err(WireError::Oversized {
+                len: bytes.len(),
+                max: MAX_PROGRESS_BYTES,
+            });
+        }
+        serde_json::from_slice(bytes).map_err(|e| WireError::Body(e.to_string()))
+    }
 }
 
 /// What an actor needs to join a run, served by the learner (JSON on the `info` key): the

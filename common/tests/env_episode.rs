@@ -9,7 +9,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{
     check_termination, sample_episode, Env, EnvConfig, EpisodeEnd, EpisodeOverrides,
-    RandomizationConfig, Range, TaskKind, TerminationCause, TerminationConfig, VecEnv,
+    RandomizationConfig, Range, RewardTerm, TaskKind, TerminationCause, TerminationConfig, VecEnv,
 };
 use roverfly_common::sim::State;
 use roverfly_common::EnvError;
@@ -189,8 +189,8 @@ fn reward_matches_a_hand_computation() {
     let want = rx * (1.0 + ry + rw + rq) + ra + rda;
     // The env's initial action is f64; the copy read back here went through f32.
     assert!((out.reward - want).abs() < 1e-8, "{} vs {want}", out.reward);
-    assert!((out.terms.action_rate - rda).abs() < 1e-8);
-    assert!((out.terms.payload_position - rx).abs() < 1e-12);
+    assert!((out.terms[RewardTerm::ActionRate] - rda).abs() < 1e-8);
+    assert!((out.terms[RewardTerm::PayloadPosition] - rx).abs() < 1e-12);
 }
 
 #[test]

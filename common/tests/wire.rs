@@ -3,9 +3,11 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use roverfly_common::env::{EpisodeEnd, EpisodeStats, RewardTerm, RewardTerms};
 use roverfly_common::wire::{
     decode_chunk, decode_weights_header, encode_chunk, encode_weights_header, ChunkMessage, Keys,
-    TrajectoryChunk, WeightsHeader, WireError, WIRE_FORMAT_VERSION,
+    TrajectoryChunk, WeightsHeader, WireError, EPISODE_STATS_LAYOUT, EPISODE_STATS_SCHEMA,
+    WIRE_FORMAT_VERSION,
 };
 
 const MAX: usize = 64 << 20;
@@ -66,7 +68,8 @@ fn every_truncation_is_refused_without_panic() {
     let bytes = encode_chunk(&message(chunk(2, 3, 2))).expect("encode");
     for len in 0..bytes.len() {
         let e = decode_chunk(&bytes[..len], "wire-test", MAX).expect_err("truncated decodes");
-        let want = if len < 6 { "truncated" } else { "undecodable" };
+        // Magic, version and the episode statistics' schema are 10 bytes.
+        let want = if len < 10 { "truncated" } else { "undecodable" };
         assert_eq!(e.reason(), want, "length {len}: {e}");
     }
     // Trailing bytes are refused too.
@@ -90,6 +93,7 @@ fn random_garbage_and_bit_flips_never_panic() {
         // Behind a valid header too.
         let mut h = b"RVFT".to_vec();
         h.extend_from_slice(&WIRE_FORMAT_VERSION.to_le_bytes());
+        h.extend_from_slice(&EPISODE_STATS_SCHEMA.to_le_bytes());
         h.extend_from_slice(&g);
         assert!(decode_chunk(&h, "wire-test", MAX).is_err());
     }
@@ -291,4 +295,53 @@ fn run_info_is_bounded_checked_and_names_its_run() {
             "invalid"
         );
     }
+}
+
+fn episode() -> EpisodeStats {
+    EpisodeStats {
+        episode_return: 12.5,
+        length: 300,
+        payload_rmse: 0.04,
+        payload_rmse_axes: [0.01, 0.02, 0.03],
+        end: EpisodeEnd::Truncated,
+        reward_terms: RewardTerms::from_fn(|k| k as usize as f64 * 0.1),
+        payload_mass: 0.1,
+        cable_length: 0.5,
+        fault: None,
+    }
+}
+
+#[test]
+fn episode_statistics_travel_with_their_schema() {
+    let mut c = chunk(2, 2, 7);
+    c.episodes = vec![episode()];
+    let m = message(c);
+    let bytes = encode_chunk(&m).expect("encode");
+    assert_eq!(
+        u32::from_le_bytes([bytes[6], bytes[7], bytes[8], bytes[9]]),
+        EPISODE_STATS_SCHEMA
+    );
+    assert_eq!(decode_chunk(&bytes, "wire-test", MAX).expect("decode"), m);
+
+    // A sender built with other reward terms or termination causes is refused by name.
+    let mut other = bytes.clone();
+    other[6] ^= 0x5a;
+    let e = decode_chunk(&other, "wire-test", MAX).expect_err("foreign schema");
+    assert_eq!(e.reason(), "bad_schema");
+    let text = e.to_string();
+    assert!(
+        text.contains("payload_position") && text.contains("numerical_fault"),
+        "{text}"
+    );
+
+    // The layout EPISODE_STATS_LAYOUT stands for: if this fails, EpisodeStats' fields changed;
+    // bump EPISODE_STATS_LAYOUT and this size together.
+    let mut empty = m.chunk.clone();
+    empty.episodes.clear();
+    let without = encode_chunk(&message(empty)).expect("encode").len();
+    let per_term = 8 * RewardTerm::COUNT;
+    // return, length, rmse, 3 axes, end (truncated), terms, mass, length, no fault.
+    let want = 8 + 4 + 8 + 24 + 4 + per_term + 8 + 8 + 1;
+    assert_eq!(bytes.len() - without, want, "one episode's bytes");
+    assert_eq!(EPISODE_STATS_LAYOUT, 1);
 }

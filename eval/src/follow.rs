@@ -13,6 +13,7 @@ use anyhow::{Context, Result};
 use roverfly_common::env::EnvConfig;
 use roverfly_common::net::{self, NetConfig, Role, ZenohWeights};
 use roverfly_common::transport::WeightSource;
+use roverfly_common::wire::LearnerProgress;
 use serde::Serialize;
 use zenoh::Wait;
 
@@ -208,13 +209,10 @@ pub fn follow(
         session
             .declare_subscriber(keys.stats_learner())
             .callback(move |s| {
-                let v: Option<serde_json::Value> =
-                    serde_json::from_slice(&s.payload().to_bytes()).ok();
-                if let Some((ver, steps)) = v.as_ref().and_then(|v| {
-                    Some((v.get("version")?.as_u64()?, v.get("env_steps")?.as_u64()?))
-                }) {
+                // Anything that is not a progress record is ignored.
+                if let Ok(p) = LearnerProgress::from_json(&s.payload().to_bytes()) {
                     if let Ok(mut g) = progress.lock() {
-                        g.insert(ver, steps);
+                        g.insert(p.version, p.env_steps);
                     }
                 }
             })

@@ -10,7 +10,8 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use roverfly_learner::checkpoint;
 use roverfly_learner::config::{TrainConfig, DEFAULT_CONFIG};
-use roverfly_learner::local;
+use roverfly_learner::runner;
+use tracing::{info, warn};
 
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -119,15 +120,15 @@ fn run(cli: Cli) -> Result<()> {
     {
         let stop = Arc::clone(&stop);
         ctrlc::set_handler(move || {
-            if local::INITIALISING.load(Ordering::Relaxed) {
-                eprintln!("interrupted while initialising: nothing to save yet; exiting");
+            if runner::INITIALISING.load(Ordering::Relaxed) {
+                warn!("interrupted while initialising: nothing to save yet; exiting");
                 std::process::exit(130);
             }
             if stop.swap(true, Ordering::Relaxed) {
-                eprintln!("second Ctrl-C: exiting without a final checkpoint");
+                warn!("second Ctrl-C: exiting without a final checkpoint");
                 std::process::exit(130);
             }
-            eprintln!("stopping after this update; writing a checkpoint (Ctrl-C again to abort)");
+            warn!("stopping after this update; writing a checkpoint (Ctrl-C again to abort)");
         })
         .context("cannot install the Ctrl-C handler")?;
     }
@@ -140,7 +141,7 @@ fn run(cli: Cli) -> Result<()> {
         ),
         roverfly_learner::ppo::Precision::F32 => "f32".to_owned(),
     };
-    eprintln!(
+    info!(
         "run {}: {} env steps, batch {} ({} actor(s) × {} envs × {} steps), {} epochs × minibatch {}, {arithmetic}",
         run_dir.display(),
         cfg.total_env_steps,
@@ -153,13 +154,13 @@ fn run(cli: Cli) -> Result<()> {
     );
     let progress = !cli.quiet && cfg.log.progress_bar;
     let transport = if cli.local && cli.publish {
-        local::Transport::LocalPublished(cfg.net.clone())
+        runner::Transport::LocalPublished(cfg.net.clone())
     } else if cli.local {
-        local::Transport::Local
+        runner::Transport::Local
     } else {
-        local::Transport::Zenoh(cfg.net.clone())
+        runner::Transport::Zenoh(cfg.net.clone())
     };
-    let s = local::train_with(&cfg, &run_dir, resume, &stop, progress, &transport)?;
+    let s = runner::train_with(&cfg, &run_dir, resume, &stop, progress, &transport)?;
     let last = |v: &[(u64, f64)]| v.last().map_or(f64::NAN, |p| p.1);
     let first = |v: &[(u64, f64)]| v.first().map_or(f64::NAN, |p| p.1);
     println!(
@@ -186,6 +187,7 @@ fn main() -> ExitCode {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let cli = Cli::parse();
+    roverfly_actor::cli::init_logging();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

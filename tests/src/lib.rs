@@ -34,8 +34,8 @@ fn bin_profile() -> String {
     }
 }
 
-/// Path of an optimised binary of the workspace, built on first use (`cargo build --profile`
-/// [`bin_profile`]).
+/// Path of an optimised binary of the workspace, built on first use (`cargo build --profile`,
+/// the test's own profile or release).
 pub fn bin(name: &str) -> PathBuf {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     let built = BUILT.get_or_init(|| {

@@ -210,6 +210,7 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     let k = obs.keys.traj(999);
     let mut valid_header = b"RVFT".to_vec();
     valid_header.extend_from_slice(&roverfly_common::wire::WIRE_FORMAT_VERSION.to_le_bytes());
+    valid_header.extend_from_slice(&roverfly_common::wire::EPISODE_STATS_SCHEMA.to_le_bytes());
     for payload in [
         b"definitely not a chunk".to_vec(),
         vec![0u8; 3],

@@ -17,7 +17,10 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::ObsLayout;
+use super::{
+    ActionRateWeighting, DisturbanceConfig, ObsLayout, RewardConfig, RewardGrouping,
+    TerminationConfig,
+};
 use crate::config;
 use crate::error::ConfigError;
 use crate::sim::{LagDiscretisation, Params};
@@ -60,7 +63,7 @@ impl Range {
         self.lo <= x && x <= self.hi
     }
 
-    fn check(&self, field: &str, min: f64, max: f64) -> Result<(), ConfigError> {
+    pub(super) fn check(&self, field: &str, min: f64, max: f64) -> Result<(), ConfigError> {
         let shown = format!("[{}, {}]", self.lo, self.hi);
         if !(self.lo.is_finite() && self.hi.is_finite()) {
             return Err(ConfigError::invalid(field, shown, "finite bounds"));
@@ -471,117 +474,6 @@ impl Default for NoiseConfig {
     }
 }
 
-/// How the reward terms combine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RewardGrouping {
-    /// r_xP (1 + r_ψ + r_Ω + r_q̇) + r_a + r_Δa.
-    Paper,
-    /// (r_xP + r_ψ)(1 + r_Ω + r_q̇) + r_a + r_Δa (the reference code).
-    Reference,
-}
-
-/// Which end of the action-change window weighs most in the Δa term.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ActionRateWeighting {
-    /// The newest change weighs most (weights exp(−linspace(0, 1, n)) from newest to oldest).
-    NewestFirst,
-    /// The oldest change weighs most (the reference code).
-    OldestFirst,
-}
-
-/// One value per reward term.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RewardTermValues {
-    /// Payload position error term.
-    pub payload_position: f64,
-    /// Yaw term.
-    pub yaw: f64,
-    /// Body-rate term.
-    pub body_rate: f64,
-    /// Cable-rate term (‖v_Q − v_P‖ / l).
-    pub cable_rate: f64,
-    /// Action magnitude term.
-    pub action: f64,
-    /// Action change term.
-    pub action_rate: f64,
-}
-
-/// Reward weights and scales (paper, "Reward structure"; defaults from the reference code).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RewardConfig {
-    /// How the terms combine.
-    pub grouping: RewardGrouping,
-    /// Weights w_k.
-    pub weights: RewardTermValues,
-    /// Divide the weights by their sum (the reference: 2.1).
-    pub normalise_weights: bool,
-    /// Scales α_k in w_k exp(−α_k e_k).
-    pub scales: RewardTermValues,
-    /// Weighting of the action-change window.
-    pub action_rate_weighting: ActionRateWeighting,
-    /// Number of action changes in the Δa term.
-    pub action_rate_window: usize,
-}
-
-impl Default for RewardConfig {
-    fn default() -> Self {
-        Self {
-            grouping: RewardGrouping::Paper,
-            weights: RewardTermValues {
-                payload_position: 1.0,
-                yaw: 0.25,
-                body_rate: 0.25,
-                cable_rate: 0.1,
-                action: 0.25,
-                action_rate: 0.25,
-            },
-            normalise_weights: true,
-            scales: RewardTermValues {
-                payload_position: 10.0,
-                yaw: 4.0 / PI,
-                body_rate: 4.0,
-                cable_rate: 2.5,
-                action: 2.0,
-                action_rate: 10.0,
-            },
-            action_rate_weighting: ActionRateWeighting::NewestFirst,
-            action_rate_window: 5,
-        }
-    }
-}
-
-/// Early-termination thresholds.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TerminationConfig {
-    /// Payload position error bound, m (terminates when exceeded).
-    pub max_payload_position_error: f64,
-    /// Payload velocity error bound, m/s.
-    pub max_payload_velocity_error: f64,
-    /// Bound on |roll|, |pitch| and |yaw| (ZYX), rad.
-    pub max_euler_angle: f64,
-    /// Terminate on quadrotor ground contact.
-    pub ground_contact: bool,
-    /// Only count ground contact inside this time window, s (the reference: [5, 35]).
-    pub ground_contact_window: Option<Range>,
-}
-
-impl Default for TerminationConfig {
-    fn default() -> Self {
-        Self {
-            max_payload_position_error: 0.5,
-            max_payload_velocity_error: 2.0,
-            max_euler_angle: PI / 2.0,
-            ground_contact: true,
-            ground_contact_window: None,
-        }
-    }
-}
-
 /// Domain-randomisation ranges (paper, "Domain Randomization"); every draw comes from the
 /// environment's own seeded generator. All of them act on the physics, unless
 /// `mujoco_parity` is on.
@@ -704,35 +596,6 @@ impl Default for InitialStateConfig {
             body_rate: PI / 12.0,
             cable_tilt: PI / 6.0,
             cable_slack: 0.01,
-        }
-    }
-}
-
-/// Impulse disturbances on the quadrotor (paper ranges by default; off for training, as in the
-/// paper's domain randomisation, and on for the disturbance evaluation).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DisturbanceConfig {
-    /// Impulses on or off.
-    pub enabled: bool,
-    /// World force per axis U(±h), N.
-    pub force: f64,
-    /// Body torque per axis U(±h), N·m.
-    pub torque: f64,
-    /// Duration of each impulse, s.
-    pub duration: Range,
-    /// Quiet time after each impulse, s.
-    pub rest: f64,
-}
-
-impl Default for DisturbanceConfig {
-    fn default() -> Self {
-        Self {
-            enabled: false,
-            force: 0.5,
-            torque: 0.005,
-            duration: Range::new(0.0, 0.5),
-            rest: 1.0,
         }
     }
 }
@@ -902,20 +765,6 @@ impl EnvConfig {
     /// Refuses values outside physical sense, naming the field and the allowed range.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.sim.validate()?;
-        let positive = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(ConfigError::invalid(field, v, "a finite value > 0"))
-            }
-        };
-        let non_negative = |field: &str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                Err(ConfigError::invalid(field, v, "a finite value >= 0"))
-            }
-        };
         if !(1..=1_000_000).contains(&self.episode_steps) {
             return Err(ConfigError::invalid(
                 "episode_steps",
@@ -1024,39 +873,8 @@ impl EnvConfig {
             non_negative(&format!("noise.{name}.clip"), g.clip)?;
         }
 
-        let r = &self.reward;
-        for (name, w, s) in reward_term_pairs(&r.weights, &r.scales) {
-            non_negative(&format!("reward.weights.{name}"), w)?;
-            non_negative(&format!("reward.scales.{name}"), s)?;
-        }
-        if r.normalise_weights && reward_weight_sum(&r.weights) <= 0.0 {
-            return Err(ConfigError::invalid(
-                "reward.weights",
-                "all zero",
-                "at least one positive weight when normalise_weights is on",
-            ));
-        }
-        if !(1..=MAX_HISTORY).contains(&r.action_rate_window) {
-            return Err(ConfigError::invalid(
-                "reward.action_rate_window",
-                r.action_rate_window,
-                format!("1..={MAX_HISTORY}"),
-            ));
-        }
-
-        let tm = &self.termination;
-        positive(
-            "termination.max_payload_position_error",
-            tm.max_payload_position_error,
-        )?;
-        positive(
-            "termination.max_payload_velocity_error",
-            tm.max_payload_velocity_error,
-        )?;
-        positive("termination.max_euler_angle", tm.max_euler_angle)?;
-        if let Some(w) = tm.ground_contact_window {
-            w.check("termination.ground_contact_window", 0.0, f64::MAX)?;
-        }
+        self.reward.validate()?;
+        self.termination.validate()?;
 
         let d = &self.randomization;
         d.quad_mass_scale
@@ -1118,11 +936,7 @@ impl EnvConfig {
         }
         non_negative("initial.cable_slack", i.cable_slack)?;
 
-        let ds = &self.disturbances;
-        non_negative("disturbances.force", ds.force)?;
-        non_negative("disturbances.torque", ds.torque)?;
-        ds.duration.check("disturbances.duration", 0.0, 1e3)?;
-        non_negative("disturbances.rest", ds.rest)?;
+        self.disturbances.validate()?;
 
         if self.profile == Profile::Reference {
             self.check_reference_contract()?;
@@ -1213,22 +1027,20 @@ impl EnvConfig {
     }
 }
 
-/// (name, weight, scale) for every reward term, in a fixed order.
-pub(crate) fn reward_term_pairs(
-    w: &RewardTermValues,
-    s: &RewardTermValues,
-) -> [(&'static str, f64, f64); 6] {
-    [
-        ("payload_position", w.payload_position, s.payload_position),
-        ("yaw", w.yaw, s.yaw),
-        ("body_rate", w.body_rate, s.body_rate),
-        ("cable_rate", w.cable_rate, s.cable_rate),
-        ("action", w.action, s.action),
-        ("action_rate", w.action_rate, s.action_rate),
-    ]
+/// `v` is finite and > 0, or the error names `field`.
+pub(super) fn positive(field: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(field, v, "a finite value > 0"))
+    }
 }
 
-/// The sum of the weights (the reference's normaliser, 2.1).
-pub(crate) fn reward_weight_sum(w: &RewardTermValues) -> f64 {
-    w.payload_position + w.yaw + w.body_rate + w.cable_rate + w.action + w.action_rate
+/// `v` is finite and >= 0, or the error names `field`.
+pub(super) fn non_negative(field: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(field, v, "a finite value >= 0"))
+    }
 }

@@ -7,6 +7,9 @@
 //! * `observation.rs` ([`ObsLayout`]): the observation's named blocks and offsets.
 //! * `action.rs`: clip, Butterworth filter, delay models, the reference tvec cascade.
 //! * `randomization.rs` ([`Episode`]): per-reset draws.
+//! * `reward.rs` ([`RewardTerm`], [`RewardConfig`]): the reward's terms, weights, grouping.
+//! * `termination.rs` ([`TerminationCause`], [`check_termination`]): how episodes end.
+//! * `disturbance.rs` ([`DisturbanceConfig`]): impulse disturbances.
 //! * [`Env`] (this file): one environment; [`VecEnv`]: a batch with auto-reset.
 //!
 //! Timing. Observation `n` is taken after `n` policy steps, at t_n = n·Δt. The reference used
@@ -18,9 +21,12 @@
 
 mod action;
 mod config;
+mod disturbance;
 mod observation;
 mod randomization;
 mod reference;
+mod reward;
+mod termination;
 mod vec_env;
 
 use std::collections::VecDeque;
@@ -37,68 +43,24 @@ pub use action::{
     MAX_ACTION_DIM,
 };
 pub use config::{
-    ActionConfig, ActionKind, ActionRateWeighting, ClippedGaussian, DelayModel, DisturbanceConfig,
-    EnvConfig, InitialStateConfig, InnerLoopState, NoiseConfig, ObservationConfig, Profile,
-    QuadPoint, RandomizationConfig, Range, RewardConfig, RewardGrouping, RewardTermValues,
-    TaskConfig, TaskKind, TerminationConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
-    REFERENCE_CABLE_NATURAL_FREQUENCY,
+    ActionConfig, ActionKind, ClippedGaussian, DelayModel, EnvConfig, InitialStateConfig,
+    InnerLoopState, NoiseConfig, ObservationConfig, Profile, QuadPoint, RandomizationConfig, Range,
+    TaskConfig, TaskKind, TvecConfig, MAX_HISTORY, MAX_PREVIEW, REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
+pub use disturbance::DisturbanceConfig;
 pub use observation::{ObsBlock, ObsLayout, ERROR_DIM, REFERENCE_ROW_DIM, STATE_DIM};
 pub use randomization::{sample_episode, Episode, EpisodeOverrides};
 pub use reference::{cable_direction, held_out_set, PayloadReference, ReferencePoint, Trajectory};
+pub use reward::{
+    action_norm, action_rate_error, ActionRateWeighting, RewardConfig, RewardGrouping, RewardTerm,
+    RewardTerms,
+};
+pub use termination::{check_termination, EpisodeEnd, TerminationCause, TerminationConfig};
 pub use vec_env::{FinishedEpisode, VecEnv};
 
 use crate::error::{ConfigError, EnvError};
-use crate::sim::{ctbr_thrust_action, Command, Impulse, Mixer, Simulator};
+use crate::sim::{ctbr_thrust_action, Command, Mixer, Simulator};
 use action::ActionDelay;
-
-/// Why an episode ended early.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TerminationCause {
-    /// The quadrotor touched the floor.
-    GroundContact,
-    /// ‖x_P − x_P^d‖ exceeded its bound.
-    PayloadPositionError,
-    /// ‖v_P − v_P^d‖ exceeded its bound.
-    PayloadVelocityError,
-    /// A ZYX Euler angle exceeded its bound.
-    Attitude,
-    /// The simulator produced a non-finite state (the message is in [`EpisodeStats::fault`]).
-    NumericalFault,
-}
-
-impl TerminationCause {
-    /// Every cause, in a fixed order (for counters).
-    pub const ALL: [Self; 5] = [
-        Self::GroundContact,
-        Self::PayloadPositionError,
-        Self::PayloadVelocityError,
-        Self::Attitude,
-        Self::NumericalFault,
-    ];
-
-    /// A stable snake_case name, for metrics.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::GroundContact => "ground_contact",
-            Self::PayloadPositionError => "payload_position_error",
-            Self::PayloadVelocityError => "payload_velocity_error",
-            Self::Attitude => "attitude",
-            Self::NumericalFault => "numerical_fault",
-        }
-    }
-}
-
-/// How an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EpisodeEnd {
-    /// A failure; no bootstrap.
-    Terminated(TerminationCause),
-    /// The time limit; the learner bootstraps from the final observation.
-    Truncated,
-}
 
 /// Summary of a finished episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -114,7 +76,7 @@ pub struct EpisodeStats {
     /// How it ended.
     pub end: EpisodeEnd,
     /// Mean of each reward term over the episode.
-    pub reward_terms: RewardTermValues,
+    pub reward_terms: RewardTerms,
     /// Effective payload mass of the episode, kg.
     pub payload_mass: f64,
     /// Effective cable length of the episode, m.
@@ -129,41 +91,13 @@ pub struct StepOutcome {
     /// Reward of the step.
     pub reward: f64,
     /// Each weighted reward term of the step.
-    pub terms: RewardTermValues,
+    pub terms: RewardTerms,
     /// Set when the episode failed.
     pub terminated: Option<TerminationCause>,
     /// The time limit was reached (never together with `terminated`).
     pub truncated: bool,
     /// The episode's summary, when it ended with this step.
     pub finished: Option<EpisodeStats>,
-}
-
-/// The early-termination checks, in the reference code's order: ground contact (inside its
-/// time window, if any), payload position error, payload velocity error, attitude. `euler` is
-/// the true ZYX attitude, `contact` whether the quadrotor touched the floor during the step.
-/// Each bound terminates when strictly exceeded.
-pub fn check_termination(
-    tm: &TerminationConfig,
-    s: &crate::sim::State,
-    reference: &ReferencePoint,
-    euler: &Vector3<f64>,
-    contact: bool,
-    time: f64,
-) -> Option<TerminationCause> {
-    if tm.ground_contact
-        && (contact || s.pos_world.z < 0.0)
-        && tm.ground_contact_window.is_none_or(|w| w.contains(time))
-    {
-        Some(TerminationCause::GroundContact)
-    } else if (s.payload_pos_world - reference.x_p).norm() > tm.max_payload_position_error {
-        Some(TerminationCause::PayloadPositionError)
-    } else if (s.payload_vel_world - reference.v_p).norm() > tm.max_payload_velocity_error {
-        Some(TerminationCause::PayloadVelocityError)
-    } else if euler.iter().any(|x| x.abs() > tm.max_euler_angle) {
-        Some(TerminationCause::Attitude)
-    } else {
-        None
-    }
 }
 
 /// sin and cos of `x`; a Taylor polynomial (exact to double precision) for the small noise
@@ -247,7 +181,7 @@ struct ReferenceWindow {
 struct Accumulator {
     ret: f64,
     sq: [f64; 3],
-    terms: [f64; 6],
+    terms: RewardTerms,
 }
 
 /// One environment: a randomised quadrotor–payload episode at a time, stepped by the policy.
@@ -287,7 +221,7 @@ pub struct Env {
     next_impulse_tick: u64,
     contact: bool,
     acc: Accumulator,
-    weights: RewardTermValues,
+    weights: RewardTerms,
     action_rate_weights: Vec<f64>,
     row_dim: usize,
 }
@@ -319,36 +253,9 @@ impl Env {
             cfg.randomization.delay,
             cfg.sim.integrator.dt,
         );
-        let r = &cfg.reward;
-        let norm = if r.normalise_weights {
-            config::reward_weight_sum(&r.weights)
-        } else {
-            1.0
-        };
-        let w = &r.weights;
-        let weights = RewardTermValues {
-            payload_position: w.payload_position / norm,
-            yaw: w.yaw / norm,
-            body_rate: w.body_rate / norm,
-            cable_rate: w.cable_rate / norm,
-            action: w.action / norm,
-            action_rate: w.action_rate / norm,
-        };
-        let n = r.action_rate_window;
-        // exp(−linspace(0, 1, n)), oldest change first in the window.
-        let mut action_rate_weights: Vec<f64> = (0..n)
-            .map(|i| {
-                let x = if n > 1 {
-                    i as f64 / (n - 1) as f64
-                } else {
-                    0.0
-                };
-                (-x).exp()
-            })
-            .collect();
-        if r.action_rate_weighting == ActionRateWeighting::NewestFirst {
-            action_rate_weights.reverse();
-        }
+        let weights = cfg.reward.effective_weights();
+        let action_rate_weights = cfg.reward.action_rate_weights();
+        let n = cfg.reward.action_rate_window;
         let row_dim = STATE_DIM + REFERENCE_ROW_DIM + layout.action_dim;
         let h = cfg.observation.history;
         let mut env = Self {
@@ -851,16 +758,8 @@ impl Env {
         for i in 0..3 {
             self.acc.sq[i] += err_p[i] * err_p[i];
         }
-        let t = [
-            terms.payload_position,
-            terms.yaw,
-            terms.body_rate,
-            terms.cable_rate,
-            terms.action,
-            terms.action_rate,
-        ];
-        for (acc, x) in self.acc.terms.iter_mut().zip(t) {
-            *acc += x;
+        for k in RewardTerm::ALL {
+            self.acc.terms[k] += terms[k];
         }
 
         self.raw_actions.pop_front();
@@ -880,14 +779,7 @@ impl Env {
                     Some(c) => EpisodeEnd::Terminated(c),
                     None => EpisodeEnd::Truncated,
                 },
-                reward_terms: RewardTermValues {
-                    payload_position: m[0],
-                    yaw: m[1],
-                    body_rate: m[2],
-                    cable_rate: m[3],
-                    action: m[4],
-                    action_rate: m[5],
-                },
+                reward_terms: m,
                 payload_mass: self.episode.payload_mass,
                 cable_length: self.episode.cable_length,
                 fault: fault.clone(),
@@ -930,17 +822,9 @@ impl Env {
         }
         let ds = &cfg.disturbances;
         if ds.enabled && tick0 >= self.next_impulse_tick {
-            let force = Vector3::from_fn(|_, _| ds.force * (2.0 * self.rng.random::<f64>() - 1.0));
-            let torque =
-                Vector3::from_fn(|_, _| ds.torque * (2.0 * self.rng.random::<f64>() - 1.0));
-            let duration = ds.duration.at(self.rng.random());
-            self.sim.schedule_impulse(Impulse {
-                force_world: force,
-                torque_body: torque,
-                start: self.sim.time(),
-                duration,
-            });
-            self.next_impulse_tick = tick0 + ((duration + ds.rest) / dt).round().max(1.0) as u64;
+            let (impulse, ticks) = ds.draw(&mut self.rng, self.sim.time(), dt);
+            self.sim.schedule_impulse(impulse);
+            self.next_impulse_tick = tick0 + ticks;
         }
         self.contact = false;
         if cfg.action.kind == ActionKind::Ctbr && cfg.action.delay == DelayModel::Clean {
@@ -983,65 +867,31 @@ impl Env {
         None
     }
 
+    /// The step's reward and weighted terms, from each term's error on the true state `s`.
     fn reward(
         &self,
         raw: &ActionVec,
         s: &crate::sim::State,
         err_p: &Vector3<f64>,
         euler: &Vector3<f64>,
-    ) -> (f64, RewardTermValues) {
-        let r = &self.cfg.reward;
+    ) -> (f64, RewardTerms) {
         let a = self.action_dim();
-        let w = &self.weights;
-        let sc = &r.scales;
-        let norm = |v: &ActionVec| v[..a].iter().map(|x| x * x).sum::<f64>().sqrt();
-        // Δa: consecutive changes over the raw window, the newest being (applied − last raw).
-        let n = self.raw_actions.len();
-        let mut num = 0.0;
-        let mut den = 0.0;
-        for (j, wj) in self.action_rate_weights.iter().enumerate() {
-            let prev = &self.raw_actions[j];
-            let next = if j + 1 < n {
-                &self.raw_actions[j + 1]
-            } else {
-                &self.applied
-            };
-            let mut d = [0.0; MAX_ACTION_DIM];
-            for i in 0..a {
-                d[i] = next[i] - prev[i];
-            }
-            num += wj * norm(&d);
-            den += wj;
-        }
-        let e_da = if den > 0.0 { num / den } else { 0.0 };
         let l = self.episode.cable_length;
-        let e_dq = if l > 0.0 {
-            (s.vel_world - s.payload_vel_world).norm() / l
-        } else {
-            0.0
-        };
-        let terms = RewardTermValues {
-            payload_position: w.payload_position * (-sc.payload_position * err_p.norm()).exp(),
-            yaw: w.yaw * (-sc.yaw * euler.z.abs()).exp(),
-            body_rate: w.body_rate * (-sc.body_rate * s.omega_body.norm()).exp(),
-            cable_rate: w.cable_rate * (-sc.cable_rate * e_dq).exp(),
-            action: w.action * (-sc.action * norm(raw)).exp(),
-            action_rate: w.action_rate * (-sc.action_rate * e_da).exp(),
-        };
-        let t = &terms;
-        let total = match r.grouping {
-            RewardGrouping::Paper => {
-                t.payload_position * (1.0 + t.yaw + t.body_rate + t.cable_rate)
-                    + t.action
-                    + t.action_rate
-            }
-            RewardGrouping::Reference => {
-                (t.payload_position + t.yaw) * (1.0 + t.body_rate + t.cable_rate)
-                    + t.action
-                    + t.action_rate
-            }
-        };
-        (total, terms)
+        let errors = RewardTerms::from_fn(|k| match k {
+            RewardTerm::PayloadPosition => err_p.norm(),
+            RewardTerm::Yaw => euler.z.abs(),
+            RewardTerm::BodyRate => s.omega_body.norm(),
+            RewardTerm::CableRate if l > 0.0 => (s.vel_world - s.payload_vel_world).norm() / l,
+            RewardTerm::CableRate => 0.0,
+            RewardTerm::Action => action_norm(raw, a),
+            RewardTerm::ActionRate => action_rate_error(
+                &self.raw_actions,
+                &self.applied,
+                &self.action_rate_weights,
+                a,
+            ),
+        });
+        self.cfg.reward.evaluate(&self.weights, &errors)
     }
 }
 
