@@ -1,18 +1,28 @@
-//! Shared library of the RoVerFly actor–learner cluster: the quadrotor–payload simulator
-//! ([`sim`]), the learning problem on top of it ([`env`](mod@env)), scripted controllers ([`control`]),
-//! layered TOML configuration ([`config`]), PNG charts ([`plot`]) and the error types ([`error`]).
+//! Shared library of the RoVerFly actor–learner cluster, one name for its layers (each its own
+//! crate under `common/`, depending only on those above it):
+//!
+//! * [`sim`] (`roverfly-sim`): the quadrotor–payload simulator and the scripted controllers
+//!   ([`control`]); nalgebra, serde and toml alone.
+//! * [`env`](mod@env) (`roverfly-env`): the learning problem on top of it, layered TOML
+//!   configuration ([`config`]) and the error types ([`error`]).
+//! * [`policy`] (`roverfly-policy`): the actor–critic network, normaliser and snapshots.
+//! * [`wire`] (`roverfly-wire`): messages, codec and key expressions, the transport traits and
+//!   the in-process transport ([`transport`]), the learner's signatures ([`auth`]).
+//! * [`net`] (`roverfly-zenoh`): the Zenoh transport.
+//! * [`plot`] (`roverfly-plot`): PNG charts.
+//!
+//! [`resources`] (the memory budget) lives here.
 
-pub mod auth;
-pub mod config;
-pub mod control;
-pub mod env;
-pub mod error;
-pub mod net;
-pub mod plot;
-pub mod policy;
+pub use roverfly_env as env;
+pub use roverfly_env::{error, layered as config};
+pub use roverfly_plot as plot;
+pub use roverfly_policy as policy;
+pub use roverfly_sim as sim;
+pub use roverfly_sim::control;
+pub use roverfly_wire as wire;
+pub use roverfly_wire::{auth, transport};
+pub use roverfly_zenoh as net;
+
 pub mod resources;
-pub mod sim;
-pub mod transport;
-pub mod wire;
 
 pub use error::{ConfigError, EnvError, ParamsError, SimError};

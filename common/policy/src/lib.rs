@@ -50,8 +50,8 @@ pub use snapshot::{
     canonical_safetensors, PolicySnapshot, SnapshotError, SNAPSHOT_FORMAT, SNAPSHOT_FORMAT_VERSION,
 };
 
-use crate::env::ObsLayout;
-use crate::error::ConfigError;
+use roverfly_env::error::ConfigError;
+use roverfly_env::ObsLayout;
 
 /// Network sizes and initialisation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{non_negative, Range};
 use crate::error::ConfigError;
-use crate::sim::Impulse;
+use roverfly_sim::Impulse;
 
 /// Impulse disturbances on the quadrotor (paper ranges by default; off for training, as in the
 /// paper's domain randomisation, and on for the disturbance evaluation).

@@ -15,7 +15,7 @@
 //!   the learner does not send again, so polls are cheap, and they never block the rollout.
 //! - Actors receive weights into a [`RingChannel`] of one and always hold the newest snapshot
 //!   they accepted. What they accept is checked first ([`ZenohWeights`]): the learner's
-//!   signature when `net.learner_key` is pinned ([`crate::auth`]), the payload's hash, the
+//!   signature when `net.learner_key` is pinned ([`roverfly_wire::auth`]), the payload's hash, the
 //!   learner incarnation, and that the snapshot fits the run.
 //! - Flow control is by policy version: an actor sends at most `max_policy_lag + 1` chunks
 //!   (one, when synchronous) acted with one version, then waits for the next (see
@@ -40,15 +40,16 @@ use zenoh::query::{ConsolidationMode, QueryTarget, Queryable, Reply};
 use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Session, Wait};
 
-use crate::auth::{self, AuthError, LearnerKey, PublicKey};
-use crate::env::ObsLayout;
-use crate::error::ConfigError;
-use crate::policy::{PolicyConfig, PolicySnapshot};
-use crate::transport::{
+use roverfly_env::error::ConfigError;
+use roverfly_env::ObsLayout;
+use roverfly_policy::{PolicyConfig, PolicySnapshot};
+use roverfly_wire as wire;
+use roverfly_wire::auth::{self, AuthError, LearnerKey, PublicKey};
+use roverfly_wire::transport::{
     ActorEvent, ChunkSink, ChunkSource, TransportClosed, WeightSink, WeightSource,
 };
-use crate::wire::{
-    self, ChunkMessage, Keys, LearnerProgress, RunInfo, TrajectoryChunk, WeightsHeader, WireError,
+use roverfly_wire::{
+    ChunkMessage, Keys, LearnerProgress, RunInfo, TrajectoryChunk, WeightsHeader, WireError,
     DEFAULT_MAX_MESSAGE_BYTES,
 };
 

@@ -7,7 +7,7 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::Rng;
 
 use super::config::{DelayModel, Range, TvecConfig};
-use crate::sim::{DelayLine, Mixer};
+use roverfly_sim::{DelayLine, Mixer};
 
 /// Longest action vector.
 pub const MAX_ACTION_DIM: usize = 4;

@@ -22,7 +22,7 @@ use safetensors::tensor::{Dtype, View};
 use safetensors::SafeTensors;
 
 use super::{ActorCritic, Normalizer, PolicyConfig, Precision};
-use crate::env::ObsLayout;
+use roverfly_env::ObsLayout;
 
 /// The `format` metadata value.
 pub const SNAPSHOT_FORMAT: &str = "roverfly-policy";

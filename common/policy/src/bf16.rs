@@ -16,7 +16,7 @@ use roverfly_kernels::vmath::{bias_row, dz_stripe, silu_forward_stripe, STRIPE};
 use roverfly_kernels::{gemm_bf16, padded, Bf16, Kernel};
 
 use super::{ActorCritic, PolicyConfig};
-use crate::env::ObsLayout;
+use roverfly_env::ObsLayout;
 
 /// One linear layer: parameter indices, real and padded sizes.
 #[derive(Debug, Clone, Copy)]

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{ActionKind, DelayModel, EnvConfig};
 use super::reference::Trajectory;
-use crate::sim::{Params, State};
+use roverfly_sim::{Params, State};
 
 /// What an evaluator may pin instead of drawing (the draws are still made, so the rest of the
 /// episode is the same as without the override).

@@ -266,7 +266,7 @@ pub fn cable_direction(
 
 /// A named, reproducible set of `count` trajectories: the same `(task, horizon, seed)` always
 /// gives the same list. Evaluators use seeds disjoint from training's (training draws from
-/// per-environment streams of the training seed; see [`crate::env::Env::new`]).
+/// per-environment streams of the training seed; see [`crate::Env::new`]).
 pub fn held_out_set(task: &TaskConfig, horizon: f64, seed: u64, count: usize) -> Vec<Trajectory> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..count)

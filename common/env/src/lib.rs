@@ -1,4 +1,4 @@
-//! The RoVerFly learning problem on top of [`crate::sim`]: tasks and reference trajectories,
+//! The RoVerFly learning problem on top of [`roverfly_sim`]: tasks and reference trajectories,
 //! the observation, sensor noise, reward, termination and truncation, domain randomisation,
 //! and a vectorised batch of environments.
 //!
@@ -22,6 +22,8 @@
 mod action;
 mod config;
 mod disturbance;
+pub mod error;
+pub mod layered;
 mod observation;
 mod randomization;
 mod reference;
@@ -48,6 +50,7 @@ pub use config::{
     TaskConfig, TaskKind, TvecConfig, MAX_HISTORY, MAX_PREVIEW, REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
 pub use disturbance::DisturbanceConfig;
+pub use error::{ConfigError, EnvError, ParamsError, SimError};
 pub use observation::{ObsBlock, ObsLayout, ERROR_DIM, REFERENCE_ROW_DIM, STATE_DIM};
 pub use randomization::{sample_episode, Episode, EpisodeOverrides};
 pub use reference::{cable_direction, held_out_set, PayloadReference, ReferencePoint, Trajectory};
@@ -58,9 +61,8 @@ pub use reward::{
 pub use termination::{check_termination, EpisodeEnd, TerminationCause, TerminationConfig};
 pub use vec_env::{FinishedEpisode, VecEnv};
 
-use crate::error::{ConfigError, EnvError};
-use crate::sim::{ctbr_thrust_action, Command, Mixer, Simulator};
 use action::ActionDelay;
+use roverfly_sim::{ctbr_thrust_action, Command, Mixer, Simulator};
 
 /// Summary of a finished episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -188,7 +190,7 @@ struct Accumulator {
 ///
 /// ```
 /// use std::sync::Arc;
-/// use roverfly_common::env::{Env, EnvConfig};
+/// use roverfly_env::{Env, EnvConfig};
 ///
 /// let cfg = Arc::new(EnvConfig::paper());
 /// let mut env = Env::new(cfg, 42, 0)?;
@@ -439,7 +441,7 @@ impl Env {
             ActionDelay::Clean(line) => {
                 let h = cfg.sim.integrator.dt;
                 let n = (self.episode.delay / h + 0.5 + 1e-9).floor().max(0.0) as usize;
-                *line = crate::sim::DelayLine::new(n, initial);
+                *line = roverfly_sim::DelayLine::new(n, initial);
             }
             ActionDelay::Queue(q) => q.reset(0, &initial, &mut self.rng),
         }
@@ -806,7 +808,7 @@ impl Env {
             q.push(tick0, &self.applied);
         }
         let push_height = match cfg.sim.aero.ground_effect {
-            crate::sim::GroundEffect::Push { height, .. } => height,
+            roverfly_sim::GroundEffect::Push { height, .. } => height,
             _ => f64::NEG_INFINITY,
         };
         // The direction only matters below the push height; drawing it only there saves the
@@ -871,7 +873,7 @@ impl Env {
     fn reward(
         &self,
         raw: &ActionVec,
-        s: &crate::sim::State,
+        s: &roverfly_sim::State,
         err_p: &Vector3<f64>,
         euler: &Vector3<f64>,
     ) -> (f64, RewardTerms) {

@@ -3,8 +3,8 @@
 //!
 //! A new term is one line in the `reward_terms!` list below (its variant and the snake_case
 //! name configuration files, metrics and the wire use), its error e_k in
-//! [`crate::env::Env`]'s reward step, and its place in [`RewardGrouping::combine`]. Adding one
-//! changes the episode statistics' wire schema ([`crate::wire::EPISODE_STATS_SCHEMA`]) by
+//! [`crate::Env`]'s reward step, and its place in [`RewardGrouping::combine`]. Adding one
+//! changes the episode statistics' wire schema (`roverfly_wire::EPISODE_STATS_SCHEMA`) by
 //! itself, so processes built with different term lists refuse each other's chunks by name.
 
 use std::collections::VecDeque;

@@ -21,9 +21,9 @@ use super::{
     ActionRateWeighting, DisturbanceConfig, ObsLayout, RewardConfig, RewardGrouping,
     TerminationConfig,
 };
-use crate::config;
 use crate::error::ConfigError;
-use crate::sim::{LagDiscretisation, Params};
+use crate::layered as config;
+use roverfly_sim::{LagDiscretisation, Params};
 
 /// A closed interval `[lo, hi]` to draw uniformly from; written `[lo, hi]` in TOML. A
 /// degenerate range `[x, x]` fixes the value.
@@ -686,9 +686,9 @@ impl EnvConfig {
             initial: InitialStateConfig::default(),
             disturbances: DisturbanceConfig::default(),
             sim: Params {
-                aero: crate::sim::AeroParams {
-                    ground_effect: crate::sim::GroundEffect::Off,
-                    ..crate::sim::AeroParams::default()
+                aero: roverfly_sim::AeroParams {
+                    ground_effect: roverfly_sim::GroundEffect::Off,
+                    ..roverfly_sim::AeroParams::default()
                 },
                 ..sim
             },

@@ -5,8 +5,8 @@ use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TryS
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use crate::policy::PolicySnapshot;
-use crate::wire::{LearnerProgress, TrajectoryChunk};
+use crate::{LearnerProgress, TrajectoryChunk};
+use roverfly_policy::PolicySnapshot;
 
 /// The other side is gone.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -41,7 +41,7 @@ pub struct Counters {
 ///
 /// ```
 /// use nalgebra::Vector3;
-/// use roverfly_common::sim::{ctbr_thrust_action, Command, Params, Simulator, State};
+/// use roverfly_sim::{ctbr_thrust_action, Command, Params, Simulator, State};
 ///
 /// let p = Params::default(); // 0.835 kg quadrotor, 0.1 kg payload on a 1 m cable
 /// let mut sim = Simulator::new(p.clone())?;

@@ -3,7 +3,7 @@
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
-use crate::sim::{ctbr_thrust_action, Command, Params, State};
+use crate::{ctbr_thrust_action, Command, Params, State};
 
 /// A geometric position controller (Lee et al. style) for the quadrotor's centre of mass that
 /// outputs normalised CTBR actions: a PD on position with gravity feed-forward for the total

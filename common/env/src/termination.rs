@@ -110,7 +110,7 @@ impl TerminationConfig {
 /// Each bound terminates when strictly exceeded.
 pub fn check_termination(
     tm: &TerminationConfig,
-    s: &crate::sim::State,
+    s: &roverfly_sim::State,
     reference: &ReferencePoint,
     euler: &Vector3<f64>,
     contact: bool,

@@ -9,11 +9,14 @@
 //! [`WeightsHeader`] as the Zenoh attachment. Decoding untrusted bytes never panics, bounds
 //! every length by the message size before allocating, and names what is wrong.
 
+pub mod auth;
+pub mod transport;
+
 use bincode::Options as _;
 use serde::{Deserialize, Serialize};
 
-use crate::env::{EpisodeStats, RewardTerm, TerminationCause};
-use crate::policy::PolicyConfig;
+use roverfly_env::{EpisodeStats, RewardTerm, TerminationCause};
+use roverfly_policy::PolicyConfig;
 
 /// Magic of a trajectory message.
 pub const CHUNK_MAGIC: [u8; 4] = *b"RVFT";
