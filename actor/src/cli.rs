@@ -86,17 +86,20 @@ pub fn tune_allocator() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 1000) };
 }
 
+/// The binaries' log filter when `RUST_LOG` is unset: the RoVerFly crates at `info`, everything
+/// else (Zenoh) at `warn`.
+pub const DEFAULT_LOG_FILTER: &str = "warn,roverfly_sim=info,roverfly_env=info,\
+    roverfly_policy=info,roverfly_wire=info,roverfly_zenoh=info,roverfly_common=info,\
+    roverfly_actor=info,roverfly_learner=info,roverfly_eval=info";
+
 /// The binaries' log subscriber: `tracing` events of the RoVerFly crates at `info` and of
 /// everything else (Zenoh) at `warn`, to stderr, with the time and the span (learner, actor)
 /// they come from; colour only on a terminal. `RUST_LOG` replaces the filter
 /// (`RUST_LOG=roverfly_common=debug,zenoh=info`). Call once, first thing in `main`.
 pub fn init_logging() {
     use std::io::IsTerminal as _;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new(
-            "warn,roverfly_common=info,roverfly_actor=info,roverfly_learner=info,roverfly_eval=info",
-        )
-    });
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(DEFAULT_LOG_FILTER));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

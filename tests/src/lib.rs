@@ -152,7 +152,8 @@ pub struct Proc {
 }
 
 impl Proc {
-    /// Starts `program args` with `RUST_LOG=warn`, logging to `dir/<name>.log`.
+    /// Starts `program args` with the binaries' default log filter (the RoVerFly crates at
+    /// `info`, Zenoh and zenohd at `warn`), logging to `dir/<name>.log`.
     pub fn start(name: &str, dir: &Path, program: &Path, args: &[String]) -> Proc {
         let log = dir.join(format!("{name}.log"));
         let mut f = std::fs::OpenOptions::new()
@@ -165,7 +166,7 @@ impl Proc {
         let child = Command::new(program)
             .args(args)
             .current_dir(root())
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", roverfly_actor::cli::DEFAULT_LOG_FILTER)
             .stdin(Stdio::null())
             .stdout(Stdio::from(f))
             .stderr(Stdio::from(err))
