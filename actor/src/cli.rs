@@ -107,3 +107,57 @@ pub fn init_logging() {
         .with_target(false)
         .init();
 }
+
+/// How a stop signal (SIGINT, SIGTERM) relates to the ones before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopSignal {
+    /// The first: stop after the current unit of work, saving what there is.
+    First,
+    /// The same signal delivered twice: GNU `timeout` sends SIGTERM to the process and then to
+    /// its process group, so the process gets it twice within microseconds. Ignored.
+    Duplicate,
+    /// A deliberate second signal: exit now.
+    Again,
+}
+
+/// Signals this soon after the first are duplicates of it, not a second Ctrl-C.
+pub const DUPLICATE_SIGNAL_WINDOW: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// Classifies stop signals for a Ctrl-C handler (one per process).
+#[derive(Debug, Default)]
+pub struct StopSignals {
+    first: std::sync::OnceLock<std::time::Instant>,
+}
+
+impl StopSignals {
+    /// Classifies a signal arriving now.
+    pub fn classify(&self) -> StopSignal {
+        let now = std::time::Instant::now();
+        let mut is_first = false;
+        let first = *self.first.get_or_init(|| {
+            is_first = true;
+            now
+        });
+        if is_first {
+            StopSignal::First
+        } else if now.duration_since(first) < DUPLICATE_SIGNAL_WINDOW {
+            StopSignal::Duplicate
+        } else {
+            StopSignal::Again
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_repeated_signal_is_a_duplicate_and_a_later_one_a_second_ctrl_c() {
+        let s = StopSignals::default();
+        assert_eq!(s.classify(), StopSignal::First);
+        assert_eq!(s.classify(), StopSignal::Duplicate);
+        std::thread::sleep(DUPLICATE_SIGNAL_WINDOW + std::time::Duration::from_millis(20));
+        assert_eq!(s.classify(), StopSignal::Again);
+    }
+}

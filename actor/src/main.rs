@@ -111,11 +111,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let stop = Arc::new(AtomicBool::new(false));
             {
                 let stop = Arc::clone(&stop);
-                ctrlc::set_handler(move || {
-                    if stop.swap(true, Ordering::Relaxed) {
-                        std::process::exit(130);
+                let signals = roverfly_actor::cli::StopSignals::default();
+                ctrlc::set_handler(move || match signals.classify() {
+                    roverfly_actor::cli::StopSignal::Duplicate => {}
+                    roverfly_actor::cli::StopSignal::Again => std::process::exit(130),
+                    roverfly_actor::cli::StopSignal::First => {
+                        stop.store(true, Ordering::Relaxed);
+                        tracing::warn!("stopping after this chunk (Ctrl-C again to abort)");
                     }
-                    tracing::warn!("stopping after this chunk (Ctrl-C again to abort)");
                 })
                 .context("cannot install the Ctrl-C handler")?;
             }

@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
+use roverfly_actor::cli::{StopSignal, StopSignals};
 use roverfly_learner::checkpoint;
 use roverfly_learner::config::{TrainConfig, DEFAULT_CONFIG};
 use roverfly_learner::runner;
@@ -119,16 +120,25 @@ fn run(cli: Cli) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = Arc::clone(&stop);
+        let signals = StopSignals::default();
         ctrlc::set_handler(move || {
             if runner::INITIALISING.load(Ordering::Relaxed) {
                 warn!("interrupted while initialising: nothing to save yet; exiting");
                 std::process::exit(130);
             }
-            if stop.swap(true, Ordering::Relaxed) {
-                warn!("second Ctrl-C: exiting without a final checkpoint");
-                std::process::exit(130);
+            match signals.classify() {
+                StopSignal::Duplicate => {}
+                StopSignal::Again => {
+                    warn!("second Ctrl-C: exiting without a final checkpoint");
+                    std::process::exit(130);
+                }
+                StopSignal::First => {
+                    stop.store(true, Ordering::Relaxed);
+                    warn!(
+                        "stopping after this update; writing a checkpoint (Ctrl-C again to abort)"
+                    );
+                }
             }
-            warn!("stopping after this update; writing a checkpoint (Ctrl-C again to abort)");
         })
         .context("cannot install the Ctrl-C handler")?;
     }
