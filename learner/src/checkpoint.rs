@@ -125,6 +125,25 @@ pub struct TrainState {
     pub dropped_chunks: u64,
 }
 
+impl TrainState {
+    /// The state of a run that has not trained yet: every counter 0, the shuffling generator
+    /// at `shuffle_rng`, started with the configuration whose hash is `config_hash`.
+    pub fn fresh(shuffle_rng: RngState, config_hash: &str) -> Self {
+        Self {
+            format_version: CHECKPOINT_FORMAT_VERSION,
+            update: 0,
+            env_steps: 0,
+            episodes: 0,
+            wall_seconds: 0.0,
+            resumes: 0,
+            shuffle_rng,
+            config_hash: config_hash.to_owned(),
+            wire_counters: std::collections::BTreeMap::new(),
+            dropped_chunks: 0,
+        }
+    }
+}
+
 /// Everything a resume needs.
 #[derive(Debug, Clone)]
 pub struct Checkpoint {

@@ -431,3 +431,37 @@ pub fn wait_actor_version(p: &Proc, at_least: u64, timeout: Duration) -> u64 {
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+/// Writes `dir/<run>.toml`: a tiny hover run (8 envs, 150-step episodes, encoders of 16 and 8,
+/// trunks of `hidden`, no periodic evaluation, no progress bar) whose seed, `[rollout]`
+/// (beyond `num_envs`), `[ppo]` and `[checkpoint]` tables are `head`. The cross-process tests'
+/// runs differ only there.
+pub fn write_tiny_config(dir: &Path, run: &str, head: &str, hidden: &str) -> PathBuf {
+    let text = format!(
+        r#"run_name = "{run}"
+total_env_steps = 100_000_000
+{head}
+[policy]
+history_encoder = [16]
+preview_encoder = [8]
+actor_hidden = {hidden}
+critic_hidden = {hidden}
+
+[eval]
+every_updates = 0
+
+[log]
+progress_bar = false
+
+[env]
+profile = "paper"
+episode_steps = 150
+
+[env.task]
+kind = "hover"
+"#
+    );
+    let p = dir.join(format!("{run}.toml"));
+    std::fs::write(&p, text).expect("write config");
+    p
+}

@@ -12,7 +12,8 @@ use roverfly_common::env::ObsLayout;
 use roverfly_common::policy::PolicySnapshot;
 use roverfly_common::wire::{self, WeightsHeader};
 use roverfly_tests::{
-    actor_version, bin, free_port, last_metric, router, scratch, unique_prefix, Observer, Proc,
+    actor_version, bin, free_port, last_metric, router, scratch, unique_prefix, write_tiny_config,
+    Observer, Proc,
 };
 use zenoh::Wait as _;
 
@@ -21,11 +22,8 @@ const T: Duration = Duration::from_secs(60);
 /// A tiny synchronous run: every actor chunk waits for the next weights, so anything that
 /// delays or corrupts the weights shows at once in the update rate.
 fn write_config(dir: &Path, run: &str, actors: usize) -> PathBuf {
-    let text = format!(
-        r#"
-run_name = "{run}"
-seed = 13
-total_env_steps = 100_000_000
+    let head = format!(
+        r#"seed = 13
 
 [rollout]
 num_envs = 8
@@ -39,32 +37,11 @@ epochs = 1
 minibatch_size = 128
 threads = 1
 
-[policy]
-history_encoder = [16]
-preview_encoder = [8]
-actor_hidden = [32, 32]
-critic_hidden = [32, 32]
-
 [checkpoint]
 every_updates = 10
-
-[eval]
-every_updates = 0
-
-[log]
-progress_bar = false
-
-[env]
-profile = "paper"
-episode_steps = 150
-
-[env.task]
-kind = "hover"
 "#
     );
-    let p = dir.join(format!("{run}.toml"));
-    std::fs::write(&p, text).expect("write config");
-    p
+    write_tiny_config(dir, run, &head, "[32, 32]")
 }
 
 /// A key pair made by the real CLI (`roverfly-learner --keygen`); returns the secret key's

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use roverfly_tests::{
     bin, chunks_by_actor, free_port, last_metric, router, scratch, unique_prefix,
-    wait_actor_version, Observer, Proc,
+    wait_actor_version, write_tiny_config, Observer, Proc,
 };
 use zenoh::Wait as _;
 
@@ -18,11 +18,8 @@ fn write_config(dir: &Path, run: &str, actors: usize) -> std::path::PathBuf {
 
 /// The same with trunk sizes `hidden` (e.g. `[640, 640]` makes 4.4 MB snapshots).
 fn write_config_with(dir: &Path, run: &str, actors: usize, hidden: &str) -> std::path::PathBuf {
-    let text = format!(
-        r#"
-run_name = "{run}"
-seed = 11
-total_env_steps = 100_000_000
+    let head = format!(
+        r#"seed = 11
 
 [rollout]
 num_envs = 8
@@ -37,33 +34,12 @@ epochs = 2
 minibatch_size = 256
 threads = 1
 
-[policy]
-history_encoder = [16]
-preview_encoder = [8]
-actor_hidden = {hidden}
-critic_hidden = {hidden}
-
 [checkpoint]
 every_updates = 5
 keep = 2
-
-[eval]
-every_updates = 0
-
-[log]
-progress_bar = false
-
-[env]
-profile = "paper"
-episode_steps = 150
-
-[env.task]
-kind = "hover"
 "#
     );
-    let p = dir.join(format!("{run}.toml"));
-    std::fs::write(&p, text).expect("write config");
-    p
+    write_tiny_config(dir, run, &head, hidden)
 }
 
 fn learner_args(config: &Path, runs: &Path, prefix: &str, net: &[String]) -> Vec<String> {

@@ -12,7 +12,9 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use roverfly_common::net::{Mode, NetConfig, TlsConfig};
-use roverfly_tests::{bin, free_port, last_metric, root, scratch, unique_prefix, Observer, Proc};
+use roverfly_tests::{
+    bin, free_port, last_metric, root, scratch, unique_prefix, write_tiny_config, Observer, Proc,
+};
 use zenoh::Wait as _;
 
 const T: Duration = Duration::from_secs(60);
@@ -63,40 +65,21 @@ fn client(ep: &str, prefix: &str, tls: Option<TlsConfig>) -> NetConfig {
 }
 
 fn config(dir: &Path, run: &str) -> PathBuf {
-    let text = format!(
-        r#"
-run_name = "{run}"
-seed = 17
-total_env_steps = 100_000_000
+    let head = r#"seed = 17
+
 [rollout]
 num_envs = 8
 actors = 1
 steps_per_env = 16
 max_policy_lag = 1
 synchronous = true
+
 [ppo]
 epochs = 1
 minibatch_size = 128
 threads = 1
-[policy]
-history_encoder = [16]
-preview_encoder = [8]
-actor_hidden = [32, 32]
-critic_hidden = [32, 32]
-[eval]
-every_updates = 0
-[log]
-progress_bar = false
-[env]
-profile = "paper"
-episode_steps = 150
-[env.task]
-kind = "hover"
-"#
-    );
-    let p = dir.join("run.toml");
-    std::fs::write(&p, text).expect("write config");
-    p
+"#;
+    write_tiny_config(dir, run, head, "[32, 32]")
 }
 
 /// The learner's `wire/rejected_bad_magic` (what the garbage below is refused as: nothing

@@ -26,7 +26,7 @@ use roverfly_common::transport::ChunkSource;
 use roverfly_common::wire::{LearnerProgress, RunInfo};
 use tracing::{info, info_span, warn};
 
-use crate::checkpoint::{self, Checkpoint, RngState, TrainState, CHECKPOINT_FORMAT_VERSION};
+use crate::checkpoint::{self, Checkpoint, RngState, TrainState};
 use crate::config::TrainConfig;
 use crate::metrics::Metrics;
 use crate::plot;
@@ -158,18 +158,7 @@ fn build_learner(
     let mut ppo = Ppo::new(ppo_cfg, &cfg.policy, layout, cfg.seed, hash)
         .map_err(|e| anyhow!("cannot build the network: {e}"))?;
     let Some(ck) = resume else {
-        let state = TrainState {
-            format_version: CHECKPOINT_FORMAT_VERSION,
-            update: 0,
-            env_steps: 0,
-            episodes: 0,
-            wall_seconds: 0.0,
-            resumes: 0,
-            shuffle_rng: RngState::of(ppo.rng()),
-            config_hash: hash.to_owned(),
-            wire_counters: BTreeMap::new(),
-            dropped_chunks: 0,
-        };
+        let state = TrainState::fresh(RngState::of(ppo.rng()), hash);
         return Ok((ppo, state));
     };
     if ck.snapshot.layout != *layout {

@@ -196,18 +196,7 @@ fn checkpoint_seeds() -> Vec<Vec<u8>> {
     let ck = Checkpoint {
         snapshot: ppo.snapshot().expect("snapshot"),
         adam: ppo.opt.clone(),
-        state: TrainState {
-            format_version: checkpoint::CHECKPOINT_FORMAT_VERSION,
-            update: 0,
-            env_steps: 0,
-            episodes: 0,
-            wall_seconds: 0.0,
-            resumes: 0,
-            shuffle_rng: RngState::of(ppo.rng()),
-            config_hash: "fuzz".to_owned(),
-            wire_counters: Default::default(),
-            dropped_chunks: 0,
-        },
+        state: TrainState::fresh(RngState::of(ppo.rng()), "fuzz"),
         config_toml: "run_name = \"fuzz\"\n".to_owned(),
     };
     let dir = std::env::temp_dir().join(format!("roverfly-fuzz-{}", std::process::id()));
