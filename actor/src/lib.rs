@@ -1,7 +1,5 @@
-//! RoVerFly actors: rollout workers (batched environments under one batched policy, cut into
-//! trajectory chunks), the actor process of a distributed run, and the demo flight.
+//! RoVerFly actors: the actor process of a distributed run (a rollout worker, from
+//! `roverfly_common::rollout`, joined to a learner over Zenoh) and the demo flight.
 
-pub mod cli;
 pub mod demo;
 pub mod remote;
-pub mod rollout;

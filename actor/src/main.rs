@@ -46,7 +46,7 @@ enum Cmd {
         #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
         #[command(flatten)]
-        net: roverfly_actor::cli::NetArgs,
+        net: roverfly_common::cli::NetArgs,
         /// Override a `[net]` key, e.g. `--set net.lease_ms=2000` (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
@@ -75,14 +75,14 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    roverfly_actor::cli::tune_allocator();
+    roverfly_common::cli::tune_allocator();
     // One gemm thread: actors share the cores with each other and the learner
     // (measured: spinning pools slow a 2-core machine, BENCHMARKS.md).
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let cli = Cli::parse();
-    roverfly_actor::cli::init_logging();
+    roverfly_common::cli::init_logging();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -107,15 +107,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let mut sets = set;
             sets.extend(net.overrides());
-            let net = roverfly_actor::cli::net_config(config.as_ref(), &sets)?;
+            let net = roverfly_common::cli::net_config(config.as_ref(), &sets)?;
             let stop = Arc::new(AtomicBool::new(false));
             {
                 let stop = Arc::clone(&stop);
-                let signals = roverfly_actor::cli::StopSignals::default();
+                let signals = roverfly_common::cli::StopSignals::default();
                 ctrlc::set_handler(move || match signals.classify() {
-                    roverfly_actor::cli::StopSignal::Duplicate => {}
-                    roverfly_actor::cli::StopSignal::Again => std::process::exit(130),
-                    roverfly_actor::cli::StopSignal::First => {
+                    roverfly_common::cli::StopSignal::Duplicate => {}
+                    roverfly_common::cli::StopSignal::Again => std::process::exit(130),
+                    roverfly_common::cli::StopSignal::First => {
                         stop.store(true, Ordering::Relaxed);
                         tracing::warn!("stopping after this chunk (Ctrl-C again to abort)");
                     }

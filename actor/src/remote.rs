@@ -13,7 +13,7 @@ use roverfly_common::transport::{ChunkSink, TransportClosed, WeightSource};
 use roverfly_common::wire::TrajectoryChunk;
 use tracing::{info, info_span, warn};
 
-use crate::rollout::{RolloutError, RolloutWorker};
+use roverfly_common::rollout::{RolloutError, RolloutWorker};
 
 /// How one actor process runs.
 #[derive(Debug, Clone)]

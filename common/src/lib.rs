@@ -10,19 +10,24 @@
 //!   the in-process transport ([`transport`]), the learner's signatures ([`auth`]).
 //! * [`net`] (`roverfly-zenoh`): the Zenoh transport.
 //! * [`plot`] (`roverfly-plot`): PNG charts.
+//! * [`rollout`] (`roverfly-rollout`): the training rollout worker and the evaluation episode
+//!   runner.
 //!
-//! [`resources`] (the memory budget) lives here.
+//! Two modules live here: [`resources`] (the memory budget) and [`cli`] (what the binaries
+//! share: Zenoh options, logging, stop signals, the allocator's tuning).
 
 pub use roverfly_env as env;
 pub use roverfly_env::{error, layered as config};
 pub use roverfly_plot as plot;
 pub use roverfly_policy as policy;
+pub use roverfly_rollout as rollout;
 pub use roverfly_sim as sim;
 pub use roverfly_sim::control;
 pub use roverfly_wire as wire;
 pub use roverfly_wire::{auth, transport};
 pub use roverfly_zenoh as net;
 
+pub mod cli;
 pub mod resources;
 
 pub use error::{ConfigError, EnvError, ParamsError, SimError};

@@ -5,7 +5,6 @@
 //! - [`policy`]: where a policy comes from, and the environment it flies in.
 //! - [`onnx`]: the ONNX reader and interpreter.
 //! - [`export`]: ONNX export of a snapshot's deterministic policy.
-//! - [`runner`]: batched, multi-threaded episodes with the traces the metrics need.
 //! - [`metrics`]: RMSE, settling time, steady-state error, natural period.
 //! - [`protocol`]: the suites (tracking, impulses, hover, the (m_P, l) grid).
 //! - [`recover`]: whether any controller could have saved each failed episode (a privileged
@@ -21,4 +20,3 @@ pub mod policy;
 pub mod protocol;
 pub mod recover;
 pub mod report;
-pub mod runner;

@@ -19,7 +19,10 @@ use roverfly_common::env::EnvConfig;
 use roverfly_eval::follow::{self, FollowOptions};
 use roverfly_eval::policy::{self, LoadedPolicy};
 use roverfly_eval::protocol::{self, ProtocolConfig};
-use roverfly_eval::{report, runner};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use roverfly_eval::report;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -39,7 +42,8 @@ struct Cli {
 #[derive(Args, Debug, Clone)]
 struct ProtocolArgs {
     /// Suites to run, comma-separated: tracking, impulses, hover, grid (default: all for
-    /// `run`, tracking for `ablation` and `follow`).
+    /// `run` and `recover`, tracking for `ablation` and `follow`; `roverfly-eval suites` lists
+    /// them).
     #[arg(long, value_delimiter = ',')]
     suites: Vec<String>,
     /// Seed of the evaluation episodes (must differ from the training seeds).
@@ -82,26 +86,27 @@ struct ProtocolArgs {
 }
 
 impl ProtocolArgs {
-    fn protocol(&self, default_suites: &[&str], default_episodes: usize) -> Result<ProtocolConfig> {
+    /// The protocol these options ask for; without `--suites`, `default_suites` (`None`: all).
+    fn protocol(
+        &self,
+        default_suites: Option<&[&str]>,
+        default_episodes: usize,
+    ) -> Result<ProtocolConfig> {
         let suites: Vec<String> = if self.suites.is_empty() {
-            default_suites.iter().map(|s| (*s).to_owned()).collect()
+            match default_suites {
+                Some(names) => names.iter().map(|s| (*s).to_owned()).collect(),
+                None => protocol::SUITES
+                    .iter()
+                    .map(|s| s.name().to_owned())
+                    .collect(),
+            }
         } else {
             self.suites.clone()
         };
-        for s in &suites {
-            ensure!(
-                ["tracking", "impulses", "hover", "grid"].contains(&s.as_str()),
-                "unknown suite `{s}`; the suites are tracking, impulses, hover, grid"
-            );
-        }
-        let has = |n: &str| suites.iter().any(|s| s == n);
         let mut p = ProtocolConfig {
             seed: self.seed,
             episodes: self.episodes.unwrap_or(default_episodes),
-            tracking: has("tracking"),
-            impulses: has("impulses"),
-            hover: has("hover"),
-            grid: has("grid"),
+            suites,
             grid_mass: self.grid_mass.clone(),
             grid_length: self.grid_length.clone(),
             grid_episodes: self.grid_episodes,
@@ -240,6 +245,8 @@ enum Cmd {
         #[arg(long)]
         check_data: Option<PathBuf>,
     },
+    /// List the evaluation suites.
+    Suites,
     /// Follow a live run over Zenoh and evaluate its new versions as they appear.
     Follow {
         /// The run's name (the learner's `run_name`).
@@ -267,7 +274,7 @@ enum Cmd {
         #[arg(long)]
         config: Option<PathBuf>,
         #[command(flatten)]
-        net: roverfly_actor::cli::NetArgs,
+        net: roverfly_common::cli::NetArgs,
         #[command(flatten)]
         protocol: ProtocolArgs,
     },
@@ -305,7 +312,7 @@ fn evaluate_one(
     p: &ProtocolConfig,
     quiet: bool,
 ) -> Result<protocol::Evaluation> {
-    let stop = runner::interrupt_flag();
+    let stop = interrupt_flag();
     let b = bar(p.total_episodes(), quiet);
     b.set_message(policy.provenance.source.clone());
     let ev = protocol::evaluate(policy, p, &|n| b.inc(n as u64), &stop)?;
@@ -355,13 +362,18 @@ fn command_line() -> String {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Cmd::Suites => {
+            for s in protocol::SUITES {
+                println!("{:<10} {}", s.name(), s.about());
+            }
+        }
         Cmd::Run {
             source,
             best,
             out,
             protocol,
         } => {
-            let p = protocol.protocol(&["tracking", "impulses", "hover", "grid"], 16)?;
+            let p = protocol.protocol(None, 16)?;
             let policy = protocol.apply_env(policy::from_path(&source, best)?)?;
             let ev = evaluate_one(&policy, &p, protocol.quiet)?;
             let out = out.unwrap_or_else(|| default_out(&source, best));
@@ -378,7 +390,7 @@ fn run(cli: Cli) -> Result<()> {
             margin_seconds,
             protocol,
         } => {
-            let p = protocol.protocol(&["tracking", "impulses", "hover", "grid"], 16)?;
+            let p = protocol.protocol(None, 16)?;
             let policy = protocol.apply_env(policy::from_path(&source, best)?)?;
             let oracle = roverfly_eval::recover::OracleConfig {
                 population,
@@ -412,7 +424,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             protocol,
         } => {
-            let p = protocol.protocol(&["tracking"], 16)?;
+            let p = protocol.protocol(Some(&["tracking"]), 16)?;
             let mut evals = Vec::new();
             for s in &sources {
                 let policy = protocol.apply_env(policy::from_path(s, best)?)?;
@@ -491,8 +503,8 @@ fn run(cli: Cli) -> Result<()> {
             let (env_sets, net_sets) = protocol.split_sets(true)?;
             let mut sets = net.overrides();
             sets.extend(net_sets);
-            let net = roverfly_actor::cli::net_config(config.as_ref(), &sets)?;
-            let p = protocol.protocol(&["tracking"], 4)?;
+            let net = roverfly_common::cli::net_config(config.as_ref(), &sets)?;
+            let p = protocol.protocol(Some(&["tracking"]), 4)?;
             let opts = FollowOptions {
                 out: out.unwrap_or_else(|| PathBuf::from("eval").join(format!("follow-{run}"))),
                 run,
@@ -505,7 +517,7 @@ fn run(cli: Cli) -> Result<()> {
                 keep_reports,
                 env_sets,
             };
-            let stop = runner::interrupt_flag();
+            let stop = interrupt_flag();
             let points = follow::follow(&opts, &stop, &|m| eprintln!("{m}"))?;
             println!(
                 "evaluated {} versions; curve: {}",
@@ -518,12 +530,12 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    roverfly_actor::cli::tune_allocator();
+    roverfly_common::cli::tune_allocator();
     // The evaluator runs episodes on all cores itself; candle's own pool would oversubscribe.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
-    roverfly_actor::cli::init_logging();
+    roverfly_common::cli::init_logging();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -531,4 +543,16 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// A stop flag set by Ctrl-C (installed once; later calls return the same flag).
+fn interrupt_flag() -> Arc<AtomicBool> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    Arc::clone(FLAG.get_or_init(|| {
+        let f = Arc::new(AtomicBool::new(false));
+        let g = Arc::clone(&f);
+        // Without a handler (another one is installed) Ctrl-C just ends the process.
+        let _ = ctrlc::set_handler(move || g.store(true, Ordering::Relaxed));
+        f
+    }))
 }

@@ -5,49 +5,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, ensure, Context, Result};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{EnvConfig, Profile};
-use roverfly_common::policy::{ActingPolicy, PolicySnapshot};
+use roverfly_common::policy::PolicySnapshot;
+pub use roverfly_common::rollout::{EvalPolicy, PolicyFactory, SnapshotPolicy};
 use roverfly_learner::checkpoint;
 use roverfly_learner::config::TrainConfig;
 
 use crate::onnx::{OnnxModel, Tensor};
-
-/// A deterministic policy over batches of raw observations.
-pub trait EvalPolicy: Send {
-    /// Writes the actions `[n, action_dim]` for `n` observations `[n, obs_dim]` into `out`.
-    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> Result<()>;
-}
-
-/// A snapshot's policy: its frozen normaliser, then the actor's mean.
-#[derive(Debug)]
-pub struct SnapshotPolicy {
-    policy: ActingPolicy,
-    rng: ChaCha8Rng,
-}
-
-impl SnapshotPolicy {
-    /// The deterministic policy of `snapshot`.
-    pub fn new(snapshot: &PolicySnapshot) -> Result<Self> {
-        Ok(Self {
-            policy: ActingPolicy::from_snapshot(snapshot).context("cannot build the policy")?,
-            rng: ChaCha8Rng::seed_from_u64(0),
-        })
-    }
-}
-
-impl EvalPolicy for SnapshotPolicy {
-    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> Result<()> {
-        let o = self
-            .policy
-            .act(obs, n, true, &mut self.rng)
-            .map_err(|e| anyhow::anyhow!("policy forward: {e}"))?;
-        out.clear();
-        out.extend_from_slice(&o.actions);
-        Ok(())
-    }
-}
 
 /// An ONNX policy: observation in, the chosen output's first `action_dim` columns out.
 #[derive(Debug, Clone)]
@@ -86,9 +50,6 @@ impl EvalPolicy for OnnxPolicy {
         Ok(())
     }
 }
-
-/// Makes a fresh policy instance (one per worker thread).
-pub type PolicyFactory = Arc<dyn Fn() -> Result<Box<dyn EvalPolicy>> + Send + Sync>;
 
 /// Where a policy came from.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -156,15 +117,11 @@ pub fn from_snapshot(
     provenance.history = layout.history;
     provenance.obs_dim = layout.dim;
     provenance.config_hash = Some(snapshot.config_hash.clone());
-    // Fail now, not in a worker.
-    SnapshotPolicy::new(&snapshot)?;
-    let snapshot = Arc::new(snapshot);
     Ok(LoadedPolicy {
         provenance,
         env,
-        factory: Arc::new(move || {
-            Ok(Box::new(SnapshotPolicy::new(&snapshot)?) as Box<dyn EvalPolicy>)
-        }),
+        // Checked here, not in a worker.
+        factory: SnapshotPolicy::factory(snapshot)?,
     })
 }
 

@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::metrics;
 use crate::policy::LoadedPolicy;
-use crate::runner::{run_episodes, EpisodeResult, EpisodeSpec, Trace};
+use roverfly_common::rollout::{run_episodes, EpisodeResult, EpisodeSpec, Schedule, Trace};
 
 /// The paper's settling band ε, m.
 pub const SETTLING_EPS: f64 = 0.01;
@@ -57,14 +57,8 @@ pub struct ProtocolConfig {
     pub seed: u64,
     /// Tracking and hover episodes per condition.
     pub episodes: usize,
-    /// Tracking at the two conditions.
-    pub tracking: bool,
-    /// Tracking at the two conditions under impulse disturbances.
-    pub impulses: bool,
-    /// Hover stabilisation at the two conditions.
-    pub hover: bool,
-    /// The (m_P, l) grid.
-    pub grid: bool,
+    /// The suites to run, by name (see [`SUITES`]); each runs once, in the list's order.
+    pub suites: Vec<String>,
     /// Grid payload masses, kg.
     pub grid_mass: Vec<f64>,
     /// Grid cable lengths, m.
@@ -90,10 +84,7 @@ impl Default for ProtocolConfig {
         Self {
             seed: 9_000_001,
             episodes: 16,
-            tracking: true,
-            impulses: true,
-            hover: true,
-            grid: true,
+            suites: SUITES.iter().map(|s| s.name().to_owned()).collect(),
             grid_mass: vec![0.0, 0.05, 0.1, 0.15, 0.2],
             grid_length: vec![0.0, 0.25, 0.5, 0.75, 1.0],
             grid_episodes: 4,
@@ -108,18 +99,38 @@ impl Default for ProtocolConfig {
 }
 
 impl ProtocolConfig {
+    /// Whether the suite named `name` runs.
+    pub fn runs(&self, name: &str) -> bool {
+        self.suites.iter().any(|s| s == name)
+    }
+
+    /// The selected suites, in [`SUITES`] order.
+    fn selected(&self) -> impl Iterator<Item = &'static dyn Suite> + '_ {
+        SUITES.iter().copied().filter(|s| self.runs(s.name()))
+    }
+
     /// Episodes the configuration runs (for the progress bar).
     pub fn total_episodes(&self) -> usize {
-        let per = self.episodes * CONDITIONS.len();
-        let cells = self.grid_mass.len() * self.grid_length.len() * self.grid_episodes * 2;
-        usize::from(self.tracking) * per
-            + usize::from(self.impulses) * per
-            + usize::from(self.hover) * per
-            + usize::from(self.grid) * cells
+        self.selected()
+            .flat_map(|s| s.groups(self))
+            .map(|g| g.episodes)
+            .sum()
     }
 
     /// Refuses empty or out-of-domain settings.
     pub fn validate(&self) -> Result<()> {
+        ensure!(!self.suites.is_empty(), "no suite selected");
+        for (k, name) in self.suites.iter().enumerate() {
+            ensure!(
+                suite(name).is_some(),
+                "unknown suite `{name}`; the suites are {}",
+                suite_names()
+            );
+            ensure!(
+                !self.suites[..k].contains(name),
+                "suite `{name}` is selected twice"
+            );
+        }
         ensure!(
             (1..=MAX_EPISODES).contains(&self.episodes),
             "episodes must be 1 to {MAX_EPISODES}"
@@ -136,7 +147,7 @@ impl ProtocolConfig {
         if let Some(s) = self.tracking_seconds {
             ensure!(s > 0.0, "tracking_seconds must be positive");
         }
-        if self.grid {
+        if self.runs(Grid.name()) {
             ensure!(
                 !self.grid_mass.is_empty()
                     && !self.grid_length.is_empty()
@@ -287,6 +298,202 @@ pub struct Evaluation {
 /// Most episodes per suite (the stream blocks are this far apart).
 pub const MAX_EPISODES: usize = 100_000;
 
+/// The environment a group of episodes flies in, derived from the policy's evaluation
+/// environment (see `variants`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flight {
+    /// Tracking a reference trajectory, no disturbances.
+    Tracking,
+    /// Tracking under the impulse disturbances.
+    Impulses,
+    /// Hover stabilisation from a perturbed start.
+    Hover,
+}
+
+/// Where a group's summary goes in an [`Evaluation`] (and so in the report and the files).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Section {
+    /// [`Evaluation::tracking`].
+    Tracking,
+    /// [`Evaluation::hover`].
+    Hover,
+    /// [`Evaluation::grid_tracking`].
+    GridTracking,
+    /// [`Evaluation::grid_hover`].
+    GridHover,
+}
+
+/// One group of a suite: episodes at one (m_P, l) point on consecutive streams of the
+/// evaluation seed, summarised together.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Group {
+    /// Name in files and tables, `suite/point`.
+    pub name: String,
+    /// Its environment.
+    pub flight: Flight,
+    /// Where its summary goes.
+    pub section: Section,
+    /// Pinned payload mass m_P, kg.
+    pub mass: f64,
+    /// Pinned cable length l, m.
+    pub length: f64,
+    /// First stream; the episodes are streams `first_stream .. first_stream + episodes`.
+    pub first_stream: u64,
+    /// Episodes.
+    pub episodes: usize,
+    /// Of them, the first this many keep their position traces (for the plots).
+    pub traces: usize,
+    /// The payload point's place in the plan: groups are listed by point (the conditions, then
+    /// the grid's cells), then by suite.
+    pub point: usize,
+}
+
+/// An evaluation suite: a named set of groups. Every suite is in [`SUITES`]; adding one is a
+/// type implementing this and a line in that list.
+pub trait Suite: Sync {
+    /// Name on the command line and first part of its groups' names.
+    fn name(&self) -> &'static str;
+    /// One line for the help and the errors.
+    fn about(&self) -> &'static str;
+    /// Its groups under `p` (streams fixed per group, so a group's episodes do not depend on
+    /// which other suites run).
+    fn groups(&self, p: &ProtocolConfig) -> Vec<Group>;
+}
+
+/// Every suite, in the order they run.
+pub static SUITES: &[&dyn Suite] = &[
+    &AtConditions {
+        name: "tracking",
+        about: "tracking a reference trajectory at the paper's two conditions",
+        flight: Flight::Tracking,
+        section: Section::Tracking,
+        block: Block::Tracking,
+        min_traces: 0,
+    },
+    &AtConditions {
+        name: "impulses",
+        about: "the same tracking episodes under impulse disturbances",
+        flight: Flight::Impulses,
+        section: Section::Tracking,
+        // The clean tracking suite's streams: the same references and draws, impulses on top.
+        block: Block::Tracking,
+        min_traces: 0,
+    },
+    &AtConditions {
+        name: "hover",
+        about: "hover stabilisation (settling time, T_s/T_n, steady-state error) at the two \
+                conditions",
+        flight: Flight::Hover,
+        section: Section::Hover,
+        block: Block::Hover,
+        min_traces: 3,
+    },
+    &Grid,
+];
+
+/// The suite named `name`.
+pub fn suite(name: &str) -> Option<&'static dyn Suite> {
+    SUITES.iter().copied().find(|s| s.name() == name)
+}
+
+/// The suites' names, comma-separated.
+pub fn suite_names() -> String {
+    let names: Vec<&str> = SUITES.iter().map(|s| s.name()).collect();
+    names.join(", ")
+}
+
+/// A suite flown at each of the paper's [`CONDITIONS`].
+#[derive(Debug)]
+pub struct AtConditions {
+    name: &'static str,
+    about: &'static str,
+    flight: Flight,
+    section: Section,
+    block: Block,
+    /// Traces kept per condition at least (hover plots show three).
+    min_traces: usize,
+}
+
+impl Suite for AtConditions {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn about(&self) -> &'static str {
+        self.about
+    }
+
+    fn groups(&self, p: &ProtocolConfig) -> Vec<Group> {
+        CONDITIONS
+            .iter()
+            .enumerate()
+            .map(|(ci, c)| Group {
+                name: format!("{}/{}", self.name, c.name),
+                flight: self.flight,
+                section: self.section,
+                mass: c.mass,
+                length: c.length,
+                first_stream: stream_base(self.block, ci),
+                episodes: p.episodes,
+                traces: p.traces.max(self.min_traces),
+                point: ci,
+            })
+            .collect()
+    }
+}
+
+/// The (m_P, l) grid: tracking and hover in every cell.
+#[derive(Debug)]
+pub struct Grid;
+
+impl Suite for Grid {
+    fn name(&self) -> &'static str {
+        "grid"
+    }
+
+    fn about(&self) -> &'static str {
+        "tracking and hover over the (m_P, l) grid"
+    }
+
+    fn groups(&self, p: &ProtocolConfig) -> Vec<Group> {
+        let mut out = Vec::new();
+        let cells = p
+            .grid_mass
+            .iter()
+            .flat_map(|&m| p.grid_length.iter().map(move |&l| (m, l)));
+        for (k, (m, l)) in cells.enumerate() {
+            let cell = grid_cell(m, l);
+            for (kind, flight, section, block) in [
+                (
+                    "grid_tracking",
+                    Flight::Tracking,
+                    Section::GridTracking,
+                    Block::GridTracking,
+                ),
+                (
+                    "grid_hover",
+                    Flight::Hover,
+                    Section::GridHover,
+                    Block::GridHover,
+                ),
+            ] {
+                out.push(Group {
+                    name: format!("{kind}/m{m}_l{l}"),
+                    flight,
+                    section,
+                    mass: m,
+                    length: l,
+                    first_stream: stream_base(block, cell),
+                    episodes: p.grid_episodes,
+                    traces: 0,
+                    point: CONDITIONS.len() + k,
+                });
+            }
+        }
+        out
+    }
+}
+
 #[derive(Debug, Clone, Copy)]
 enum Block {
     Tracking,
@@ -318,14 +525,16 @@ fn grid_cell(mass: f64, length: f64) -> usize {
     ((g & 0x3FF) << 10) | (mm & 0x3FF)
 }
 
-/// One suite's episodes.
+/// One group's episodes.
 pub(crate) struct Batch {
-    pub(crate) suite: String,
-    pub(crate) mass: f64,
-    pub(crate) length: f64,
-    pub(crate) hover: bool,
-    pub(crate) first: u64,
+    pub(crate) group: Group,
     pub(crate) specs: Vec<EpisodeSpec>,
+}
+
+impl Batch {
+    fn hover(&self) -> bool {
+        self.group.flight == Flight::Hover
+    }
 }
 
 fn end_name(e: &EpisodeEnd) -> String {
@@ -410,11 +619,11 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
     let after: Vec<f64> = rows.iter().filter_map(|r| r.rmse_after_start).collect();
     let mean_of = |v: &[f64]| metrics::mean_std(v).map(|m| m.0);
     Summary {
-        suite: b.suite.clone(),
-        mass: b.mass,
-        length: b.length,
+        suite: b.group.name.clone(),
+        mass: b.group.mass,
+        length: b.group.length,
         seed: rows.first().map_or(0, |r| r.seed),
-        first_stream: b.first,
+        first_stream: b.group.first_stream,
         episodes: rows.len(),
         completed: completed.len(),
         failures,
@@ -423,7 +632,7 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
         rmse_std: std,
         rmse_completed: mean_of(&completed),
         rmse_max: rmse.iter().copied().fold(0.0, f64::max),
-        settled: b.hover.then_some(settled.len()),
+        settled: b.hover().then_some(settled.len()),
         settling_time: mean_of(&settled),
         natural_period: rows.first().and_then(|r| r.natural_period),
         settling_ratio: mean_of(&ratios),
@@ -433,125 +642,78 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
     }
 }
 
-/// The tracking, impulse and hover environments derived from the policy's.
-fn variants(base: &EnvConfig, p: &ProtocolConfig) -> Result<(EnvConfig, EnvConfig, EnvConfig)> {
-    let dt = base.policy_dt();
-    let mut tracking = base.without_training_emphasis();
-    tracking.task.kind = TaskKind::Tracking;
-    tracking.disturbances.enabled = false;
-    if let Some(s) = p.tracking_seconds {
-        tracking.episode_steps = (s / dt).round().max(1.0) as u32;
-    }
-    let mut impulses = tracking.clone();
-    impulses.disturbances.enabled = true;
-    let mut hover = tracking.clone();
-    hover.task.kind = TaskKind::Hover;
-    hover.disturbances.enabled = false;
-    hover.episode_steps = (p.hover_seconds / dt).round() as u32;
-    // The paper's hover protocol perturbs quadrotor and payload together (no cable tilt).
-    hover.initial.cable_tilt = 0.0;
-    for e in [&tracking, &impulses, &hover] {
-        e.validate()?;
-    }
-    Ok((tracking, impulses, hover))
+/// The environments of the [`Flight`]s, derived from the policy's.
+struct Variants {
+    tracking: Arc<EnvConfig>,
+    impulses: Arc<EnvConfig>,
+    hover: Arc<EnvConfig>,
 }
 
-/// The protocol's suites for a policy trained in `base`: each suite's episodes, in a fixed
-/// order and on fixed streams.
+impl Variants {
+    fn of(base: &EnvConfig, p: &ProtocolConfig) -> Result<Self> {
+        let dt = base.policy_dt();
+        let mut tracking = base.without_training_emphasis();
+        tracking.task.kind = TaskKind::Tracking;
+        tracking.disturbances.enabled = false;
+        if let Some(s) = p.tracking_seconds {
+            tracking.episode_steps = (s / dt).round().max(1.0) as u32;
+        }
+        let mut impulses = tracking.clone();
+        impulses.disturbances.enabled = true;
+        let mut hover = tracking.clone();
+        hover.task.kind = TaskKind::Hover;
+        hover.disturbances.enabled = false;
+        hover.episode_steps = (p.hover_seconds / dt).round() as u32;
+        // The paper's hover protocol perturbs quadrotor and payload together (no cable tilt).
+        hover.initial.cable_tilt = 0.0;
+        for e in [&tracking, &impulses, &hover] {
+            e.validate()?;
+        }
+        Ok(Self {
+            tracking: Arc::new(tracking),
+            impulses: Arc::new(impulses),
+            hover: Arc::new(hover),
+        })
+    }
+
+    fn get(&self, flight: Flight) -> &Arc<EnvConfig> {
+        match flight {
+            Flight::Tracking => &self.tracking,
+            Flight::Impulses => &self.impulses,
+            Flight::Hover => &self.hover,
+        }
+    }
+}
+
+/// The selected suites' groups for a policy trained in `base`, each with its episodes, in a
+/// fixed order (by payload point, then suite) and on fixed streams.
 pub(crate) fn plan(base: &EnvConfig, p: &ProtocolConfig) -> Result<Vec<Batch>> {
-    let (tracking, impulses, hover) = variants(base, p)?;
-    let (tracking, impulses, hover) = (Arc::new(tracking), Arc::new(impulses), Arc::new(hover));
-    let mut batches: Vec<Batch> = Vec::new();
-    let mut add = |suite: String,
-                   first: u64,
-                   env: &Arc<EnvConfig>,
-                   (mass, length): (f64, f64),
-                   n: usize,
-                   traces: usize| {
-        let group = batches.len();
-        let specs = (0..n)
-            .map(|k| EpisodeSpec {
-                env: Arc::clone(env),
-                seed: p.seed,
-                stream: first + k as u64,
-                overrides: EpisodeOverrides {
-                    payload_mass: Some(mass),
-                    cable_length: Some(length),
-                    trajectory: None,
-                },
-                trace: k < traces,
-                group,
-            })
-            .collect();
-        batches.push(Batch {
-            suite,
-            mass,
-            length,
-            hover: env.task.kind == TaskKind::Hover,
-            first,
-            specs,
-        });
-    };
-    // Fixed stream blocks per suite (see `stream_base`), so a suite's episodes do not depend
-    // on which other suites run.
-    for (ci, c) in CONDITIONS.into_iter().enumerate() {
-        let track = stream_base(Block::Tracking, ci);
-        if p.tracking {
-            add(
-                format!("tracking/{}", c.name),
-                track,
-                &tracking,
-                (c.mass, c.length),
-                p.episodes,
-                p.traces,
-            );
-        }
-        if p.impulses {
-            add(
-                format!("impulses/{}", c.name),
-                track,
-                &impulses,
-                (c.mass, c.length),
-                p.episodes,
-                p.traces,
-            );
-        }
-        if p.hover {
-            let first = stream_base(Block::Hover, ci);
-            add(
-                format!("hover/{}", c.name),
-                first,
-                &hover,
-                (c.mass, c.length),
-                p.episodes,
-                p.traces.max(3),
-            );
-        }
-    }
-    if p.grid {
-        for &m in &p.grid_mass {
-            for &l in &p.grid_length {
-                let cell = grid_cell(m, l);
-                add(
-                    format!("grid_tracking/m{m}_l{l}"),
-                    stream_base(Block::GridTracking, cell),
-                    &tracking,
-                    (m, l),
-                    p.grid_episodes,
-                    0,
-                );
-                add(
-                    format!("grid_hover/m{m}_l{l}"),
-                    stream_base(Block::GridHover, cell),
-                    &hover,
-                    (m, l),
-                    p.grid_episodes,
-                    0,
-                );
-            }
-        }
-    }
-    Ok(batches)
+    let envs = Variants::of(base, p)?;
+    let mut groups: Vec<Group> = p.selected().flat_map(|s| s.groups(p)).collect();
+    // Stable: within a point the suites keep their order.
+    groups.sort_by_key(|g| g.point);
+    Ok(groups
+        .into_iter()
+        .enumerate()
+        .map(|(index, g)| {
+            let env = envs.get(g.flight);
+            let specs = (0..g.episodes)
+                .map(|k| EpisodeSpec {
+                    env: Arc::clone(env),
+                    seed: p.seed,
+                    stream: g.first_stream + k as u64,
+                    overrides: EpisodeOverrides {
+                        payload_mass: Some(g.mass),
+                        cable_length: Some(g.length),
+                        trajectory: None,
+                    },
+                    trace: k < g.traces,
+                    group: index,
+                })
+                .collect();
+            Batch { group: g, specs }
+        })
+        .collect())
 }
 
 /// Runs the protocol for `policy`; `progress` gets the episodes finished.
@@ -575,7 +737,13 @@ pub fn evaluate(
         .iter()
         .flat_map(|b| b.specs.iter().cloned())
         .collect();
-    let results = run_episodes(&policy.factory, &specs, p.threads, progress, stop)?;
+    let results = run_episodes(
+        &policy.factory,
+        &specs,
+        Schedule::threads(p.threads),
+        progress,
+        stop,
+    )?;
     let dt = policy.env.policy_dt();
     let mut ev = Evaluation {
         protocol: p.clone(),
@@ -593,12 +761,12 @@ pub fn evaluate(
         let start = b.specs.first().map_or(0.0, |s| s.env.task.hover_start);
         let rows: Vec<EpisodeRow> = rs
             .iter()
-            .map(|r| row(&b.suite, r, b.hover, start, dt, p))
+            .map(|r| row(&b.group.name, r, b.hover(), start, dt, p))
             .collect();
         for (r, spec) in rs.into_iter().zip(&b.specs) {
             if let (true, Some(t)) = (spec.trace, r.trace) {
                 ev.traces.push(TraceRecord {
-                    suite: b.suite.clone(),
+                    suite: b.group.name.clone(),
                     stream: r.stream,
                     mass: r.stats.payload_mass,
                     length: r.stats.cable_length,
@@ -611,13 +779,147 @@ pub fn evaluate(
         for (k, v) in &s.failures {
             *ev.failures.entry(k.clone()).or_insert(0) += v;
         }
-        match b.suite.split('/').next() {
-            Some("tracking" | "impulses") => ev.tracking.push(s),
-            Some("hover") => ev.hover.push(s),
-            Some("grid_tracking") => ev.grid_tracking.push(s),
-            _ => ev.grid_hover.push(s),
+        match b.group.section {
+            Section::Tracking => ev.tracking.push(s),
+            Section::Hover => ev.hover.push(s),
+            Section::GridTracking => ev.grid_tracking.push(s),
+            Section::GridHover => ev.grid_hover.push(s),
         }
         ev.episodes.extend(rows);
     }
     Ok(ev)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> ProtocolConfig {
+        ProtocolConfig {
+            episodes: 3,
+            grid_mass: vec![0.0, 0.2],
+            grid_length: vec![0.5],
+            grid_episodes: 2,
+            ..ProtocolConfig::default()
+        }
+    }
+
+    #[test]
+    fn suites_have_distinct_names_and_every_name_finds_its_suite() {
+        let names: Vec<&str> = SUITES.iter().map(|s| s.name()).collect();
+        assert_eq!(names, ["tracking", "impulses", "hover", "grid"]);
+        for s in SUITES {
+            assert_eq!(suite(s.name()).map(|f| f.name()), Some(s.name()));
+            assert!(!s.about().is_empty());
+        }
+        assert!(suite("bogus").is_none());
+        assert_eq!(suite_names(), "tracking, impulses, hover, grid");
+    }
+
+    #[test]
+    fn the_plan_lists_groups_by_point_then_suite_on_fixed_streams() {
+        let p = small();
+        let plan = plan(&EnvConfig::default(), &p).expect("plan");
+        let names: Vec<&str> = plan.iter().map(|b| b.group.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "tracking/no_payload",
+                "impulses/no_payload",
+                "hover/no_payload",
+                "tracking/payload",
+                "impulses/payload",
+                "hover/payload",
+                "grid_tracking/m0_l0.5",
+                "grid_hover/m0_l0.5",
+                "grid_tracking/m0.2_l0.5",
+                "grid_hover/m0.2_l0.5",
+            ]
+        );
+        assert_eq!(
+            p.total_episodes(),
+            plan.iter().map(|b| b.specs.len()).sum::<usize>()
+        );
+        assert_eq!(p.total_episodes(), 6 * 3 + 4 * 2);
+        for (k, b) in plan.iter().enumerate() {
+            assert_eq!(b.specs.len(), b.group.episodes);
+            for (i, s) in b.specs.iter().enumerate() {
+                assert_eq!(s.group, k, "{}", b.group.name);
+                assert_eq!(s.stream, b.group.first_stream + i as u64);
+                assert_eq!(s.overrides.payload_mass, Some(b.group.mass));
+                assert_eq!(s.overrides.cable_length, Some(b.group.length));
+                assert_eq!(s.trace, i < b.group.traces);
+            }
+            assert_eq!(
+                b.specs[0].env.task.kind,
+                match b.group.flight {
+                    Flight::Hover => TaskKind::Hover,
+                    Flight::Tracking | Flight::Impulses => TaskKind::Tracking,
+                }
+            );
+            assert_eq!(
+                b.specs[0].env.disturbances.enabled,
+                b.group.flight == Flight::Impulses
+            );
+        }
+        // Only the impulse suite shares streams (with clean tracking, on purpose).
+        let mut seen = std::collections::BTreeMap::new();
+        for b in &plan {
+            for s in &b.specs {
+                if let Some(other) = seen.insert(s.stream, b.group.name.clone()) {
+                    assert_eq!(
+                        other.replace("tracking/", "impulses/"),
+                        b.group.name,
+                        "stream {}",
+                        s.stream
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_suite_plans_the_same_groups_alone_as_with_the_others() {
+        let all = plan(&EnvConfig::default(), &small()).expect("plan");
+        for s in SUITES {
+            let alone = ProtocolConfig {
+                suites: vec![s.name().to_owned()],
+                ..small()
+            };
+            let some = plan(&EnvConfig::default(), &alone).expect("plan");
+            assert!(!some.is_empty());
+            for b in &some {
+                let same = all
+                    .iter()
+                    .find(|a| a.group.name == b.group.name)
+                    .expect("in the full plan");
+                let streams = |x: &Batch| x.specs.iter().map(|s| s.stream).collect::<Vec<_>>();
+                assert_eq!(streams(same), streams(b));
+                assert_eq!(
+                    same.group,
+                    Group {
+                        point: same.group.point,
+                        ..b.group.clone()
+                    }
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_unknown_repeated_and_missing_suites() {
+        let with = |names: &[&str]| ProtocolConfig {
+            suites: names.iter().map(|s| (*s).to_owned()).collect(),
+            ..small()
+        };
+        let e = with(&["tracking", "hoover"])
+            .validate()
+            .expect_err("unknown");
+        assert!(e.to_string().contains("unknown suite `hoover`"), "{e}");
+        let e = with(&["hover", "hover"]).validate().expect_err("twice");
+        assert!(e.to_string().contains("`hover` is selected twice"), "{e}");
+        let e = with(&[]).validate().expect_err("none");
+        assert!(e.to_string().contains("no suite"), "{e}");
+        with(&["grid", "tracking"]).validate().expect("valid");
+    }
 }

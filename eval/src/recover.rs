@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use crate::policy::{EvalPolicy, LoadedPolicy};
 use crate::protocol::{self, Evaluation, ProtocolConfig};
-use crate::runner::EpisodeSpec;
+use roverfly_common::rollout::EpisodeSpec;
 
 /// The search's settings.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -179,7 +179,7 @@ pub fn recover_failures(
     let batches = protocol::plan(&policy.env, p)?;
     let specs = batches
         .iter()
-        .flat_map(|b| b.specs.iter().map(move |s| (&b.suite, s)));
+        .flat_map(|b| b.specs.iter().map(move |s| (&b.group.name, s)));
     let mut failed: Vec<(String, EpisodeSpec, u32)> = Vec::new();
     for ((suite, spec), row) in specs.zip(&ev.episodes) {
         ensure!(

@@ -16,10 +16,7 @@ fn reference_policy() -> policy::LoadedPolicy {
 fn protocol(threads: usize) -> ProtocolConfig {
     ProtocolConfig {
         episodes: 6,
-        tracking: true,
-        impulses: false,
-        hover: false,
-        grid: false,
+        suites: vec!["tracking".to_owned()],
         tracking_seconds: Some(1.5),
         threads,
         ..ProtocolConfig::default()

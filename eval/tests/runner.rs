@@ -6,9 +6,9 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use roverfly_common::env::EpisodeOverrides;
+use roverfly_common::rollout::{run_episodes, EpisodeSpec, Schedule};
 use roverfly_eval::metrics;
 use roverfly_eval::policy;
-use roverfly_eval::runner::{run_episodes, EpisodeSpec};
 
 fn reference_policy() -> policy::LoadedPolicy {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -41,7 +41,7 @@ fn error_series_reproduce_the_environments_rmse_and_traces() {
     let p = reference_policy();
     let specs = specs(&p, 5, 3.0);
     let stop = AtomicBool::new(false);
-    let rs = run_episodes(&p.factory, &specs, 2, &|_| {}, &stop).expect("runs");
+    let rs = run_episodes(&p.factory, &specs, Schedule::threads(2), &|_| {}, &stop).expect("runs");
     assert_eq!(rs.len(), 5);
     for (k, r) in rs.iter().enumerate() {
         assert_eq!(r.stream, k as u64);
@@ -77,13 +77,16 @@ fn episodes_are_bitwise_the_same_for_any_thread_count_and_stop_interrupts() {
     let p = reference_policy();
     let specs = specs(&p, 20, 1.0);
     let stop = AtomicBool::new(false);
-    let one = run_episodes(&p.factory, &specs, 1, &|_| {}, &stop).expect("1 thread");
-    let three = run_episodes(&p.factory, &specs, 3, &|_| {}, &stop).expect("3 threads");
+    let one =
+        run_episodes(&p.factory, &specs, Schedule::threads(1), &|_| {}, &stop).expect("1 thread");
+    let three =
+        run_episodes(&p.factory, &specs, Schedule::threads(3), &|_| {}, &stop).expect("3 threads");
     for (a, b) in one.iter().zip(&three) {
         assert_eq!(a.stats, b.stats);
         assert_eq!(a.error, b.error);
     }
     let stop = AtomicBool::new(true);
-    let e = run_episodes(&p.factory, &specs, 2, &|_| {}, &stop).expect_err("stopped");
+    let e = run_episodes(&p.factory, &specs, Schedule::threads(2), &|_| {}, &stop)
+        .expect_err("stopped");
     assert!(e.to_string().contains("interrupted"), "{e}");
 }

@@ -50,7 +50,7 @@ fn chunk(d: usize, a: usize, envs: usize, steps: usize) -> TrajectoryChunk {
 fn bench(c: &mut Criterion) {
     std::env::set_var("RAYON_NUM_THREADS", "1");
     // The binaries' allocator setting (a 1 s purge delay).
-    roverfly_actor::cli::tune_allocator();
+    roverfly_common::cli::tune_allocator();
     let env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
     let layout = env.layout().clone();
     let (d, a) = (layout.dim, layout.action_dim);

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use roverfly_actor::cli::{StopSignal, StopSignals};
+use roverfly_common::cli::{StopSignal, StopSignals};
 use roverfly_learner::checkpoint;
 use roverfly_learner::config::{TrainConfig, DEFAULT_CONFIG};
 use roverfly_learner::runner;
@@ -31,7 +31,7 @@ struct Cli {
     #[arg(long, requires = "local")]
     publish: bool,
     #[command(flatten)]
-    net: roverfly_actor::cli::NetArgs,
+    net: roverfly_common::cli::NetArgs,
     /// Training configuration (TOML); the embedded configs/default.toml when absent.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -190,14 +190,14 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    roverfly_actor::cli::tune_allocator();
+    roverfly_common::cli::tune_allocator();
     // candle's thread pools spin on a busy 2-core machine (BENCHMARKS.md): one
     // thread unless the user asks otherwise. Set before candle reads it.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let cli = Cli::parse();
-    roverfly_actor::cli::init_logging();
+    roverfly_common::cli::init_logging();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -166,7 +166,7 @@ impl Proc {
         let child = Command::new(program)
             .args(args)
             .current_dir(root())
-            .env("RUST_LOG", roverfly_actor::cli::DEFAULT_LOG_FILTER)
+            .env("RUST_LOG", roverfly_common::cli::DEFAULT_LOG_FILTER)
             .stdin(Stdio::null())
             .stdout(Stdio::from(f))
             .stderr(Stdio::from(err))

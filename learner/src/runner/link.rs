@@ -8,10 +8,10 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use anyhow::{bail, Context, Result};
-use roverfly_actor::rollout::{RolloutError, RolloutWorker};
 use roverfly_common::env::{EnvConfig, VecEnv};
 use roverfly_common::net::{self, NetConfig, Role, ZenohWeightSink};
 use roverfly_common::policy::PolicySnapshot;
+use roverfly_common::rollout::{RolloutError, RolloutWorker};
 use roverfly_common::transport::{self, ActorEvent, ChunkSource, WeightSink};
 use roverfly_common::wire::{LearnerProgress, RunInfo, TrajectoryChunk};
 use tracing::{info, warn};

@@ -2,12 +2,13 @@
 //! best policy it found) and the periodic checkpoint.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Result;
-use roverfly_actor::rollout::evaluate;
-use roverfly_common::env::{EnvConfig, VecEnv};
-use roverfly_common::policy::{ActingPolicy, PolicySnapshot};
+use roverfly_common::env::{EnvConfig, EpisodeEnd, EpisodeOverrides, EpisodeStats};
+use roverfly_common::policy::PolicySnapshot;
+use roverfly_common::rollout::{run_episodes, EpisodeSpec, Schedule, SnapshotPolicy};
 
 use crate::checkpoint::{self, BestEval, Checkpoint, RngState, TrainState};
 use crate::config::{CheckpointConfig, EvalConfig};
@@ -17,27 +18,63 @@ use crate::ppo::Ppo;
 /// One periodic evaluation's figures.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct EvalFigures {
+    /// Mean payload RMSE, m.
     pub mean_rmse: f64,
+    /// Largest episode payload RMSE, m.
+    pub max_rmse: f64,
+    /// Mean return.
+    pub mean_return: f64,
+    /// Episodes that ended early.
     pub failures: usize,
+    /// Episodes flown.
     pub episodes: usize,
 }
 
+impl EvalFigures {
+    /// The figures of `stats`' episodes (mean and largest payload RMSE, mean return, early
+    /// ends).
+    fn of(stats: &[EpisodeStats]) -> Self {
+        let k = stats.len().max(1) as f64;
+        Self {
+            mean_rmse: stats.iter().map(|e| e.payload_rmse).sum::<f64>() / k,
+            max_rmse: stats.iter().map(|e| e.payload_rmse).fold(0.0, f64::max),
+            mean_return: stats.iter().map(|e| e.episode_return).sum::<f64>() / k,
+            failures: stats
+                .iter()
+                .filter(|e| e.end != EpisodeEnd::Truncated)
+                .count(),
+            episodes: stats.len(),
+        }
+    }
+}
+
 /// Every `eval.every_updates` updates: `eval.episodes` deterministic episodes of the
-/// evaluation environment, their figures in the metrics, and the policy kept as the run's best
-/// when it beats the best so far.
+/// evaluation environment (streams `0..episodes` of `eval.seed`, flown by the evaluator's
+/// episode runner), their figures in the metrics, and the policy kept as the run's best when it
+/// beats the best so far.
 pub(crate) struct PeriodicEval {
     cfg: EvalConfig,
-    env: Arc<EnvConfig>,
+    specs: Vec<EpisodeSpec>,
     run_dir: PathBuf,
     best: Option<BestEval>,
 }
 
 impl PeriodicEval {
     pub(crate) fn new(cfg: EvalConfig, env: Arc<EnvConfig>, run_dir: &Path) -> Self {
+        let specs = (0..cfg.episodes as u64)
+            .map(|stream| EpisodeSpec {
+                env: Arc::clone(&env),
+                seed: cfg.seed,
+                stream,
+                overrides: EpisodeOverrides::default(),
+                trace: false,
+                group: 0,
+            })
+            .collect();
         Self {
             best: checkpoint::read_best(run_dir),
             cfg,
-            env,
+            specs,
             run_dir: run_dir.to_path_buf(),
         }
     }
@@ -61,11 +98,19 @@ impl PeriodicEval {
         if !self.due(update) {
             return Ok(None);
         }
-        let ev = &self.cfg;
         let snap = snap()?;
-        let mut pol = ActingPolicy::from_snapshot(&snap)?;
-        let mut envs = VecEnv::new(Arc::clone(&self.env), ev.episodes, ev.seed, 1)?;
-        let e = evaluate(&mut pol, &mut envs)?;
+        // One batch of every episode on this thread (local mode's actors have the other
+        // threads), each forward pass the whole batch.
+        let schedule = Schedule {
+            threads: 1,
+            batch: self.specs.len(),
+            fixed_shape: true,
+        };
+        let factory = SnapshotPolicy::factory(snap.clone())?;
+        let never = AtomicBool::new(false);
+        let results = run_episodes(&factory, &self.specs, schedule, &|_| {}, &never)?;
+        let stats: Vec<_> = results.into_iter().map(|r| r.stats).collect();
+        let e = EvalFigures::of(&stats);
         metrics.scalar("eval/payload_rmse", e.mean_rmse, env_steps)?;
         metrics.scalar("eval/payload_rmse_max", e.max_rmse, env_steps)?;
         metrics.scalar("eval/episodic_return", e.mean_return, env_steps)?;
@@ -83,17 +128,13 @@ impl PeriodicEval {
             failures: e.failures,
             mean_rmse: e.mean_rmse,
             max_rmse: e.max_rmse,
-            seed: ev.seed,
+            seed: self.cfg.seed,
         };
         if self.best.as_ref().is_none_or(|b| this.beats(b)) {
             checkpoint::write_best(&self.run_dir, &snap, &this)?;
             self.best = Some(this);
         }
-        Ok(Some(EvalFigures {
-            mean_rmse: e.mean_rmse,
-            failures: e.failures,
-            episodes: e.episodes,
-        }))
+        Ok(Some(e))
     }
 }
 

@@ -1,10 +1,12 @@
-//! What the binaries share: Zenoh command-line options and the allocator's tuning.
+//! What the binaries share: Zenoh command-line options, the log subscriber, stop signals and
+//! the allocator's tuning.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use roverfly_common::config;
-use roverfly_common::net::NetConfig;
+
+use crate::config;
+use crate::net::NetConfig;
 
 /// Zenoh endpoints and mode; each given option replaces the matching `[net]` key.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -89,7 +91,7 @@ pub fn tune_allocator() {
 /// The binaries' log filter when `RUST_LOG` is unset: the RoVerFly crates at `info`, everything
 /// else (Zenoh) at `warn`.
 pub const DEFAULT_LOG_FILTER: &str = "warn,roverfly_sim=info,roverfly_env=info,\
-    roverfly_policy=info,roverfly_wire=info,roverfly_zenoh=info,roverfly_common=info,\
+    roverfly_policy=info,roverfly_rollout=info,roverfly_wire=info,roverfly_zenoh=info,roverfly_common=info,\
     roverfly_actor=info,roverfly_learner=info,roverfly_eval=info";
 
 /// The binaries' log subscriber: `tracing` events of the RoVerFly crates at `info` and of

@@ -1,5 +1,5 @@
-//! Rollout workers: a batch of environments stepped by one batched policy, cut into
-//! trajectory chunks for the learner.
+//! The training rollout: a batch of environments stepped by one batched, stochastic policy,
+//! cut into trajectory chunks for the learner.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -7,17 +7,17 @@ use std::time::Duration;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use roverfly_common::env::VecEnv;
-use roverfly_common::policy::{ActingPolicy, PolicySnapshot};
-use roverfly_common::transport::{ChunkSink, WeightSource};
-use roverfly_common::wire::TrajectoryChunk;
+use roverfly_env::VecEnv;
+use roverfly_policy::{ActingPolicy, PolicySnapshot};
+use roverfly_wire::transport::{ChunkSink, TransportClosed, WeightSource};
+use roverfly_wire::TrajectoryChunk;
 
 /// A rollout that could not continue.
 #[derive(Debug, thiserror::Error)]
 pub enum RolloutError {
     /// The environment refused a step (a policy bug: NaN actions, wrong shapes).
     #[error("environment: {0}")]
-    Env(#[from] roverfly_common::EnvError),
+    Env(#[from] roverfly_env::EnvError),
     /// The network failed.
     #[error("policy forward pass: {0}")]
     Policy(String),
@@ -31,7 +31,7 @@ pub enum RolloutError {
     },
     /// The transport closed.
     #[error(transparent)]
-    Closed(#[from] roverfly_common::transport::TransportClosed),
+    Closed(#[from] TransportClosed),
 }
 
 /// One actor's environments and policy.
@@ -117,7 +117,6 @@ impl RolloutWorker {
             last_values: Vec::new(),
             episodes: Vec::new(),
         };
-        let pe = |e: candle_core::Error| RolloutError::Policy(e.to_string());
         for _ in 0..steps {
             let out = policy
                 .act(self.envs.observations(), n, false, &mut self.rng)
@@ -198,52 +197,7 @@ impl RolloutWorker {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct EvalSummary {
-    /// Episodes run.
-    pub episodes: usize,
-    /// Mean return.
-    pub mean_return: f64,
-    /// Mean payload RMSE over the episodes, m.
-    pub mean_rmse: f64,
-    /// Largest per-episode payload RMSE, m.
-    pub max_rmse: f64,
-    /// Episodes that ended early (failure).
-    pub failures: usize,
-    /// Each episode's statistics, in environment order.
-    pub per_episode: Vec<roverfly_common::env::EpisodeStats>,
-}
-
-/// Finishes the current episode of each of `envs`' environments with the deterministic policy
-/// (the Gaussian mean) and summarises them (a fresh `VecEnv` holds fresh episodes).
-pub fn evaluate(policy: &mut ActingPolicy, envs: &mut VecEnv) -> Result<EvalSummary, RolloutError> {
-    let n = envs.len();
-    let mut done = vec![false; n];
-    let mut stats: Vec<Option<roverfly_common::env::EpisodeStats>> = vec![None; n];
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    while done.iter().any(|d| !d) {
-        let out = policy
-            .act(envs.observations(), n, true, &mut rng)
-            .map_err(|e| RolloutError::Policy(e.to_string()))?;
-        envs.step(&out.actions)?;
-        for f in envs.finished() {
-            if !done[f.env] {
-                done[f.env] = true;
-                stats[f.env] = Some(f.stats.clone());
-            }
-        }
-    }
-    let s: Vec<_> = stats.into_iter().flatten().collect();
-    let k = s.len().max(1) as f64;
-    Ok(EvalSummary {
-        episodes: s.len(),
-        mean_return: s.iter().map(|e| e.episode_return).sum::<f64>() / k,
-        mean_rmse: s.iter().map(|e| e.payload_rmse).sum::<f64>() / k,
-        max_rmse: s.iter().map(|e| e.payload_rmse).fold(0.0, f64::max),
-        failures: s
-            .iter()
-            .filter(|e| e.end != roverfly_common::env::EpisodeEnd::Truncated)
-            .count(),
-        per_episode: s,
-    })
+/// A failed forward pass as a rollout error.
+fn pe(e: impl std::fmt::Display) -> RolloutError {
+    RolloutError::Policy(e.to_string())
 }

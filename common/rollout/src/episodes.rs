@@ -1,12 +1,63 @@
-//! Flies batches of evaluation episodes on all cores and records what the metrics need.
+//! The evaluation episode runner: fixed episodes (seed, stream, pinned draws) flown with a
+//! deterministic policy in batches over worker threads, recording what the metrics need. The
+//! evaluator's suites and the learner's periodic evaluation both fly through it.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use roverfly_common::env::{Env, EnvConfig, EpisodeOverrides, EpisodeStats};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use roverfly_env::{Env, EnvConfig, EpisodeOverrides, EpisodeStats};
+use roverfly_policy::{ActingPolicy, PolicySnapshot};
 
-use crate::policy::PolicyFactory;
+/// A deterministic policy over batches of raw observations.
+pub trait EvalPolicy: Send {
+    /// Writes the actions `[n, action_dim]` for `n` observations `[n, obs_dim]` into `out`.
+    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> Result<()>;
+}
+
+/// Makes a fresh policy instance (one per worker thread).
+pub type PolicyFactory = Arc<dyn Fn() -> Result<Box<dyn EvalPolicy>> + Send + Sync>;
+
+/// A snapshot's deterministic policy: its frozen normaliser, then the actor's mean.
+#[derive(Debug)]
+pub struct SnapshotPolicy {
+    policy: ActingPolicy,
+    rng: ChaCha8Rng,
+}
+
+impl SnapshotPolicy {
+    /// The deterministic policy of `snapshot`.
+    pub fn new(snapshot: &PolicySnapshot) -> Result<Self> {
+        Ok(Self {
+            policy: ActingPolicy::from_snapshot(snapshot).context("cannot build the policy")?,
+            // Never drawn from: the mean action takes no sample.
+            rng: ChaCha8Rng::seed_from_u64(0),
+        })
+    }
+
+    /// A factory of `snapshot`'s deterministic policy, checked once here.
+    pub fn factory(snapshot: PolicySnapshot) -> Result<PolicyFactory> {
+        Self::new(&snapshot)?;
+        let snapshot = Arc::new(snapshot);
+        Ok(Arc::new(move || {
+            Ok(Box::new(SnapshotPolicy::new(&snapshot)?) as Box<dyn EvalPolicy>)
+        }))
+    }
+}
+
+impl EvalPolicy for SnapshotPolicy {
+    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> Result<()> {
+        let o = self
+            .policy
+            .act(obs, n, true, &mut self.rng)
+            .map_err(|e| anyhow::anyhow!("policy forward: {e}"))?;
+        out.clear();
+        out.extend_from_slice(&o.actions);
+        Ok(())
+    }
+}
 
 /// One evaluation episode: environment, generator stream and pinned draws.
 #[derive(Debug, Clone)]
@@ -56,19 +107,59 @@ pub struct EpisodeResult {
     pub gravity: f64,
 }
 
-/// Runs `specs` with policies from `factory` over `threads` worker threads, calling
-/// `progress` with the number of episodes done. The results are in `specs` order and are
-/// bitwise the same for any `threads`.
+/// How the runner splits the episodes: batches of up to `batch` consecutive episodes of one
+/// group, each flown by one thread with one batched forward pass per step, taken by `threads`
+/// worker threads.
+///
+/// A matrix product's rounding can depend on its row count (Candle's f32 path does; the bf16
+/// kernels do not), so an episode's actions can depend on how many of its batch-mates are
+/// still flying. `fixed_shape` rules that out: every forward pass of a batch then has all the
+/// batch's rows, a finished episode's with its last observation (its actions are dropped), at
+/// the price of forwarding finished episodes. The evaluator forwards only the running episodes;
+/// the learner's periodic evaluation uses the fixed shape (the rows it has always forwarded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Schedule {
+    /// Worker threads (at least 1).
+    pub threads: usize,
+    /// Episodes per batch (at least 1).
+    pub batch: usize,
+    /// Forward every episode of a batch at every step, finished or not.
+    pub fixed_shape: bool,
+}
+
+impl Schedule {
+    /// The evaluator's: batches of [`EVAL_BATCH`] over `threads` threads, running episodes
+    /// only.
+    pub fn threads(threads: usize) -> Self {
+        Self {
+            threads,
+            batch: EVAL_BATCH,
+            fixed_shape: false,
+        }
+    }
+}
+
+/// Episodes stepped together by one thread in the evaluator (one batched policy forward per
+/// step).
+pub const EVAL_BATCH: usize = 16;
+
+/// Runs `specs` with policies from `factory` as `schedule` says, calling `progress` with the
+/// number of episodes done. The results are in `specs` order and are bitwise the same for any
+/// thread count.
 pub fn run_episodes(
     factory: &PolicyFactory,
     specs: &[EpisodeSpec],
-    threads: usize,
+    schedule: Schedule,
     progress: &(dyn Fn(usize) + Sync),
     stop: &AtomicBool,
 ) -> Result<Vec<EpisodeResult>> {
     if specs.is_empty() {
         return Ok(Vec::new());
     }
+    anyhow::ensure!(
+        schedule.batch > 0,
+        "the episode batch must hold at least one episode"
+    );
     // Fixed batches of consecutive episodes of one group, taken by the threads from a shared
     // counter: the batches (and so every floating-point operation) are the same for any
     // thread count.
@@ -80,10 +171,10 @@ pub fn run_episodes(
             .iter()
             .position(|s| s.group != g)
             .map_or(specs.len(), |k| start + k);
-        batches.extend(specs[start..end].chunks(BATCH));
+        batches.extend(specs[start..end].chunks(schedule.batch));
         start = end;
     }
-    let threads = threads.clamp(1, batches.len());
+    let threads = schedule.threads.clamp(1, batches.len());
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<Result<Vec<Done>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
@@ -96,7 +187,16 @@ pub fn run_episodes(
                         let Some(batch) = batches.get(b) else {
                             return Ok(done);
                         };
-                        done.push((b, run_batch(policy.as_mut(), batch, progress, stop)?));
+                        done.push((
+                            b,
+                            run_batch(
+                                policy.as_mut(),
+                                batch,
+                                schedule.fixed_shape,
+                                progress,
+                                stop,
+                            )?,
+                        ));
                     }
                 })
             })
@@ -125,9 +225,6 @@ pub fn run_episodes(
 /// A finished batch: its index and its episodes.
 type Done = (usize, Vec<EpisodeResult>);
 
-/// Episodes stepped together by one thread (one batched policy forward per step).
-const BATCH: usize = 16;
-
 struct Live {
     env: Env,
     obs: Vec<f32>,
@@ -152,8 +249,9 @@ impl Live {
 }
 
 fn run_batch(
-    policy: &mut dyn crate::policy::EvalPolicy,
+    policy: &mut dyn EvalPolicy,
     batch: &[EpisodeSpec],
+    fixed_shape: bool,
     progress: &(dyn Fn(usize) + Sync),
     stop: &AtomicBool,
 ) -> Result<Vec<EpisodeResult>> {
@@ -181,24 +279,31 @@ fn run_batch(
     let act_dim = live.first().map_or(0, |l| l.env.action_dim());
     let mut obs = Vec::new();
     let mut actions = Vec::new();
-    let mut active: Vec<usize> = (0..live.len()).collect();
+    let all: Vec<usize> = (0..live.len()).collect();
+    let mut active = all.clone();
     while !active.is_empty() {
         if stop.load(Ordering::Relaxed) {
             anyhow::bail!("interrupted");
         }
+        // The rows of this step's forward pass: the running episodes, or with a fixed shape
+        // every episode of the batch (a finished one with its last observation).
+        let rows: &[usize] = if fixed_shape { &all } else { &active };
         obs.clear();
-        for &i in &active {
+        for &i in rows {
             obs.extend_from_slice(&live[i].obs);
         }
-        policy.act(&obs, active.len(), &mut actions)?;
+        policy.act(&obs, rows.len(), &mut actions)?;
         anyhow::ensure!(
-            actions.len() == active.len() * act_dim,
+            actions.len() == rows.len() * act_dim,
             "the policy returned {} values for {} actions of {act_dim}",
             actions.len(),
-            active.len()
+            rows.len()
         );
-        for (k, &i) in active.iter().enumerate() {
+        for (k, &i) in rows.iter().enumerate() {
             let l = &mut live[i];
+            if l.result.is_some() {
+                continue;
+            }
             let a = &actions[k * act_dim..(k + 1) * act_dim];
             let mut o = std::mem::take(&mut l.obs);
             let step = l.env.step(a, &mut o)?;
@@ -230,16 +335,4 @@ fn run_batch(
             })
         })
         .collect()
-}
-
-/// A stop flag set by Ctrl-C (installed once; later calls return the same flag).
-pub fn interrupt_flag() -> Arc<AtomicBool> {
-    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
-    Arc::clone(FLAG.get_or_init(|| {
-        let f = Arc::new(AtomicBool::new(false));
-        let g = Arc::clone(&f);
-        // Without a handler (another one is installed) Ctrl-C just ends the process.
-        let _ = ctrlc::set_handler(move || g.store(true, Ordering::Relaxed));
-        f
-    }))
 }
