@@ -156,26 +156,27 @@ if [ $fail -eq 0 ] && command -v openssl >/dev/null 2>&1; then
   tls_updates=$(grep -c ',charts/SPS,' "$WORK/runs/netns-tls/metrics.csv" 2>/dev/null || echo 0)
   v=$(grep -o 'policy v[0-9]*' "$WORK/actor0-tls.log" | tail -1 | tr -dc 0-9)
   echo "secured: $tls_updates updates in ${SECS}s; actor 0 acting with policy v${v:-none}"
-  # Known problem (issue 13): the learner sometimes dies of SIGSEGV in zenoh-link-tls's write
-  # path (tokio Mutex → event_listener jumps to a bad address) while the secured links drop and
-  # reconnect; it happens with f32 and bf16 alike. Reported, and the training checks skipped,
-  # when it did; the access-control checks below stand either way.
-  lst=0
-  kill -0 "$LPID" 2>/dev/null || { wait "$LPID" || lst=$?; }
-  if [ "$lst" -gt 128 ]; then
-    echo "KNOWN PROBLEM: the secured learner died by signal $((lst - 128)) after $tls_updates" \
-      "update(s) (a crash in zenoh's TLS link, issue 13); its training checks are skipped"
-  else
-    [ "$tls_updates" -ge 10 ] || { echo "FAIL: the secured cluster did not train"; fail=1; }
-    [ "${v:-0}" -ge 5 ] || { echo "FAIL: the secured actor did not receive new weights"; fail=1; }
+  # The secured learner must still be running: zenoh-link-tls 1.10.2 raced its reader against
+  # its writer inside rustls and crashed it (SIGSEGV, SIGILL) in about half of these phases,
+  # with the links dropping 2 to 21 times in 15 s; the vendored fix
+  # (common/zenoh/vendor/VENDORED.md) ends both.
+  if ! kill -0 "$LPID" 2>/dev/null; then
+    lst=0; wait "$LPID" || lst=$?
+    echo "FAIL: the secured learner exited (status $lst) after $tls_updates update(s)"; fail=1
   fi
+  [ "$tls_updates" -ge 10 ] || { echo "FAIL: the secured cluster did not train"; fail=1; }
+  [ "${v:-0}" -ge 5 ] || { echo "FAIL: the secured actor did not receive new weights"; fail=1; }
   if grep -q "policy v" "$WORK/nocert.log"; then
     echo "FAIL: a host without a certificate joined the run"; fail=1
   fi
   if grep -q "a restarted process" "$WORK/learner-tls.log"; then
     echo "FAIL: a host with actor 1's certificate was let in as actor 0"; fail=1
   fi
-  echo "secured: actor 0's link dropped $(grep -c 'lost;' "$WORK/learner-tls.log") time(s)"
+  drops=$(grep -c 'lost;' "$WORK/learner-tls.log" || true)
+  echo "secured: actor 0's link dropped $drops time(s)"
+  # Nothing cuts these links: a drop is a broken link. One is tolerated (a slow CI machine can
+  # miss a 3 s lease once).
+  [ "$drops" -le 1 ] || { echo "FAIL: the secured links dropped $drops times"; fail=1; }
   grep -q "plain TCP" "$WORK/learner-tls.log" && { echo "FAIL: the secured learner ran on plain TCP"; fail=1; }
 fi
 if [ $fail -ne 0 ]; then
