@@ -116,6 +116,9 @@ if [ $fail -eq 0 ]; then
   if grep -q "actor 0 (incarnation [0-9]*) lost" "$WORK/learner.log"; then
     echo "FAIL: the healthy actor was declared lost"; fail=1
   fi
+  # What the cut cost, as the learner counts it: chunks actor 1 sent into the dead link.
+  missing=$(awk -F, '$3 == "wire/missing_chunks" { m = $4 } END { print m + 0 }' "$WORK/runs/netns/metrics.csv")
+  echo "partition: wire/missing_chunks $missing"
 fi
 # Secured: the same hosts on mutual TLS with the router's access control and signed weights
 # (the recipe of deploy/README.md). The cluster trains; a host without a certificate finds no

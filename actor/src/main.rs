@@ -134,11 +134,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let r = remote::run(&opts, &stop)?;
             println!(
-                "actor {id}: sent {} chunks ({} env steps, {:.1} MB), policy versions {:?}",
+                "actor {id}: sent {} chunks ({} env steps, {:.1} MB), policy versions {:?}, {} \
+                 weights message(s) refused",
                 r.chunks,
                 r.env_steps,
                 r.bytes as f64 / 1e6,
-                r.versions
+                r.versions,
+                r.weights_refused
             );
             Ok(())
         }

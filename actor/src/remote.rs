@@ -2,7 +2,7 @@
 //! run's environments from the learner's [`RunInfo`](roverfly_common::wire::RunInfo), and streams trajectory chunks to it
 //! with the newest weights it holds.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -48,6 +48,8 @@ pub struct ActorReport {
     pub bytes: u64,
     /// Policy versions it acted with (first, last).
     pub versions: Option<(u64, u64)>,
+    /// Weights messages refused (bad signature, another learner, a misfit snapshot...).
+    pub weights_refused: u64,
 }
 
 /// Counts and reports what goes through.
@@ -58,6 +60,7 @@ struct Reporting<'a> {
     every: Duration,
     last: Instant,
     stop: &'a AtomicBool,
+    refused: Arc<AtomicU64>,
 }
 
 impl ChunkSink for Reporting<'_> {
@@ -69,14 +72,17 @@ impl ChunkSink for Reporting<'_> {
         r.env_steps += steps;
         r.bytes = self.inner.bytes_sent;
         r.versions = Some(r.versions.map_or((v, v), |(a, _)| (a, v)));
+        r.weights_refused = self.refused.load(Ordering::Relaxed);
         if !self.every.is_zero() && self.last.elapsed() >= self.every {
             self.last = Instant::now();
             info!(
-                "actor {}: {} chunks, {} env steps, {:.1} MB sent, policy v{v}",
+                "actor {}: {} chunks, {} env steps, {:.1} MB sent, policy v{v}, {} weights \
+                 message(s) refused",
                 self.id,
                 r.chunks,
                 r.env_steps,
-                r.bytes as f64 / 1e6
+                r.bytes as f64 / 1e6,
+                r.weights_refused
             );
         }
         if self.stop.load(Ordering::Relaxed) {
@@ -115,7 +121,18 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
             opts.id
         );
     }
-    let info = net::fetch_run_info(&session, &opts.net, &keys, &opts.run, opts.wait_for_learner)?;
+    let Some(info) = net::fetch_run_info(
+        &session,
+        &opts.net,
+        &keys,
+        &opts.run,
+        opts.wait_for_learner,
+        stop,
+    )?
+    else {
+        info!("actor {}: stopped before a learner answered", opts.id);
+        return Ok(ActorReport::default());
+    };
     let env_cfg = EnvConfig::from_toml_str(&info.env_toml)
         .map_err(|e| anyhow!("the learner's [env] does not parse here: {e}"))?;
     let n = opts.num_envs.unwrap_or(info.num_envs).max(1);
@@ -190,6 +207,7 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
         every: opts.report_every,
         last: Instant::now(),
         stop,
+        refused: weights.refusals(),
     };
     let per_version = if info.synchronous {
         1
@@ -211,5 +229,7 @@ pub fn run(opts: &ActorOptions, stop: &Arc<AtomicBool>) -> Result<ActorReport> {
         Err(RolloutError::Closed(_)) if stop.load(Ordering::Relaxed) => {}
         Err(e) => return Err(e).context("the rollout stopped"),
     }
-    Ok(sink.report)
+    let mut report = sink.report;
+    report.weights_refused = sink.refused.load(Ordering::Relaxed);
+    Ok(report)
 }

@@ -190,7 +190,11 @@ pub fn follow(
         opts.run,
         keys.base()
     ));
-    let info = net::fetch_run_info(&session, &opts.net, &keys, &opts.run, opts.wait)?;
+    let Some(info) = net::fetch_run_info(&session, &opts.net, &keys, &opts.run, opts.wait, stop)?
+    else {
+        log("stopped before the learner answered");
+        return Ok(Vec::new());
+    };
     let env = EnvConfig::from_toml_str(&info.env_toml)
         .context("the learner's environment configuration does not parse")?;
     let env = if opts.env_sets.is_empty() {

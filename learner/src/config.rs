@@ -350,6 +350,7 @@ impl TrainConfig {
             r.actors, r.num_envs, r.steps_per_env, layout.dim
         );
         if distributed {
+            self.check_message_sizes(layout, params)?;
             let inbox = (self.net.inbox_messages as u64) * (self.net.max_message_bytes as u64);
             need = need.saturating_add(inbox);
             what.push_str(&format!(
@@ -359,6 +360,46 @@ impl TrainConfig {
         }
         roverfly_common::resources::check_memory(&what, need)
             .map_err(|m| ConfigError::invalid("memory", format!("{:.2} GB", need as f64 / 1e9), m))
+    }
+
+    /// Refuses a run whose trajectory chunks or weight snapshots would not fit
+    /// `net.max_message_bytes`: the learner would refuse every chunk as oversized, and Zenoh
+    /// would drop every snapshot before an actor saw it.
+    fn check_message_sizes(&self, layout: &ObsLayout, params: usize) -> Result<(), ConfigError> {
+        let max = self.net.max_message_bytes as u64;
+        let r = &self.rollout;
+        let steps = (r.num_envs as u64).saturating_mul(r.steps_per_env as u64);
+        // The per-step arrays, and for the header, the last values and a finished episode's
+        // statistics per environment a generous 1 KiB each.
+        let chunk = steps
+            .saturating_mul(TrajectoryChunk::bytes_per_env_step(
+                layout.dim,
+                layout.action_dim,
+            ))
+            .saturating_add((r.num_envs as u64).saturating_mul(1024));
+        if chunk > max {
+            return Err(ConfigError::invalid(
+                "rollout.num_envs × steps_per_env",
+                format!(
+                    "{} × {} env steps: trajectory chunks of about {chunk} bytes",
+                    r.num_envs, r.steps_per_env
+                ),
+                format!("chunks within net.max_message_bytes = {max}"),
+            ));
+        }
+        // f32 weights, the normaliser's f64 mean and variance, and the header's JSON.
+        let snapshot = (params as u64)
+            .saturating_mul(4)
+            .saturating_add((layout.dim as u64).saturating_mul(16))
+            .saturating_add(64 * 1024);
+        if snapshot > max {
+            return Err(ConfigError::invalid(
+                "policy (actor_hidden, critic_hidden, encoders)",
+                format!("{params} parameters: weight snapshots of about {snapshot} bytes"),
+                format!("snapshots within net.max_message_bytes = {max}"),
+            ));
+        }
+        Ok(())
     }
 
     /// Env steps in one batch (one chunk from every actor).
@@ -401,5 +442,41 @@ mod tests {
             "configs/default.toml and the structs' defaults differ"
         );
         assert_eq!(empty.hash(), file.hash());
+    }
+
+    #[test]
+    fn chunks_and_snapshots_that_would_not_fit_a_message_are_refused_by_name() {
+        let cfg = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| (*s).to_owned()).collect();
+            TrainConfig::from_toml_str("", &sets).expect("config")
+        };
+        let ok = cfg(&[]);
+        let layout = ok.env.layout();
+        ok.check_message_sizes(&layout, 300_000)
+            .expect("the default run fits");
+        // 64 envs × 64 steps of a 372-entry observation are about 3.9 MB.
+        let small = cfg(&["net.max_message_bytes=1000000"]);
+        let e = small
+            .check_message_sizes(&layout, 1_000)
+            .expect_err("chunks too large")
+            .to_string();
+        assert!(e.contains("rollout.num_envs × steps_per_env"), "{e}");
+        assert!(e.contains("net.max_message_bytes = 1000000"), "{e}");
+        let few = cfg(&[
+            "net.max_message_bytes=1000000",
+            "rollout.num_envs=4",
+            "rollout.steps_per_env=16",
+        ]);
+        few.check_message_sizes(&layout, 1_000)
+            .expect("small chunks fit");
+        let e = few
+            .check_message_sizes(&layout, 300_000)
+            .expect_err("snapshot too large")
+            .to_string();
+        assert!(e.contains("policy (actor_hidden"), "{e}");
+        assert!(e.contains("weight snapshots"), "{e}");
+        // Only distributed runs send messages.
+        few.check_resources(&layout, false)
+            .expect("local runs send nothing");
     }
 }

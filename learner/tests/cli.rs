@@ -214,10 +214,33 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("network configuration"), "{}", text(&o));
+    // Refused by the transport (a signing key that is not there), after the checkpoint
+    // checks: the run folder is untouched too (config.toml used to be written before the
+    // link was opened).
+    let metrics_before = std::fs::read(dir.join("metrics.csv")).expect("metrics.csv");
+    let missing_key = tmp.join("no-such-learner.key");
+    let o = run(&[
+        "--local",
+        "--publish",
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--resume",
+        d,
+        "--set",
+        &format!("net.signing_key={:?}", missing_key.display().to_string()),
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("no-such-learner.key"), "{}", text(&o));
     assert_eq!(
         std::fs::read(dir.join("config.toml")).expect("config.toml"),
         config_before,
         "a refused resume left config.toml untouched"
+    );
+    assert_eq!(
+        std::fs::read(dir.join("metrics.csv")).expect("metrics.csv"),
+        metrics_before,
+        "a refused resume left metrics.csv untouched"
     );
 
     // A corrupt checkpoint is refused with the file named.

@@ -372,6 +372,20 @@ fn a_signed_cluster_refuses_forged_weights_and_survives_hostile_responders() {
         actor_version(&c.actors[0]).is_some_and(|v| v < h.version + 1000),
         "the actor flew a forged version:\n{a0}"
     );
+    // The refusals are counted in the actor's progress line, not only in its first warnings.
+    let refused = a0
+        .lines()
+        .rev()
+        .find_map(|l| {
+            l.split(", ")
+                .last()?
+                .strip_suffix(" weights message(s) refused")
+        })
+        .and_then(|n| n.trim().parse::<u64>().ok());
+    assert!(
+        refused.is_some_and(|n| n >= 2),
+        "refusals not reported ({refused:?}):\n{a0}"
+    );
     eprintln!("40 updates in {pace:?} with a silent weights/latest responder");
     assert!(
         pace < Duration::from_secs(30),

@@ -77,7 +77,8 @@ fn actor_args(run: &str, id: u32, prefix: &str, net: &[String]) -> Vec<String> {
 const T: Duration = Duration::from_secs(60);
 
 /// Learner + router + two actors; an actor killed mid-run; a late actor; garbage on the
-/// trajectory keys; the learner killed and resumed from its checkpoint while actors run.
+/// trajectory keys; the learner killed and resumed from its checkpoint while actors run; the
+/// router killed and restarted.
 #[test]
 fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     let dir = scratch("router");
@@ -91,7 +92,7 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
         "--connect".to_owned(),
         ep.clone(),
     ];
-    let _router = router(&dir, port);
+    let mut zenohd = router(&dir, port);
     let config = write_config(&dir, run, 2);
     let runs = dir.join("runs");
     let (learner_bin, actor_bin) = (bin("roverfly-learner"), bin("roverfly-actor"));
@@ -255,6 +256,34 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     let (v_res2, _) = obs2.wait_until("the resumed learner advances", T, |v, _| v >= v_old + 5);
     wait_actor_version(&a0, v_res2, T);
     wait_actor_version(&a2, v_res2, T);
+
+    // Restart the router: the learner and the actors reconnect by themselves (they retry
+    // their endpoint forever) and training goes on; the chunks the outage cost are counted.
+    let missing_before = last_metric(&run_dir, "wire/missing_chunks").unwrap_or(0.0);
+    let (v_down, _) = obs2.wait_until("a version", T, |_, _| true);
+    drop(obs2);
+    zenohd.kill();
+    std::thread::sleep(Duration::from_secs(2));
+    let _zenohd = router(&dir, port);
+    let mut obs3 = Observer::new(&ep, true, &prefix, run);
+    let (v_up, _) = obs3.wait_until("training after the router restart", T, |v, rec| {
+        let by = chunks_by_actor(rec);
+        v >= v_down + 5 && by.iter().filter(|&&(_, n)| n > 0).count() >= 2
+    });
+    wait_actor_version(&a0, v_up, T);
+    wait_actor_version(&a2, v_up, T);
+    let missing_after = last_metric(&run_dir, "wire/missing_chunks").unwrap_or(0.0);
+    eprintln!(
+        "router restarted at v{v_down}; v{v_up} after it; wire/missing_chunks {missing_before} \
+         -> {missing_after}"
+    );
+    // A few seconds without a router cost each of the three actors at most what it sends
+    // without new weights (max_policy_lag + 1 = 3 chunks, then one per 2 s): counted, not the
+    // actors' whole histories.
+    assert!(
+        missing_after - missing_before <= 30.0,
+        "wire/missing_chunks {missing_before} -> {missing_after} over a router restart"
+    );
     learner2.signal("INT");
     assert!(
         learner2.wait_exit(T),
@@ -266,7 +295,8 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
     // Honest counters across the restart: gaps are counted from the first chunk the new
     // learner sees of each running actor (before, the running actors' whole histories counted
     // as missing: hundreds to thousands of chunks).
-    let missing = last_metric(&run_dir, "wire/missing_chunks").unwrap_or(0.0);
+    // (Read before the router restart, which may lose a chunk or two more.)
+    let missing = missing_before;
     assert!(
         missing <= 10.0,
         "wire/missing_chunks {missing} after a resume"
@@ -278,6 +308,45 @@ fn router_learner_and_actors_survive_kills_restarts_and_garbage() {
         "wire/rejected {rejected}: the garbage refusals were forgotten"
     );
     assert_no_duplicate_rows(&run_dir);
+}
+
+/// A learner still initialising (here: its client session waiting for a router that is not
+/// there) exits at SIGTERM, and leaves no config.toml behind.
+#[test]
+fn a_learner_still_initialising_exits_at_sigterm() {
+    let dir = scratch("init-term");
+    let prefix = unique_prefix("init-term");
+    let run = "init-term";
+    let config = write_config(&dir, run, 1);
+    let runs = dir.join("runs");
+    let net = vec![
+        "--mode".to_owned(),
+        "client".to_owned(),
+        "--connect".to_owned(),
+        format!("tcp/127.0.0.1:{}", free_port()),
+    ];
+    let mut learner = Proc::start(
+        "learner",
+        &dir,
+        &bin("roverfly-learner"),
+        &learner_args(&config, &runs, &prefix, &net),
+    );
+    learner.wait_for("env steps, batch", 0, T);
+    std::thread::sleep(Duration::from_secs(1));
+    let asked = Instant::now();
+    learner.signal("TERM");
+    let clean = learner.wait_exit(Duration::from_secs(20));
+    let out = learner.output();
+    assert!(
+        asked.elapsed() < Duration::from_secs(15),
+        "no exit at SIGTERM:\n{out}"
+    );
+    assert!(!clean, "an interrupted start is not a success:\n{out}");
+    assert!(out.contains("interrupted while initialising"), "{out}");
+    assert!(
+        !runs.join(run).join("config.toml").exists(),
+        "a start that never trained wrote config.toml"
+    );
 }
 
 /// Every (env step, tag) of metrics.csv once: a resumed run's redone updates replace the
@@ -308,7 +377,7 @@ fn peer_mode_learner_and_two_actors() {
     let runs = dir.join("runs");
     let learner_net = vec!["--listen".to_owned(), ep.clone()];
     let actor_net = vec!["--connect".to_owned(), ep.clone()];
-    let _learner = Proc::start(
+    let learner = Proc::start(
         "learner",
         &dir,
         &bin("roverfly-learner"),
@@ -334,6 +403,44 @@ fn peer_mode_learner_and_two_actors() {
     });
     wait_actor_version(&a0, v, T);
     wait_actor_version(&a1, v, T);
+    // Without [net.tls] every process says that its links are neither authenticated nor
+    // encrypted.
+    for p in [&learner, &a0, &a1] {
+        let out = p.output();
+        assert!(
+            out.contains("plain TCP") && out.contains("neither authenticated nor encrypted"),
+            "{} does not say that it runs unauthenticated:\n{out}",
+            p.name
+        );
+    }
+}
+
+/// An actor still waiting for its learner stops at SIGTERM within one run-info query, not
+/// after its `--wait` (systemd's stop would otherwise end in SIGKILL).
+#[test]
+fn an_actor_waiting_for_its_learner_stops_at_sigterm() {
+    let dir = scratch("waiting");
+    let prefix = unique_prefix("waiting");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut args = actor_args("nobody", 0, &prefix, &["--listen".to_owned(), ep]);
+    let wait = args.iter().position(|a| a == "--wait").expect("--wait") + 1;
+    args[wait] = "600".to_owned();
+    let mut actor = Proc::start("actor", &dir, &bin("roverfly-actor"), &args);
+    actor.wait_for("looking for the learner", 0, T);
+    std::thread::sleep(Duration::from_secs(1));
+    let asked = Instant::now();
+    actor.signal("TERM");
+    assert!(
+        actor.wait_exit(Duration::from_secs(15)),
+        "the actor did not stop cleanly:\n{}",
+        actor.output()
+    );
+    assert!(asked.elapsed() < Duration::from_secs(15));
+    assert!(
+        actor.output().contains("stopped before a learner answered"),
+        "{}",
+        actor.output()
+    );
 }
 
 /// Multi-megabyte weights and a subscriber that stops reading: an actor frozen (SIGSTOP) past

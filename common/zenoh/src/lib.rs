@@ -28,6 +28,7 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -581,6 +582,7 @@ pub struct ZenohWeights {
     log_budget: u32,
     /// Received and refused weight messages.
     pub counters: WireCounters,
+    refused: Arc<AtomicU64>,
 }
 
 impl ZenohWeights {
@@ -612,7 +614,14 @@ impl ZenohWeights {
             learner_floor: None,
             log_budget: 10,
             counters: WireCounters::default(),
+            refused: Arc::default(),
         })
+    }
+
+    /// The number of weights messages refused so far, readable while the source is lent out
+    /// (the actor reports it beside its progress, after the first refusals' log lines).
+    pub fn refusals(&self) -> Arc<AtomicU64> {
+        Arc::clone(&self.refused)
     }
 
     /// From now on accepts only snapshots that `fit`, from learner incarnation `learner` (the
@@ -624,6 +633,7 @@ impl ZenohWeights {
 
     fn refuse(&mut self, reason: &str, detail: &dyn std::fmt::Display) -> bool {
         self.counters.reject(reason);
+        self.refused.fetch_add(1, Ordering::Relaxed);
         if self.log_budget > 0 {
             self.log_budget -= 1;
             tracing::warn!(
@@ -844,18 +854,23 @@ fn check_run_info(
 
 /// Fetches run `run`'s [`RunInfo`] from its learner, waiting up to `wait` for one to answer
 /// with a usable (and, with `net.learner_key`, signed) reply. Unusable replies are counted
-/// and logged, never fatal: the wait goes on.
+/// and logged, never fatal: the wait goes on. `None` when `stop` is set first (a SIGTERM
+/// while no learner answers ends the wait within one query).
 pub fn fetch_run_info(
     session: &Session,
     cfg: &NetConfig,
     keys: &Keys,
     run: &str,
     wait: Duration,
-) -> Result<RunInfo, NetError> {
+    stop: &AtomicBool,
+) -> Result<Option<RunInfo>, NetError> {
     let pinned = cfg.pinned_key()?;
     let deadline = Instant::now() + wait;
     let mut refused = WireCounters::default();
     loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
         let replies = session
             .get(keys.info())
             .target(QueryTarget::All)
@@ -870,7 +885,7 @@ pub fn fetch_run_info(
             let bytes = s.payload().to_bytes();
             let sig = s.attachment().map(|a| a.to_bytes().into_owned());
             match check_run_info(&bytes, sig.as_deref(), run, pinned.as_ref()) {
-                Ok(info) => return Ok(info),
+                Ok(info) => return Ok(Some(info)),
                 Err((reason, message)) => {
                     refused.reject(reason);
                     if refused.rejected_total() <= 5 {
@@ -1346,4 +1361,157 @@ pub fn weight_board(
         _info: info_q,
         _token: token,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use roverfly_env::{Env, EnvConfig};
+    use roverfly_policy::{ActorCritic, Normalizer, PolicyConfig};
+    use roverfly_wire::auth::LearnerKey;
+
+    use super::*;
+
+    const RUN: &str = "r";
+
+    fn snapshot(version: u64) -> Vec<u8> {
+        let env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
+        let cfg = PolicyConfig {
+            history_encoder: vec![8],
+            preview_encoder: vec![4],
+            actor_hidden: vec![8],
+            critic_hidden: vec![8],
+            ..PolicyConfig::default()
+        };
+        let (net, _) = ActorCritic::init(&cfg, env.layout(), 1).expect("init");
+        let norm = Normalizer::new(env.obs_dim(), 10.0);
+        PolicySnapshot::capture(&net, env.layout(), &norm, version, "hash")
+            .expect("capture")
+            .to_bytes()
+            .expect("snapshot bytes")
+    }
+
+    /// A weights header for `payload`, claiming `version` of `learner` (and `sha`, if given,
+    /// instead of the payload's own hash), signed by `key`.
+    fn header(
+        key: Option<&LearnerKey>,
+        learner: u64,
+        version: u64,
+        payload: &[u8],
+        sha: Option<[u8; 32]>,
+    ) -> Vec<u8> {
+        let payload_sha256 = sha.unwrap_or_else(|| auth::sha256(payload));
+        let signature = key.map(|k| {
+            k.sign_weights(RUN, learner, version, &payload_sha256)
+                .to_vec()
+        });
+        wire::encode_weights_header(&WeightsHeader {
+            run: RUN.to_owned(),
+            learner,
+            version,
+            payload_sha256,
+            signature,
+        })
+        .expect("header")
+    }
+
+    /// An actor's weight source pinned to `key`'s public half, joined to learner 100, on a
+    /// real session with no peers.
+    fn source(key: &LearnerKey) -> ZenohWeights {
+        let cfg = NetConfig {
+            listen: vec!["tcp/127.0.0.1:0".to_owned()],
+            learner_key: Some(key.public().to_hex()),
+            ..NetConfig::default()
+        };
+        let session = cfg.open(Role::Actor).expect("session");
+        let keys = cfg.keys(RUN).expect("keys");
+        let mut w = ZenohWeights::new(&session, &cfg, &keys, RUN).expect("weights source");
+        w.learner_floor = Some(100);
+        w
+    }
+
+    #[test]
+    fn weights_are_flown_only_when_every_check_passes_and_each_refusal_is_counted() {
+        let key = LearnerKey::generate().expect("key");
+        let other = LearnerKey::generate().expect("key");
+        let mut w = source(&key);
+        let refusals = w.refusals();
+        let v5 = snapshot(5);
+        let refused = |w: &mut ZenohWeights, payload: &[u8], att: Vec<u8>, reason: &str| {
+            let before = w.counters.rejected.get(reason).copied().unwrap_or(0);
+            assert!(!w.accept(payload, Some(att)), "{reason}: taken");
+            assert_eq!(
+                w.counters.rejected.get(reason).copied(),
+                Some(before + 1),
+                "{reason}"
+            );
+            assert!(w.held.is_none(), "{reason}: something is held");
+        };
+        refused(&mut w, &v5, header(None, 100, 5, &v5, None), "unsigned");
+        refused(
+            &mut w,
+            &v5,
+            header(Some(&other), 100, 5, &v5, None),
+            "bad_signature",
+        );
+        refused(
+            &mut w,
+            &v5,
+            header(Some(&key), 99, 5, &v5, None),
+            "old_learner",
+        );
+        let elsewhere = auth::sha256(b"another payload");
+        refused(
+            &mut w,
+            &v5,
+            header(Some(&key), 100, 5, &v5, Some(elsewhere)),
+            "hash_mismatch",
+        );
+        let garbage = b"not a snapshot".to_vec();
+        refused(
+            &mut w,
+            &garbage,
+            header(Some(&key), 100, 5, &garbage, None),
+            "bad_snapshot",
+        );
+        refused(
+            &mut w,
+            &v5,
+            header(Some(&key), 100, 6, &v5, None),
+            "version_mismatch",
+        );
+        assert!(!w.accept(&v5, None));
+        assert_eq!(w.counters.rejected.get("no_header"), Some(&1));
+        assert_eq!(refusals.load(Ordering::Relaxed), 7);
+        assert_eq!(w.counters.received, 7);
+
+        // The real thing is flown.
+        assert!(w.accept(&v5, Some(header(Some(&key), 100, 5, &v5, None))));
+        assert_eq!(
+            w.held.as_ref().map(|(l, s)| (*l, s.version)),
+            Some((100, 5))
+        );
+        // The same or an older version again: not newer, not a refusal.
+        assert!(!w.accept(&v5, Some(header(Some(&key), 100, 5, &v5, None))));
+        assert_eq!(refusals.load(Ordering::Relaxed), 7);
+        // A restarted learner (a later incarnation) is followed from its own first version...
+        let v2 = snapshot(2);
+        assert!(w.accept(&v2, Some(header(Some(&key), 101, 2, &v2, None))));
+        assert_eq!(
+            w.held.as_ref().map(|(l, s)| (*l, s.version)),
+            Some((101, 2))
+        );
+        // ...and the one before it is now refused, however new its version.
+        let v9 = snapshot(9);
+        refused_after_hold(&mut w, &v9, header(Some(&key), 100, 9, &v9, None));
+        assert_eq!(refusals.load(Ordering::Relaxed), 8);
+    }
+
+    fn refused_after_hold(w: &mut ZenohWeights, payload: &[u8], att: Vec<u8>) {
+        let before = w.counters.rejected.get("old_learner").copied().unwrap_or(0);
+        assert!(!w.accept(payload, Some(att)));
+        assert_eq!(w.counters.rejected.get("old_learner"), Some(&(before + 1)));
+        assert_eq!(w.held.as_ref().map(|(l, _)| *l), Some(101));
+    }
 }

@@ -243,8 +243,12 @@ pub fn train_with(
     cfg.check_resources(&layout, matches!(transport, Transport::Zenoh(_)))?;
     let resumed = resume.is_some();
     let (mut ppo, mut state) = build_learner(cfg, &layout, &hash, resume)?;
-    // Only now that a resume's checkpoint is known to fit: a refused `--resume --set …` leaves
-    // the run's config.toml as it was. Written atomically (temporary file, then rename).
+    // The transport too (the signing key, the TLS files, the Zenoh session) before anything
+    // in the run folder changes.
+    let mut link = open_link(cfg, transport, &state, &hash, &ppo)?;
+    // Only now that a resume's checkpoint is known to fit and the link is up: a refused
+    // `--resume --set …` leaves the run's config.toml and metrics.csv as they were. Written
+    // atomically (temporary file, then rename).
     let tmp = run_dir.join("config.toml.tmp");
     std::fs::write(&tmp, &config_toml)
         .and_then(|()| std::fs::rename(&tmp, run_dir.join("config.toml")))
@@ -266,7 +270,6 @@ pub fn train_with(
     // Counters of earlier sessions, which this session's add to.
     let prior_counters = state.wire_counters.clone();
     let prior_dropped = state.dropped_chunks;
-    let mut link = open_link(cfg, transport, &state, &hash, &ppo)?;
 
     let mut view = ProgressView::new(progress, cfg.total_env_steps, state.env_steps);
     let mut assembler = BatchAssembler::new(
