@@ -29,15 +29,18 @@ if [ "$ACTION" = stop ]; then
 fi
 
 scp deploy/zenohd.json5 deploy/learner.toml "$LEARNER_HOST:"
-ssh "$LEARNER_HOST" "mkdir -p roverfly-logs && nohup $BIN_DIR/zenohd -c zenohd.json5 > roverfly-logs/zenohd.log 2>&1 & echo \$! > roverfly-logs/zenohd.pid"
+# `mkdir … && { nohup CMD & echo $! > PIDFILE; }`: the braces make $! CMD's own PID (without
+# them `mkdir && nohup CMD &` backgrounds a subshell, whose PID was recorded instead of CMD's,
+# and the PID file was written before mkdir had made its folder).
+ssh "$LEARNER_HOST" "mkdir -p roverfly-logs && { nohup $BIN_DIR/zenohd -c zenohd.json5 > roverfly-logs/zenohd.log 2>&1 < /dev/null & echo \$! > roverfly-logs/zenohd.pid; }"
 ssh "$LEARNER_HOST" "if [ -e $RUN_DIR/cluster/checkpoints/latest ]; then R='--resume $RUN_DIR/cluster'; else R='--config learner.toml --runs-dir $RUN_DIR'; fi; \
-  nohup $BIN_DIR/roverfly-learner \$R --connect $ROUTER --quiet > roverfly-logs/learner.log 2>&1 & \
+  nohup $BIN_DIR/roverfly-learner \$R --connect $ROUTER --quiet > roverfly-logs/learner.log 2>&1 < /dev/null & \
   echo \$! > roverfly-logs/learner.pid"
 for ((k = 0; k < N; k++)); do
   h=${ACTOR_HOSTS[$((k % ${#ACTOR_HOSTS[@]}))]}
   scp -q deploy/actor.toml "$h:"
-  ssh "$h" "mkdir -p roverfly-logs && nohup $BIN_DIR/roverfly-actor run --run cluster --id $k \
-    --config actor.toml --connect $ROUTER > roverfly-logs/actor$k.log 2>&1 & echo \$! > roverfly-logs/actor$k.pid"
+  ssh "$h" "mkdir -p roverfly-logs && { nohup $BIN_DIR/roverfly-actor run --run cluster --id $k \
+    --config actor.toml --connect $ROUTER > roverfly-logs/actor$k.log 2>&1 < /dev/null & echo \$! > roverfly-logs/actor$k.pid; }"
   echo "actor $k on $h"
 done
 echo "learner and router on $LEARNER_HOST ($ROUTER); follow it with: ssh $LEARNER_HOST tail -f roverfly-logs/learner.log"

@@ -127,9 +127,9 @@ if [ $fail -eq 0 ] && command -v openssl >/dev/null 2>&1; then
   for h in router learner actor0 actor1; do ip netns pids "$TAG-$h" | xargs -r kill -9 || true; done
   sleep 1
   PKI=$WORK/pki
-  bash deploy/make-certs.sh "$PKI" 10.77.0.1 learner actor-0 actor-1 > /dev/null
+  bash deploy/make-certs.sh "$PKI" 10.77.0.1 learner actor-0 actor-1 eval-lab > /dev/null
   SROUTER=tls/10.77.0.1:7448
-  printf 'prefix = "roverfly"\nrun = "netns-tls"\nlisten = "%s"\nca = "%s"\ncertificate = "%s"\nprivate_key = "%s"\nactors = [0, 1]\nlease_ms = 3000\n' \
+  printf 'prefix = "roverfly"\nrun = "netns-tls"\nlisten = "%s"\nca = "%s"\ncertificate = "%s"\nprivate_key = "%s"\nactors = [0, 1]\nevaluators = ["lab"]\nlease_ms = 3000\n' \
     "$SROUTER" "$PKI/ca.pem" "$PKI/router.pem" "$PKI/router.key" > "$WORK/cluster.toml"
   python3 deploy/router-config.py "$WORK/cluster.toml" > "$WORK/zenohd-secure.json5"
   "$BIN/roverfly-learner" --keygen "$WORK/keys" > "$WORK/keygen.log"
@@ -155,6 +155,11 @@ if [ $fail -eq 0 ] && command -v openssl >/dev/null 2>&1; then
     ip netns exec "$TAG-actor1" "$BIN/roverfly-actor" run --run netns-tls --id 1 --wait 6 \
       --mode client --connect "tcp/10.77.0.1:7448" > "$WORK/nocert.log" 2>&1 &
   fi
+  # An evaluator with its own certificate follows the run from actor 1's host.
+  # shellcheck disable=SC2046
+  ip netns exec "$TAG-actor1" "$BIN/roverfly-eval" follow --run netns-tls --max-evals 1 --wait 20 \
+    --episodes 1 --tracking-seconds 1 --quiet --out "$WORK/eval-follow" --mode client \
+    --connect "$SROUTER" --set "net.learner_key=\"$PUB\"" $(tls eval-lab) > "$WORK/eval-tls.log" 2>&1 &
   sleep "$SECS"
   tls_updates=$(grep -c ',charts/SPS,' "$WORK/runs/netns-tls/metrics.csv" 2>/dev/null || echo 0)
   v=$(grep -o 'policy v[0-9]*' "$WORK/actor0-tls.log" | tail -1 | tr -dc 0-9)
@@ -174,6 +179,11 @@ if [ $fail -eq 0 ] && command -v openssl >/dev/null 2>&1; then
   fi
   if grep -q "a restarted process" "$WORK/learner-tls.log"; then
     echo "FAIL: a host with actor 1's certificate was let in as actor 0"; fail=1
+  fi
+  if [ -s "$WORK/eval-follow/curve.csv" ]; then
+    echo "secured: the evaluator (certificate eval-lab) evaluated $(($(wc -l < "$WORK/eval-follow/curve.csv") - 1)) version(s)"
+  else
+    echo "FAIL: the evaluator with its certificate could not follow the run"; fail=1
   fi
   drops=$(grep -c 'lost;' "$WORK/learner-tls.log" || true)
   echo "secured: actor 0's link dropped $drops time(s)"

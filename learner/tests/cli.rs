@@ -97,6 +97,31 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     let o = run(&["--local", "--config", cfg, "--runs-dir", runs, "--quiet"]);
     assert!(o.status.success(), "{}", text(&o));
     let dir = tmp.join("smoke");
+    // A batch no machine holds is refused by name at start, before anything is allocated
+    // (it used to abort with a backtrace), and leaves no run folder behind.
+    let o = run(&[
+        "--local",
+        "--config",
+        cfg,
+        "--runs-dir",
+        runs,
+        "--set",
+        "run_name=\"huge\"",
+        "--set",
+        "rollout.num_envs=65536",
+        "--set",
+        "rollout.steps_per_env=4096",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(
+        t.contains("rollout.actors × num_envs × steps_per_env"),
+        "{t}"
+    );
+    assert!(t.contains("memory"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+    assert!(!tmp.join("huge").join("config.toml").exists());
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
     let ret = series(&csv, "charts/episodic_return");
     assert!(ret.len() >= 30, "{} return points", ret.len());

@@ -20,6 +20,7 @@ fn every_target_runs_clean_on_a_short_budget() {
         "weights-header",
         "snapshot",
         "run-info",
+        "progress",
         "checkpoint",
         "onnx",
     ] {

@@ -3,7 +3,8 @@
 //!
 //! Targets: `chunk` (trajectory messages), `weights-header` (weights attachments), `snapshot`
 //! (safetensors snapshots, on the wire and on disk), `run-info` (the run-info reply),
-//! `checkpoint` (a checkpoint folder's four files) and `onnx` (an exported policy). Each
+//! `progress` (the learner's progress record, which evaluators follow), `checkpoint` (a
+//! checkpoint folder's four files) and `onnx` (an exported policy). Each
 //! starts from valid encodings made here, then applies seeded mutations: bit flips, byte
 //! writes, insertions, deletions, truncations, integers overwritten with boundary values
 //! (lengths, counts, shapes), splices of two seeds, and random bytes. It is a mutation fuzzer
@@ -78,11 +79,12 @@ fn oversized(size: usize) -> ! {
     std::process::abort()
 }
 
-const TARGETS: [&str; 6] = [
+const TARGETS: [&str; 7] = [
     "chunk",
     "weights-header",
     "snapshot",
     "run-info",
+    "progress",
     "checkpoint",
     "onnx",
 ];
@@ -179,6 +181,17 @@ fn run_info_seeds() -> Vec<Vec<u8>> {
     vec![serde_json::to_vec(&info).expect("json")]
 }
 
+fn progress_seeds() -> Vec<Vec<u8>> {
+    let p = wire::LearnerProgress {
+        version: 17,
+        env_steps: 40_960,
+        sps: 12_345.5,
+        episodes: 96,
+        chunks_by_actor: [(0, 20), (1, 19), (7, 1)].into_iter().collect(),
+    };
+    vec![p.to_json()]
+}
+
 /// A checkpoint's four files, concatenated with 4-byte length prefixes (the fuzzer mutates the
 /// whole, so a mutation can also move bytes between files).
 fn checkpoint_seeds() -> Vec<Vec<u8>> {
@@ -261,6 +274,9 @@ fn decode(target: usize, b: &[u8]) {
         }
         "run-info" => {
             let _ = wire::decode_run_info(b, "fuzz");
+        }
+        "progress" => {
+            let _ = wire::LearnerProgress::from_json(b);
         }
         "checkpoint" => {
             let [p, o, s, c] = split_files(b);
@@ -399,6 +415,7 @@ fn main() -> std::process::ExitCode {
             "weights-header" => header_seeds(),
             "snapshot" => snapshot_seeds(),
             "run-info" => run_info_seeds(),
+            "progress" => progress_seeds(),
             "checkpoint" => checkpoint_seeds(),
             _ => onnx_seeds(),
         };
