@@ -98,7 +98,7 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     assert!(o.status.success(), "{}", text(&o));
     let dir = tmp.join("smoke");
     // A batch no machine holds is refused by name at start, before anything is allocated
-    // (it used to abort with a backtrace), and leaves no run folder behind.
+    // (it used to abort with a backtrace), and no config.toml is written for it.
     let o = run(&[
         "--local",
         "--config",

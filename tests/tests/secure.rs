@@ -320,6 +320,79 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         );
         put(&eval.session, k.weights(), b"forged weights".to_vec());
     }
+    // Actor 1's certificate may not answer for the learner (run info, latest weights) nor
+    // claim the learner's or another actor's liveliness.
+    let fake_info = s1
+        .declare_queryable(k.info())
+        .callback(|q| {
+            let _ = q
+                .reply(q.key_expr().clone(), b"forged run info".to_vec())
+                .wait();
+        })
+        .wait()
+        .expect("declare (the router decides what reaches it)");
+    let fake_latest = s1
+        .declare_queryable(k.weights_latest())
+        .callback(|q| {
+            let _ = q
+                .reply(q.key_expr().clone(), b"forged weights".to_vec())
+                .wait();
+        })
+        .wait()
+        .expect("declare");
+    let fake_learner = s1
+        .liveliness()
+        .declare_token(k.alive_learner())
+        .wait()
+        .expect("declare");
+    let fake_actor0 = s1
+        .liveliness()
+        .declare_token(k.alive_actor(0, 1))
+        .wait()
+        .expect("declare");
+    std::thread::sleep(Duration::from_secs(2));
+    // Asked by a fresh evaluator session. The one above stops getting query replies (its
+    // subscriptions go on) once the certificate-less host has tried the router's TLS port; a
+    // raw TCP connection sending garbage there is enough. Sessions opened later, and the
+    // actor's polls from its own process, are not affected. Seen with zenohd 1.10.2; not
+    // understood yet (deploy/README.md, "Known problem").
+    let asker = client(&ep, &prefix, Some(tls(&pki, "eval-lab")))
+        .open(roverfly_common::net::Role::Actor)
+        .expect("open");
+    std::thread::sleep(Duration::from_secs(1));
+    for key in [k.info(), k.weights_latest()] {
+        let replies = asker
+            .get(key.clone())
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .expect("get");
+        let mut from_learner = 0;
+        while let Ok(r) = replies.recv() {
+            if let Ok(sample) = r.result() {
+                let body = sample.payload().to_bytes();
+                assert!(
+                    !body.starts_with(b"forged"),
+                    "actor 1 answered `{key}` for the learner"
+                );
+                from_learner += 1;
+            }
+        }
+        assert_eq!(from_learner, 1, "`{key}`: only the learner answers");
+    }
+    // The learner counts the actor tokens it sees: still actor 0's alone (a forged token of
+    // actor 0 would make two). The forged learner token is refused by the same rules, but no
+    // role here may observe learner tokens, so nothing checks it.
+    let (v_tokens, _) = eval.wait_until("updates after the forged tokens", T, |v, _| v >= v0 + 10);
+    let tokens = last_metric(&run_dir, "charts/actor_tokens");
+    assert_eq!(
+        tokens,
+        Some(1.0),
+        "actor 1's forged liveliness reached the learner (v{v_tokens})"
+    );
+    drop((fake_info, fake_latest, fake_learner, fake_actor0));
+
     let (v1, _) = eval.wait_until("training goes on", T, |v, _| v >= v0 + 20);
     let (r2, _) = learner_counts(&run_dir);
     assert_eq!(
