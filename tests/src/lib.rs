@@ -101,8 +101,8 @@ pub fn zenohd() -> PathBuf {
     });
     on_path.unwrap_or_else(|| {
         panic!(
-            "zenohd not found: install it with `cargo install zenohd --version \"~1.10\" \
-             --locked --root target/tools` (as .ci/test does) or set ZENOHD"
+            "zenohd not found: install it with `deploy/install-zenohd.sh` (into target/tools, \
+             as .ci/test does) or set ZENOHD"
         )
     })
 }
@@ -326,7 +326,7 @@ pub fn last_metric(run_dir: &Path, tag: &str) -> Option<f64> {
 /// Watches a run over Zenoh as an outside process would: the learner's progress records.
 #[derive(Debug)]
 pub struct Observer {
-    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    sub: zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>,
     /// The newest progress record.
     pub last: Option<String>,
     /// The session, to publish test traffic.
@@ -358,8 +358,12 @@ impl Observer {
             .open(roverfly_common::net::Role::Actor)
             .expect("observer session");
         let keys = net.keys(run).expect("keys");
+        // A ring of the newest records: a FIFO channel that the test does not drain between
+        // `wait_until`s fills up (the learner sends one record per update) and then blocks
+        // the session's receive path, so its queries get no more replies.
         let sub = session
             .declare_subscriber(keys.stats_learner())
+            .with(zenoh::handlers::RingChannel::new(64))
             .wait()
             .expect("subscribe to stats");
         Observer {

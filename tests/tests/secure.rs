@@ -351,17 +351,9 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         .wait()
         .expect("declare");
     std::thread::sleep(Duration::from_secs(2));
-    // Asked by a fresh evaluator session. The one above stops getting query replies (its
-    // subscriptions go on) once the certificate-less host has tried the router's TLS port; a
-    // raw TCP connection sending garbage there is enough. Sessions opened later, and the
-    // actor's polls from its own process, are not affected. Seen with zenohd 1.10.2; not
-    // understood yet (deploy/README.md, "Known problem").
-    let asker = client(&ep, &prefix, Some(tls(&pki, "eval-lab")))
-        .open(roverfly_common::net::Role::Actor)
-        .expect("open");
-    std::thread::sleep(Duration::from_secs(1));
     for key in [k.info(), k.weights_latest()] {
-        let replies = asker
+        let replies = eval
+            .session
             .get(key.clone())
             .target(zenoh::query::QueryTarget::All)
             .consolidation(zenoh::query::ConsolidationMode::None)
