@@ -439,9 +439,16 @@ fn an_unsigned_cluster_survives_unusable_messages_and_reports_refusing_everythin
     let (h, snap) = capture_weights(&obs);
     assert!(h.signature.is_none());
 
-    // Another layout, under the real learner's incarnation: refused, not fatal.
+    // Another layout, under the real learner's incarnation: refused, not fatal. Far ahead of
+    // the learner's versions: an actor ignores a version no newer than the one it holds before
+    // any other check, and this learner can publish hundreds of versions a second.
     for _ in 0..3 {
-        put_weights(&obs, &other_layout(&snap, h.version + 5), h.learner, None);
+        put_weights(
+            &obs,
+            &other_layout(&snap, h.version + 1_000_000),
+            h.learner,
+            None,
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     wait_for_log(&c.actors[0], "refused a weights message (shape)");
