@@ -322,24 +322,18 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
     }
     // Actor 1's certificate may not answer for the learner (run info, latest weights) nor
     // claim the learner's or another actor's liveliness.
-    let fake_info = s1
-        .declare_queryable(k.info())
-        .callback(|q| {
-            let _ = q
-                .reply(q.key_expr().clone(), b"forged run info".to_vec())
-                .wait();
+    // Declared anyway: the router decides what reaches them.
+    let fake_responders: Vec<_> = [k.info(), k.weights_latest()]
+        .into_iter()
+        .map(|key| {
+            s1.declare_queryable(key)
+                .callback(|q| {
+                    let _ = q.reply(q.key_expr().clone(), b"forged".to_vec()).wait();
+                })
+                .wait()
+                .expect("declare a queryable")
         })
-        .wait()
-        .expect("declare (the router decides what reaches it)");
-    let fake_latest = s1
-        .declare_queryable(k.weights_latest())
-        .callback(|q| {
-            let _ = q
-                .reply(q.key_expr().clone(), b"forged weights".to_vec())
-                .wait();
-        })
-        .wait()
-        .expect("declare");
+        .collect();
     let fake_learner = s1
         .liveliness()
         .declare_token(k.alive_learner())
@@ -383,7 +377,7 @@ fn mutual_tls_and_access_control_let_each_role_do_only_its_part() {
         Some(1.0),
         "actor 1's forged liveliness reached the learner (v{v_tokens})"
     );
-    drop((fake_info, fake_latest, fake_learner, fake_actor0));
+    drop((fake_responders, fake_learner, fake_actor0));
 
     let (v1, _) = eval.wait_until("training goes on", T, |v, _| v >= v0 + 20);
     let (r2, _) = learner_counts(&run_dir);

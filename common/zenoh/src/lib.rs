@@ -1438,16 +1438,6 @@ mod tests {
         let mut w = source(&key);
         let refusals = w.refusals();
         let v5 = snapshot(5);
-        let refused = |w: &mut ZenohWeights, payload: &[u8], att: Vec<u8>, reason: &str| {
-            let before = w.counters.rejected.get(reason).copied().unwrap_or(0);
-            assert!(!w.accept(payload, Some(att)), "{reason}: taken");
-            assert_eq!(
-                w.counters.rejected.get(reason).copied(),
-                Some(before + 1),
-                "{reason}"
-            );
-            assert!(w.held.is_none(), "{reason}: something is held");
-        };
         refused(&mut w, &v5, header(None, 100, 5, &v5, None), "unsigned");
         refused(
             &mut w,
@@ -1504,14 +1494,30 @@ mod tests {
         );
         // ...and the one before it is now refused, however new its version.
         let v9 = snapshot(9);
-        refused_after_hold(&mut w, &v9, header(Some(&key), 100, 9, &v9, None));
+        refused(
+            &mut w,
+            &v9,
+            header(Some(&key), 100, 9, &v9, None),
+            "old_learner",
+        );
+        assert_eq!(w.held.as_ref().map(|(l, _)| *l), Some(101));
         assert_eq!(refusals.load(Ordering::Relaxed), 8);
     }
 
-    fn refused_after_hold(w: &mut ZenohWeights, payload: &[u8], att: Vec<u8>) {
-        let before = w.counters.rejected.get("old_learner").copied().unwrap_or(0);
-        assert!(!w.accept(payload, Some(att)));
-        assert_eq!(w.counters.rejected.get("old_learner"), Some(&(before + 1)));
-        assert_eq!(w.held.as_ref().map(|(l, _)| *l), Some(101));
+    /// `accept` refuses the message for `reason`, counts it once, and keeps what is held.
+    fn refused(w: &mut ZenohWeights, payload: &[u8], att: Vec<u8>, reason: &str) {
+        let held = w.held.as_ref().map(|(l, s)| (*l, s.version));
+        let before = w.counters.rejected.get(reason).copied().unwrap_or(0);
+        assert!(!w.accept(payload, Some(att)), "{reason}: taken");
+        assert_eq!(
+            w.counters.rejected.get(reason).copied(),
+            Some(before + 1),
+            "{reason}"
+        );
+        assert_eq!(
+            w.held.as_ref().map(|(l, s)| (*l, s.version)),
+            held,
+            "{reason}"
+        );
     }
 }
