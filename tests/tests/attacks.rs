@@ -337,23 +337,46 @@ fn a_signed_cluster_refuses_forged_weights_and_survives_hostile_responders() {
 
     // Forged weights: unsigned with the real incarnation and version + 1000; signed by
     // another key; another layout.
+    // The actors' subscription is a ring of one, and the learner publishes a version every few
+    // milliseconds: a forgery is seen only if actor 0 looks before the next message arrives.
+    // So each is sent until actor 0 has logged a refusal of it (one logged refusal each stays
+    // within an actor's 10 logged refusals).
     let intruder = LearnerKey::from_bytes(&[0x42; 32]);
-    for _ in 0..3 {
+    let forge_until_refused = |what: &str, needle: &str, put: &dyn Fn()| {
+        let before = c.actors[0].output().matches(needle).count();
+        for _ in 0..50 {
+            put();
+            std::thread::sleep(Duration::from_millis(100));
+            if c.actors[0].output().matches(needle).count() > before {
+                return;
+            }
+        }
+        panic!("actor 0 never refused {what}:\n{}", c.actors[0].output());
+    };
+    let unsigned = "refused a weights message (unsigned)";
+    forge_until_refused("an unsigned v+1000", unsigned, &|| {
         put_weights(&obs, &zeroed(&snap, h.version + 1000), h.learner, None);
-        put_signed_by(
-            (&obs.session, &obs.keys),
-            &intruder,
-            &zeroed(&snap, h.version + 1001),
-            h.learner + 1,
-        );
+    });
+    forge_until_refused(
+        "a snapshot signed by another key",
+        "refused a weights message (bad_signature)",
+        &|| {
+            put_signed_by(
+                (&obs.session, &obs.keys),
+                &intruder,
+                &zeroed(&snap, h.version + 1001),
+                h.learner + 1,
+            );
+        },
+    );
+    forge_until_refused("an unsigned other layout", unsigned, &|| {
         put_weights(
             &obs,
             &other_layout(&snap, h.version + 1002),
             h.learner,
             None,
         );
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    });
     c.add_actor(1);
 
     // Training goes on at a normal pace on the learner's own weights, with both actors.
@@ -554,13 +577,15 @@ fn in_peer_mode_forged_weights_are_refused_by_signature() {
             h.learner,
             None,
         );
+        // Apart, so that the second does not replace the first in the actor's ring of one.
+        std::thread::sleep(Duration::from_millis(100));
         put_signed_by(
             hostile_obs,
             &intruder,
             &zeroed(&snap, h.version + 501),
             h.learner,
         );
-        std::thread::sleep(Duration::from_millis(200));
+        std::thread::sleep(Duration::from_millis(100));
     }
     let (v1, _) = obs.wait_until("training goes on", T, |v, _| v >= v0 + 20);
     wait_actor_version(&c.actors[0], v1);
