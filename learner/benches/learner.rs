@@ -106,30 +106,42 @@ fn bench(c: &mut Criterion) {
         g.finish();
         let mut g = c.benchmark_group(format!("ppo_update/{name}"));
         g.sample_size(10);
-        let ch = chunk(d, a, 32, 64);
-        // One epoch over 2048 samples in minibatches of 1024: samples × epochs per second.
-        g.throughput(Throughput::Elements(2048));
+        // By default one epoch over 2048 samples (32 envs × 64 steps) in minibatches of 1024;
+        // BENCH_ENVS and BENCH_EPOCHS give other shapes (the default recipe's update is
+        // BENCH_ENVS=64 BENCH_EPOCHS=5). Throughput in samples × epochs per second.
+        let var = |name: &str, default: usize| -> usize {
+            std::env::var(name)
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(default)
+        };
+        let (envs, epochs) = (var("BENCH_ENVS", 32), var("BENCH_EPOCHS", 1));
+        let ch = chunk(d, a, envs, 64);
+        g.throughput(Throughput::Elements((envs * 64 * epochs) as u64));
         drop(ppo);
-        let threads: usize = std::env::var("BENCH_PPO_THREADS")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(1);
+        let threads = var("BENCH_PPO_THREADS", 1);
+        let minibatch = var("BENCH_MINIBATCH", PpoConfig::default().minibatch_size);
         for (backend, precision) in [
             (Backend::Fused, Precision::Bf16),
             (Backend::Fused, Precision::F32),
             (Backend::Candle, Precision::F32),
         ] {
             let cfg = PpoConfig {
-                epochs: 1,
+                epochs,
+                target_kl: None,
                 backend,
                 precision,
                 threads,
+                minibatch_size: minibatch,
                 ..PpoConfig::default()
             };
             let mut ppo = Ppo::new(cfg, &policy, &layout, 1, "bench").expect("ppo");
             let kernel = ppo.kernel().map_or("f32", |k| k.name());
             g.bench_function(
-                format!("{backend:?}-{kernel}/2048x1epoch_mb1024_t{threads}"),
+                format!(
+                    "{backend:?}-{kernel}/{}x{epochs}epoch_mb{minibatch}_t{threads}",
+                    envs * 64
+                ),
                 |b| {
                     b.iter(|| {
                         black_box(ppo.update(std::slice::from_ref(&ch), 0.0).expect("update"))

@@ -10,6 +10,8 @@
 use std::sync::Mutex;
 
 use roverfly_common::env::ObsLayout;
+/// The observation rows of a minibatch: `[b, d]` in order, or rows of a larger batch.
+pub use roverfly_common::policy::bf16::InputRows as Rows;
 use roverfly_common::policy::bf16::{Bf16Net, PackedNet, Workspace};
 use roverfly_common::policy::{ActorCritic, PolicyConfig};
 use roverfly_kernels::Kernel;
@@ -530,7 +532,7 @@ impl FusedNet {
                         packed,
                         w,
                         p,
-                        &rows_of(r.clone()),
+                        x.sub(r.clone(), d),
                         &actions[r.start * a..r.end * a],
                         &old_log_probs[r.clone()],
                         &advantages[r.clone()],
@@ -596,7 +598,7 @@ impl FusedNet {
         packed: &PackedNet,
         ws: &mut Workspace,
         p: &[Vec<f32>],
-        x: &[f32],
+        x: Rows<'_>,
         actions: &[f32],
         old_log_probs: &[f32],
         advantages: &[f32],
@@ -609,18 +611,36 @@ impl FusedNet {
         // Empty buffers: the backward pass writes each gradient once (no zeroing pass).
         let mut grads: Vec<Vec<f32>> = vec![Vec::new(); self.sizes.len()];
         grads[self.log_std] = vec![0.0; self.sizes[self.log_std]];
-        let (mean, value) = net.forward_train(packed, ws, x);
-        let (dmean, dvalue, st) = output_grads(
-            &mean,
-            &value,
-            &p[self.log_std],
-            &mut grads[self.log_std],
-            (actions, old_log_probs, advantages, returns, old_values),
-            clip,
-            cfg,
-            norm,
-        );
-        net.backward(packed, ws, &dmean, &dvalue, &mut grads);
+        let b = old_log_probs.len();
+        let (d, a) = (self.d, self.a);
+        let chunk = bf16_chunk_rows();
+        let mut st = FusedStats::default();
+        let mut dls = vec![0.0f32; a];
+        for r0 in (0..b).step_by(chunk) {
+            let r = r0..(r0 + chunk).min(b);
+            let (mean, value) = net.forward_rows(packed, ws, x.sub(r.clone(), d));
+            let (dmean, dvalue, sc) = output_grads(
+                &mean,
+                &value,
+                &p[self.log_std],
+                &mut dls,
+                (
+                    &actions[r.start * a..r.end * a],
+                    &old_log_probs[r.clone()],
+                    &advantages[r.clone()],
+                    &returns[r.clone()],
+                    &old_values[r.clone()],
+                ),
+                clip,
+                cfg,
+                norm,
+            );
+            for (g, v) in grads[self.log_std].iter_mut().zip(&dls) {
+                *g += v;
+            }
+            st.add(&sc);
+            net.backward(packed, ws, &dmean, &dvalue, &mut grads);
+        }
         for (g, &n) in grads.iter_mut().zip(&self.sizes) {
             // A parameter the loss does not reach (none in this network) has zero gradient.
             if g.is_empty() {
@@ -663,12 +683,7 @@ fn split_rows<S: Send>(
         for (acc, part) in g.iter_mut().zip(&gk) {
             acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
         }
-        st.policy += sk.policy;
-        st.value += sk.value;
-        st.approx_kl += sk.approx_kl;
-        st.clipfrac += sk.clipfrac;
-        st.ratio_dev_mean += sk.ratio_dev_mean;
-        st.ratio_dev_max = st.ratio_dev_max.max(sk.ratio_dev_max);
+        st.add(&sk);
     }
     (g, st)
 }
@@ -765,20 +780,6 @@ fn output_grads(
     (dmean, dvalue, st)
 }
 
-/// The observation rows of a minibatch.
-#[derive(Debug, Clone, Copy)]
-pub enum Rows<'a> {
-    /// `[b, d]`, in order.
-    Contiguous(&'a [f32]),
-    /// Rows `index` of `batch` (`[n, d]`).
-    Gather {
-        /// The whole batch.
-        batch: &'a [f32],
-        /// The minibatch's rows in it.
-        index: &'a [usize],
-    },
-}
-
 /// A head's activations.
 #[derive(Debug)]
 struct HeadCache {
@@ -786,6 +787,33 @@ struct HeadCache {
     z: Vec<f32>,
     zin: usize,
     trunk: ChainCache,
+}
+
+/// Rows of a thread's share of a minibatch that the bf16 path runs forward and backward at
+/// a time: small enough that a chunk's activations stay in the core's cache between the
+/// forward and the backward pass (`ROVERFLY_BF16_CHUNK` overrides, for measurement).
+fn bf16_chunk_rows() -> usize {
+    static ROWS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *ROWS.get_or_init(|| {
+        std::env::var("ROVERFLY_BF16_CHUNK")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&n| n >= 32)
+            .unwrap_or(256)
+    })
+}
+
+impl FusedStats {
+    /// Adds the statistics of other rows of the same minibatch (sums; the largest ratio
+    /// deviation).
+    fn add(&mut self, o: &FusedStats) {
+        self.policy += o.policy;
+        self.value += o.value;
+        self.approx_kl += o.approx_kl;
+        self.clipfrac += o.clipfrac;
+        self.ratio_dev_mean += o.ratio_dev_mean;
+        self.ratio_dev_max = self.ratio_dev_max.max(o.ratio_dev_max);
+    }
 }
 
 /// Loss statistics of one minibatch.

@@ -352,6 +352,9 @@ pub struct Ppo {
     pub version: u64,
     rng: ChaCha8Rng,
     config_hash: String,
+    /// The last update's batch buffers (raw and normalised observations), kept so that an
+    /// update does not fault in megabytes of fresh pages.
+    scratch: (Vec<f32>, Vec<f32>),
 }
 
 fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
@@ -395,6 +398,7 @@ impl Ppo {
             version: 0,
             rng,
             config_hash: config_hash.to_owned(),
+            scratch: Default::default(),
         })
     }
 
@@ -482,7 +486,8 @@ impl Ppo {
         let d = self.layout.dim;
         let a = self.layout.action_dim;
         let cfg = self.cfg.clone();
-        let mut obs = Vec::new();
+        let (mut obs, mut obs_n) = std::mem::take(&mut self.scratch);
+        obs.clear();
         let mut acts = Vec::new();
         let mut logp = Vec::new();
         let mut vals = Vec::new();
@@ -508,7 +513,7 @@ impl Ppo {
             rets.extend(re);
         }
         let n = logp.len();
-        let mut obs_n = vec![0.0f32; obs.len()];
+        obs_n.resize(obs.len(), 0.0);
         self.normalizer.normalize_into(&obs, &mut obs_n);
         let lr = cfg.lr_schedule.at(cfg.lr, progress);
         let clip = cfg.clip_schedule.at(cfg.clip, progress).max(1e-8);
@@ -661,6 +666,7 @@ impl Ppo {
         let ls = self.params.last().map_or(&[][..], Vec::as_slice);
         st.std = ls.iter().map(|&x| f64::from(x).exp()).sum::<f64>() / ls.len().max(1) as f64;
         self.normalizer.update(&obs);
+        self.scratch = (obs, obs_n);
         self.version += 1;
         Ok(st)
     }

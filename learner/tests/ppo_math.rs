@@ -423,7 +423,7 @@ fn threaded_fused_gradients_equal_single_thread() {
 #[test]
 fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
     use roverfly_kernels::Kernel;
-    use roverfly_learner::fused::FusedNet;
+    use roverfly_learner::fused::{FusedNet, Rows};
     let cases = [
         (ObsLayout::new(2, 3, 3), tiny_cfg(), Some(0.1), 6usize),
         (
@@ -439,8 +439,9 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
             None,
             70,
         ),
-        // The paper network on the paper layout (H 5, F 10), a 300-row minibatch.
-        (ObsLayout::new(5, 10, 4), PolicyConfig::default(), None, 300),
+        // The paper network on the paper layout (H 5, F 10), a 700-row minibatch: 350 rows
+        // per thread, run as chunks of 256 and 94 rows.
+        (ObsLayout::new(5, 10, 4), PolicyConfig::default(), None, 700),
     ];
     for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
         let mut worst = 0.0f64;
@@ -493,6 +494,31 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
             let (fg, fs) =
                 fused.loss_and_grads(&params, &x, &a, &old, &adv, &ret, &oldv, clip, &ppo);
             let name = kernel.name();
+            // Rows gathered from a larger batch are converted straight from it: the same
+            // result, bit for bit.
+            let mut big = vec![0.5f32; layout.dim];
+            let mut index = Vec::with_capacity(b);
+            for r in 0..b {
+                index.push(big.len() / layout.dim);
+                big.extend_from_slice(&x[r * layout.dim..(r + 1) * layout.dim]);
+                big.extend(std::iter::repeat_n(-0.25f32, layout.dim));
+            }
+            let (gg, gs) = fused.loss_and_grads_of(
+                &params,
+                Rows::Gather {
+                    batch: &big,
+                    index: &index,
+                },
+                &a,
+                &old,
+                &adv,
+                &ret,
+                &oldv,
+                clip,
+                &ppo,
+            );
+            assert_eq!(gg, fg, "{name} case {k}: gathered rows");
+            assert_eq!(gs, fs, "{name} case {k}: gathered rows' statistics");
             let close = |x: f64, y: f64| (x - y).abs() <= 0.01 * y.abs() + 1e-4;
             assert!(
                 close(fs.policy, l.policy),

@@ -3,6 +3,7 @@
 
 use std::time::Instant;
 
+use roverfly_kernels::vmath::{dz_stripe, silu_forward_stripe, STRIPE};
 use roverfly_kernels::{gemm_bf16, padded, Kernel};
 
 fn best_of<F: FnMut() -> f64>(runs: usize, mut f: F) -> f64 {
@@ -124,6 +125,52 @@ fn main() {
         ("dX 512x160x256", 512, 160, 256),
         ("act 32x256x256", 32, 256, 256),
     ];
+    // The products' epilogues on one 32-row stripe of a 256-wide layer (hot in cache):
+    // bias + SiLU + its derivative + bf16 (forward), and dz = g ⊙ SiLU' + bias gradient +
+    // bf16 rows and columns (backward). Elements per second.
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let tag = format!("epilogue/{}", kernel.name());
+        if !want(&tag) {
+            continue;
+        }
+        let n = 256;
+        let c: Vec<f32> = (0..STRIPE * n)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.05)
+            .collect();
+        let bias = vec![0.01f32; n];
+        let mut dsilu = vec![0.0f32; STRIPE * n];
+        let mut post = vec![0u16; STRIPE * n];
+        let reps = 20_000;
+        let fwd = best_of(5, || {
+            let t0 = Instant::now();
+            for _ in 0..reps {
+                silu_forward_stripe(kernel, &c, n, &bias, &mut dsilu, n, &mut post, n, 0);
+            }
+            (STRIPE * n * reps) as f64 / t0.elapsed().as_secs_f64() / 1e9
+        });
+        let (rows, mut bg) = (512, vec![0.0f32; n]);
+        let mut dz = vec![0u16; STRIPE * n];
+        let mut dzt = vec![0u16; n * (rows + 32)];
+        let bwd = best_of(5, || {
+            let t0 = Instant::now();
+            for k in 0..reps {
+                let r0 = (k % (rows / STRIPE)) * STRIPE;
+                dz_stripe(
+                    kernel,
+                    &c,
+                    Some(&dsilu),
+                    n,
+                    n,
+                    &mut bg,
+                    &mut dz,
+                    &mut dzt,
+                    (r0, rows + 32),
+                );
+            }
+            (STRIPE * n * reps) as f64 / t0.elapsed().as_secs_f64() / 1e9
+        });
+        println!("{tag:50} silu forward {fwd:6.2} G elements/s, dz {bwd:6.2} G elements/s");
+    }
     for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
         for &(name, m, n, k) in &shapes {
             let tag = format!("gemm/{}/{name}", kernel.name());

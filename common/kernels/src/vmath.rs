@@ -1,6 +1,7 @@
 //! Row operations around the matrix products: bias + SiLU forward, SiLU's derivative, bias
-//! gradients and conversion to bf16. Each has an AVX-512 version (a polynomial `exp`,
-//! relative error below 2·10⁻⁷) and a scalar one; `Kernel::simd` picks.
+//! gradients and conversion to bf16. Each has an AVX-512 version (σ from a degree-4
+//! polynomial `exp` and a 14-bit reciprocal, about 10⁻⁴ relative: the activations are rounded
+//! to bf16, 2⁻⁹ relative, before anything uses them) and a scalar one; `Kernel::simd` picks.
 
 use crate::{f32_to_bf16, Bf16, Kernel};
 
@@ -112,40 +113,28 @@ pub(crate) mod avx512 {
 
     use crate::{f32_to_bf16, Bf16};
 
-    /// e^x for x ∈ [−100, 100] (clamped): 2ⁿ·p(r), |r| ≤ ln2/2, p of degree 6.
+    /// σ(z) to about 10⁻⁴ relative, for activations that are rounded to bf16 (2⁻⁹ relative)
+    /// before they are used: σ(z) = 1/(1 + e^{−z}) with e^{−z} = 2ⁿ·p(r), p of degree 4 on
+    /// |r| ≤ ln2/2 (relative error 4·10⁻⁵), and a bare 14-bit reciprocal (6·10⁻⁵). z is
+    /// clamped to ±88, where e^{−z} stays finite, so σ is exactly 0 or 1 only in the limit
+    /// (below −88 it is a denormal-scale positive number, which the bf16 conversion flushes).
     #[inline]
     #[target_feature(enable = "avx512f")]
-    pub(super) fn exp(x: __m512) -> __m512 {
+    pub(super) fn sigmoid(z: __m512) -> __m512 {
         let x = _mm512_min_ps(
-            _mm512_max_ps(x, _mm512_set1_ps(-100.0)),
-            _mm512_set1_ps(100.0),
+            _mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), z), _mm512_set1_ps(-88.0)),
+            _mm512_set1_ps(88.0),
         );
         let t = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E));
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), r);
-        let mut p = _mm512_set1_ps(1.0 / 720.0);
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 120.0));
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 24.0));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(std::f32::consts::LN_2), x);
+        let mut p = _mm512_set1_ps(1.0 / 24.0);
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 6.0));
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5));
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0));
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0));
-        _mm512_scalef_ps(p, n)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    pub(super) fn sigmoid(z: __m512) -> __m512 {
-        let one = _mm512_set1_ps(1.0);
-        let e = exp(_mm512_sub_ps(_mm512_setzero_ps(), z));
-        // 1/(1 + e): a 14-bit reciprocal and one Newton step (about 2⁻²⁷ relative); e = ∞
-        // gives 0 directly.
-        let den = _mm512_add_ps(one, e);
-        let r = _mm512_rcp14_ps(den);
-        let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(den, r, _mm512_set1_ps(2.0)));
-        let inf = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(den, _mm512_set1_ps(f32::INFINITY));
-        _mm512_mask_mov_ps(r, inf, _mm512_setzero_ps())
+        let e = _mm512_scalef_ps(p, n);
+        _mm512_rcp14_ps(_mm512_add_ps(_mm512_set1_ps(1.0), e))
     }
 
     /// Round-to-nearest-even f32 → bf16 of 16 lanes: `vcvtneps2bf16` (every kernel that
@@ -352,8 +341,19 @@ mod tests {
         };
         let (d1, p1) = fw(Kernel::Avx512Bf16);
         let (d2, p2) = fw(Kernel::Portable);
-        for (a, b) in d1.iter().zip(&d2) {
-            assert!((a - b).abs() <= 1e-6, "dsilu {a} vs {b}");
+        // σ is good to about 10⁻⁴ relative in the SIMD path; SiLU' = s·(1 + z·(1 − s)) carries
+        // that error times 1 + |z| (z up to about 8 here). Exactly 0 and 1 at the padding.
+        for (i, (a, b)) in d1.iter().zip(&d2).enumerate() {
+            let (r, j) = (i / ld, i % ld);
+            let z = if j < bias.len() {
+                c[r * ld + j] + bias[j]
+            } else {
+                0.0
+            };
+            assert!(
+                (a - b).abs() <= 2e-4 * (1.0 + z.abs()),
+                "dsilu at z = {z}: {a} vs {b}"
+            );
         }
         for (a, b) in p1.iter().zip(&p2) {
             assert!(

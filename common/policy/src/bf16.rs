@@ -11,12 +11,59 @@
 //! Every dimension is padded to a multiple of 32 with zeros; padded columns carry exact zeros
 //! through forward and backward, padded rows carry zero gradient.
 
-use roverfly_kernels::bf16::{convert_rows, interleave_rows};
+use roverfly_kernels::bf16::{convert_slice, interleave_rows};
 use roverfly_kernels::vmath::{bias_row, dz_stripe, silu_forward_stripe, STRIPE};
 use roverfly_kernels::{gemm_bf16, padded, Bf16, Kernel};
 
 use super::{ActorCritic, PolicyConfig};
 use roverfly_env::ObsLayout;
+
+/// The observation rows a forward pass reads: `[b, d]` in order, or rows `index` of a larger
+/// batch (the learner's shuffled minibatches, converted to bf16 straight from the batch).
+#[derive(Debug, Clone, Copy)]
+pub enum InputRows<'a> {
+    /// `[b, d]`, in order.
+    Contiguous(&'a [f32]),
+    /// Rows `index` of `batch` (`[n, d]`).
+    Gather {
+        /// The whole batch.
+        batch: &'a [f32],
+        /// The rows to read, in order.
+        index: &'a [usize],
+    },
+}
+
+impl<'a> InputRows<'a> {
+    /// Rows `r` of these rows.
+    pub fn sub(self, r: std::ops::Range<usize>, d: usize) -> InputRows<'a> {
+        match self {
+            InputRows::Contiguous(x) => InputRows::Contiguous(&x[r.start * d..r.end * d]),
+            InputRows::Gather { batch, index } => InputRows::Gather {
+                batch,
+                index: &index[r],
+            },
+        }
+    }
+
+    fn len(&self, d: usize) -> usize {
+        match self {
+            InputRows::Contiguous(x) => x.len() / d.max(1),
+            InputRows::Gather { index, .. } => index.len(),
+        }
+    }
+
+    /// Row `r`, `d` wide.
+    fn row(&self, r: usize, d: usize) -> &[f32] {
+        let i = match self {
+            InputRows::Contiguous(_) => r,
+            InputRows::Gather { index, .. } => index[r],
+        };
+        let x = match self {
+            InputRows::Contiguous(x) | InputRows::Gather { batch: x, .. } => x,
+        };
+        &x[i * d..(i + 1) * d]
+    }
+}
 
 /// One linear layer: parameter indices, real and padded sizes.
 #[derive(Debug, Clone, Copy)]
@@ -115,6 +162,8 @@ struct Acts {
 #[derive(Debug, Default)]
 pub struct Workspace {
     rows: usize,
+    /// The rows the buffers were sized for (`rows` may be fewer).
+    cap: usize,
     acts: Vec<Acts>,
     /// One stripe of a product's output.
     stripe: Vec<f32>,
@@ -290,10 +339,13 @@ impl Bf16Net {
     }
 
     fn prepare(&self, ws: &mut Workspace, rows: usize) {
-        if ws.rows == rows && ws.acts.len() == self.layers.len() {
+        if rows <= ws.cap && ws.acts.len() == self.layers.len() {
+            // Fewer rows in the same buffers: every pass addresses only its `rows` rows.
+            ws.rows = rows;
             return;
         }
         ws.rows = rows;
+        ws.cap = rows;
         ws.acts = self
             .layers
             .iter()
@@ -320,36 +372,35 @@ impl Bf16Net {
         ws.bias_grad = vec![0.0; max_out];
     }
 
-    /// Writes the normalised observations `x` `[b, d]` into the first layers' inputs of
+    /// Writes the normalised observations `x` (`b` rows) into the first layers' inputs of
     /// `head` (rows `b..rows` zeroed).
-    fn load_inputs(&self, h: &Head, ws: &mut Workspace, x: &[f32], b: usize) {
+    fn load_inputs(&self, h: &Head, ws: &mut Workspace, x: InputRows<'_>, b: usize) {
         let rows = ws.rows;
         let t0 = h.trunk[0];
-        let tl = self.layers[t0];
-        {
-            let tx = &mut ws.acts[t0].x;
-            convert_rows(x, self.d, (b, self.present), tx, tl.inp_p, 0);
-            tx[b * tl.inp_p..rows * tl.inp_p].fill(0);
-        }
+        let d = self.d;
+        // (layer whose input is written, column there, block offset, length) per source.
+        let mut targets = vec![(t0, 0, 0, self.present)];
         for (block, &(off, len)) in h.blocks.iter().zip(&self.block_src) {
             match block {
                 Block::None => {}
-                Block::Raw { at } => {
-                    convert_rows(
-                        &x[off..],
-                        self.d,
-                        (b, len),
-                        &mut ws.acts[t0].x,
-                        tl.inp_p,
-                        *at,
-                    );
-                }
-                Block::Encoded { layers, .. } => {
-                    let l = self.layers[layers[0]];
-                    let ex = &mut ws.acts[layers[0]].x;
-                    convert_rows(&x[off..], self.d, (b, len), ex, l.inp_p, 0);
-                    ex[b * l.inp_p..rows * l.inp_p].fill(0);
-                }
+                Block::Raw { at } => targets.push((t0, *at, off, len)),
+                Block::Encoded { layers, .. } => targets.push((layers[0], 0, off, len)),
+            }
+        }
+        for r in 0..b {
+            let src = x.row(r, d);
+            for &(li, col, off, len) in &targets {
+                let ld = self.layers[li].inp_p;
+                convert_slice(
+                    &src[off..off + len],
+                    &mut ws.acts[li].x[r * ld + col..r * ld + col + len],
+                );
+            }
+        }
+        for &(li, col, _, _) in &targets {
+            if col == 0 {
+                let ld = self.layers[li].inp_p;
+                ws.acts[li].x[b * ld..rows * ld].fill(0);
             }
         }
     }
@@ -412,7 +463,14 @@ impl Bf16Net {
 
     /// The first layers' inputs of `head`: converted from `x`, or copied from `from`'s (the
     /// actor's, already converted: both heads read the same blocks in the same layout).
-    fn head_inputs(&self, h: &Head, from: Option<&Head>, ws: &mut Workspace, x: &[f32], b: usize) {
+    fn head_inputs(
+        &self,
+        h: &Head,
+        from: Option<&Head>,
+        ws: &mut Workspace,
+        x: InputRows<'_>,
+        b: usize,
+    ) {
         let Some(f) = from else {
             return self.load_inputs(h, ws, x, b);
         };
@@ -439,7 +497,7 @@ impl Bf16Net {
         h: &Head,
         from: Option<&Head>,
         ws: &mut Workspace,
-        x: &[f32],
+        x: InputRows<'_>,
         b: usize,
     ) {
         self.head_inputs(h, from, ws, x, b);
@@ -485,7 +543,17 @@ impl Bf16Net {
         ws: &mut Workspace,
         x: &[f32],
     ) -> (Vec<f32>, Vec<f32>) {
-        let b = x.len() / self.d.max(1);
+        self.forward_rows(pk, ws, InputRows::Contiguous(x))
+    }
+
+    /// [`Self::forward_train`] on rows given as [`InputRows`].
+    pub fn forward_rows(
+        &self,
+        pk: &PackedNet,
+        ws: &mut Workspace,
+        x: InputRows<'_>,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let b = x.len(self.d);
         self.prepare(ws, padded(b).max(32));
         self.head_forward(pk, &self.actor, None, ws, x, b);
         self.head_forward(pk, &self.critic, Some(&self.actor), ws, x, b);
