@@ -492,10 +492,10 @@ impl FusedNet {
         let rows_of = |r: std::ops::Range<usize>| -> std::borrow::Cow<'_, [f32]> {
             match x {
                 Rows::Contiguous(x) => std::borrow::Cow::Borrowed(&x[r.start * d..r.end * d]),
-                Rows::Gather { batch, index } => {
+                _ => {
                     let mut out = Vec::with_capacity(r.len() * d);
-                    for &i in &index[r] {
-                        out.extend_from_slice(&batch[i * d..(i + 1) * d]);
+                    for i in r {
+                        x.extend_row(i, d, &mut out);
                     }
                     std::borrow::Cow::Owned(out)
                 }

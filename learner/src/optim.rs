@@ -147,12 +147,22 @@ impl StepConsts {
 
 /// Scales `grads` so their global L2 norm is at most `max_norm`; returns the norm before.
 pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
-    let norm = grads
-        .iter()
-        .flat_map(|g| g.iter())
-        .map(|&x| f64::from(x) * f64::from(x))
-        .sum::<f64>()
-        .sqrt();
+    // Eight running sums (element i of each tensor into sum i mod 8), added in a fixed order
+    // at the end: the same result every time, and a loop the compiler vectorises (one f64 sum
+    // cannot be reordered).
+    let mut acc = [0.0f64; 8];
+    for g in grads.iter() {
+        let mut it = g.chunks_exact(8);
+        for c in &mut it {
+            for (a, &x) in acc.iter_mut().zip(c) {
+                *a += f64::from(x) * f64::from(x);
+            }
+        }
+        for (a, &x) in acc.iter_mut().zip(it.remainder()) {
+            *a += f64::from(x) * f64::from(x);
+        }
+    }
+    let norm = acc.iter().sum::<f64>().sqrt();
     if max_norm > 0.0 && norm > max_norm {
         let k = (max_norm / (norm + 1e-6)) as f32;
         grads

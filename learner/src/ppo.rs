@@ -354,7 +354,7 @@ pub struct Ppo {
     config_hash: String,
     /// The last update's batch buffers (raw and normalised observations), kept so that an
     /// update does not fault in megabytes of fresh pages.
-    scratch: (Vec<f32>, Vec<f32>),
+    scratch: (Vec<f32>, Vec<f32>, Vec<roverfly_kernels::Bf16>),
 }
 
 fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
@@ -486,7 +486,7 @@ impl Ppo {
         let d = self.layout.dim;
         let a = self.layout.action_dim;
         let cfg = self.cfg.clone();
-        let (mut obs, mut obs_n) = std::mem::take(&mut self.scratch);
+        let (mut obs, mut obs_n, mut obs_b) = std::mem::take(&mut self.scratch);
         obs.clear();
         let mut acts = Vec::new();
         let mut logp = Vec::new();
@@ -515,6 +515,10 @@ impl Ppo {
         let n = logp.len();
         obs_n.resize(obs.len(), 0.0);
         self.normalizer.normalize_into(&obs, &mut obs_n);
+        // The bf16 path rounds the observations to bf16 once per update, not once per epoch.
+        let bf16 = cfg.backend == Backend::Fused && self.fused.kernel().is_some();
+        obs_b.resize(if bf16 { obs_n.len() } else { 0 }, 0);
+        roverfly_kernels::bf16::convert_slice(&obs_n[..obs_b.len()], &mut obs_b);
         let lr = cfg.lr_schedule.at(cfg.lr, progress);
         let clip = cfg.clip_schedule.at(cfg.clip, progress).max(1e-8);
         let mb = cfg.minibatch_size.min(n).max(1);
@@ -565,9 +569,16 @@ impl Ppo {
                     Backend::Fused => {
                         let (mut g, fs) = self.fused.loss_and_grads_of(
                             &self.params,
-                            crate::fused::Rows::Gather {
-                                batch: &obs_n,
-                                index: batch,
+                            if bf16 {
+                                crate::fused::Rows::GatherBf16 {
+                                    batch: &obs_b,
+                                    index: batch,
+                                }
+                            } else {
+                                crate::fused::Rows::Gather {
+                                    batch: &obs_n,
+                                    index: batch,
+                                }
                             },
                             &ac,
                             &lp,
@@ -666,7 +677,7 @@ impl Ppo {
         let ls = self.params.last().map_or(&[][..], Vec::as_slice);
         st.std = ls.iter().map(|&x| f64::from(x).exp()).sum::<f64>() / ls.len().max(1) as f64;
         self.normalizer.update(&obs);
-        self.scratch = (obs, obs_n);
+        self.scratch = (obs, obs_n, obs_b);
         self.version += 1;
         Ok(st)
     }

@@ -519,6 +519,31 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
             );
             assert_eq!(gg, fg, "{name} case {k}: gathered rows");
             assert_eq!(gs, fs, "{name} case {k}: gathered rows' statistics");
+            // And from a batch rounded to bf16 beforehand (what the learner does once per
+            // update): the same rounding, so the same bits.
+            let big_b: Vec<u16> = big
+                .iter()
+                .map(|&v| roverfly_kernels::f32_to_bf16(v))
+                .collect();
+            let (gb, bs) = fused.loss_and_grads_of(
+                &params,
+                Rows::GatherBf16 {
+                    batch: &big_b,
+                    index: &index,
+                },
+                &a,
+                &old,
+                &adv,
+                &ret,
+                &oldv,
+                clip,
+                &ppo,
+            );
+            assert_eq!(gb, fg, "{name} case {k}: rows gathered from bf16");
+            assert_eq!(
+                bs, fs,
+                "{name} case {k}: rows gathered from bf16, statistics"
+            );
             let close = |x: f64, y: f64| (x - y).abs() <= 0.01 * y.abs() + 1e-4;
             assert!(
                 close(fs.policy, l.policy),

@@ -171,6 +171,64 @@ fn main() {
         });
         println!("{tag:50} silu forward {fwd:6.2} G elements/s, dz {bwd:6.2} G elements/s");
     }
+    // One call per 32-row stripe (how the forward pass feeds its epilogue) against one call
+    // for 256 rows, per layer shape of the paper network (m, n, k).
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let tag = format!("stripes/{}", kernel.name());
+        if !want(&tag) {
+            continue;
+        }
+        for (m, n, k) in [
+            (256, 256, 256),
+            (256, 256, 160),
+            (256, 128, 224),
+            (256, 64, 128),
+            (256, 32, 64),
+            (256, 32, 256),
+        ] {
+            let a = roverfly_kernels::AlignedVec::from_elem(0x3f80u16, m * k);
+            let b = roverfly_kernels::AlignedVec::from_elem(0x3c00u16, k * n);
+            let mut c = roverfly_kernels::AlignedVec::from_elem(0.0f32, m * n);
+            let reps = 400;
+            let mut run = |split: bool| {
+                best_of(5, || {
+                    let t0 = Instant::now();
+                    for _ in 0..reps {
+                        if split {
+                            for r0 in (0..m).step_by(32) {
+                                gemm_bf16(
+                                    kernel,
+                                    (32, n, k),
+                                    &a[r0 * k..],
+                                    k,
+                                    &b,
+                                    &mut c[..32 * n],
+                                    n,
+                                    false,
+                                    &mut |_, _| {},
+                                );
+                            }
+                        } else {
+                            gemm_bf16(
+                                kernel,
+                                (m, n, k),
+                                &a,
+                                k,
+                                &b,
+                                &mut c,
+                                n,
+                                false,
+                                &mut |_, _| {},
+                            );
+                        }
+                    }
+                    (2 * m * n * k * reps) as f64 / t0.elapsed().as_secs_f64() / 1e9
+                })
+            };
+            let (one, split) = (run(false), run(true));
+            println!("{tag}/{m}x{n}x{k}: one call {one:6.0} GFLOP/s, 32-row calls {split:6.0}");
+        }
+    }
     for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
         for &(name, m, n, k) in &shapes {
             let tag = format!("gemm/{}/{name}", kernel.name());
@@ -178,28 +236,29 @@ fn main() {
                 continue;
             }
             let (m, n, k) = (padded(m), padded(n), padded(k));
-            let a = vec![0x3f80u16; m * k];
-            let b = vec![0x3c00u16; k * n];
-            let mut c = vec![0.0f32; m * n];
-            let reps = 200;
-            let g = best_of(5, || {
-                let t0 = Instant::now();
-                for _ in 0..reps {
-                    gemm_bf16(
-                        kernel,
-                        (m, n, k),
-                        &a,
-                        k,
-                        &b,
-                        &mut c,
-                        n,
-                        false,
-                        &mut |_, _| {},
-                    );
-                }
-                (2 * m * n * k * reps) as f64 / t0.elapsed().as_secs_f64() / 1e9
-            });
-            println!("{tag:50} {g:8.0} GFLOP/s");
+            // Operands starting on a 64-byte line and 16 bytes past one.
+            let line = |skew: usize| {
+                let a0 = vec![0x3f80u16; m * k + 64];
+                let b0 = vec![0x3c00u16; k * n + 64];
+                let mut c0 = vec![0.0f32; m * n + 32];
+                let oa = (64 - (a0.as_ptr() as usize) % 64) % 64 / 2 + skew / 2;
+                let ob = (64 - (b0.as_ptr() as usize) % 64) % 64 / 2 + skew / 2;
+                let oc = (64 - (c0.as_ptr() as usize) % 64) % 64 / 4 + skew / 4;
+                let (a, b) = (&a0[oa..oa + m * k], &b0[ob..ob + k * n]);
+                let c = &mut c0[oc..oc + m * n];
+                let reps = 200;
+                best_of(5, || {
+                    let t0 = Instant::now();
+                    for _ in 0..reps {
+                        gemm_bf16(kernel, (m, n, k), a, k, b, c, n, false, &mut |_, _| {});
+                    }
+                    (2 * m * n * k * reps) as f64 / t0.elapsed().as_secs_f64() / 1e9
+                })
+            };
+            let (aligned, skewed) = (line(0), line(16));
+            println!(
+                "{tag:50} {aligned:8.0} GFLOP/s (64-byte aligned), {skewed:8.0} (16 bytes off)"
+            );
         }
     }
 }

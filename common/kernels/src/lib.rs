@@ -22,6 +22,7 @@
 //!
 //! `m`, `n` and `k` must be multiples of [`BLOCK`] (32); callers pad with zeros.
 
+mod aligned;
 #[cfg(target_arch = "x86_64")]
 mod amx;
 #[cfg(target_arch = "x86_64")]
@@ -29,6 +30,7 @@ mod avx512;
 pub mod bf16;
 pub mod vmath;
 
+pub use aligned::{AlignedVec, LINE};
 pub use bf16::{bf16_to_f32, f32_to_bf16, pack_pairs, pack_pairs_transposed, Bf16};
 
 use std::sync::OnceLock;
@@ -120,6 +122,7 @@ impl Kernel {
 #[cfg(target_arch = "x86_64")]
 fn avx512_bf16_ready() -> bool {
     std::is_x86_feature_detected!("avx512f")
+        && std::is_x86_feature_detected!("avx512dq")
         && std::is_x86_feature_detected!("avx512bw")
         && std::is_x86_feature_detected!("avx512bf16")
 }

@@ -1,6 +1,6 @@
 //! Row operations around the matrix products: bias + SiLU forward, SiLU's derivative, bias
 //! gradients and conversion to bf16. Each has an AVX-512 version (σ from a degree-4
-//! polynomial `exp` and a 14-bit reciprocal, about 10⁻⁴ relative: the activations are rounded
+//! polynomial 2ˣ and a 14-bit reciprocal, about 10⁻⁴ relative: the activations are rounded
 //! to bf16, 2⁻⁹ relative, before anything uses them) and a scalar one; `Kernel::simd` picks.
 
 use crate::{f32_to_bf16, Bf16, Kernel};
@@ -45,7 +45,7 @@ pub fn silu_forward_stripe(
     );
     #[cfg(target_arch = "x86_64")]
     if kernel.simd() {
-        // SAFETY: `simd` kernels imply AVX-512F/BW/BF16 (detected); bounds asserted above.
+        // SAFETY: `simd` kernels imply AVX-512F/DQ/BW/BF16 (detected); bounds asserted above.
         unsafe { avx512::silu_forward_stripe(c, ldc, bias, dsilu, ldd, post, ldp, col) };
         return;
     }
@@ -114,26 +114,24 @@ pub(crate) mod avx512 {
     use crate::{f32_to_bf16, Bf16};
 
     /// σ(z) to about 10⁻⁴ relative, for activations that are rounded to bf16 (2⁻⁹ relative)
-    /// before they are used: σ(z) = 1/(1 + e^{−z}) with e^{−z} = 2ⁿ·p(r), p of degree 4 on
-    /// |r| ≤ ln2/2 (relative error 4·10⁻⁵), and a bare 14-bit reciprocal (6·10⁻⁵). z is
-    /// clamped to ±88, where e^{−z} stays finite, so σ is exactly 0 or 1 only in the limit
-    /// (below −88 it is a denormal-scale positive number, which the bf16 conversion flushes).
+    /// before they are used: σ(z) = 1/(1 + 2ᵗ) with t = −z·log₂e, 2ᵗ = 2^⌊t⌋·q(t − ⌊t⌋)
+    /// (`vreduceps` gives the fraction, `vscalefps` applies the floor), q a degree-4
+    /// minimax fit of 2^f on [0, 1) (2.6·10⁻⁶ relative), and a bare 14-bit reciprocal
+    /// (6·10⁻⁵). No clamp is needed: for z below about −88, 2ᵗ overflows to ∞ and σ is 0;
+    /// for z above about 104 it underflows and σ is 1; a NaN stays NaN (and is caught as a
+    /// non-finite gradient).
     #[inline]
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,avx512dq")]
     pub(super) fn sigmoid(z: __m512) -> __m512 {
-        let x = _mm512_min_ps(
-            _mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), z), _mm512_set1_ps(-88.0)),
-            _mm512_set1_ps(88.0),
-        );
-        let t = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(std::f32::consts::LN_2), x);
-        let mut p = _mm512_set1_ps(1.0 / 24.0);
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0 / 6.0));
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5));
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0));
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0));
-        let e = _mm512_scalef_ps(p, n);
+        let t = _mm512_mul_ps(z, _mm512_set1_ps(-std::f32::consts::LOG2_E));
+        // imm 0x09: keep no fraction bits of the rounded value, round down, no exceptions.
+        let f = _mm512_reduce_ps::<0x09>(t);
+        let mut q = _mm512_set1_ps(1.353_416_8e-2);
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(5.201_146_6e-2));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(2.414_427_5e-1));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(6.930_038_4e-1));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(1.000_002_6));
+        let e = _mm512_scalef_ps(q, t);
         _mm512_rcp14_ps(_mm512_add_ps(_mm512_set1_ps(1.0), e))
     }
 
@@ -150,7 +148,7 @@ pub(crate) mod avx512 {
     /// [`super::silu_forward_stripe`]: 16 lanes at a time, then the last `n % 16` columns
     /// one by one.
     #[allow(clippy::too_many_arguments)]
-    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512bf16")]
     pub(super) unsafe fn silu_forward_stripe(
         c: &[f32],
         ldc: usize,
@@ -189,16 +187,18 @@ pub(crate) mod avx512 {
 
     /// 16 lanes of [`super::silu_forward_stripe`].
     #[inline]
-    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    #[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512bf16")]
     unsafe fn silu_step(c: *const f32, b: *const f32, d: *mut f32, p: *mut Bf16) {
         let one = _mm512_set1_ps(1.0);
         // SAFETY: 16 elements at each pointer (the caller's bounds).
         unsafe {
             let z = _mm512_add_ps(_mm512_loadu_ps(c), _mm512_loadu_ps(b));
             let s = sigmoid(z);
-            let ds = _mm512_mul_ps(s, _mm512_fmadd_ps(z, _mm512_sub_ps(one, s), one));
+            // SiLU(z) = z·s; SiLU'(z) = s·(1 + z·(1 − s)) = s + SiLU(z)·(1 − s).
+            let post = _mm512_mul_ps(z, s);
+            let ds = _mm512_fmadd_ps(post, _mm512_sub_ps(one, s), s);
             _mm512_storeu_ps(d, ds);
-            _mm256_storeu_si256(p.cast(), to_bf16(_mm512_mul_ps(z, s)));
+            _mm256_storeu_si256(p.cast(), to_bf16(post));
         }
     }
 
@@ -279,6 +279,66 @@ pub(crate) mod avx512 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Far outside the polynomial's comfort: SiLU saturates to 0 and to z, its derivative to 0
+    /// and 1, with nothing non-finite; a NaN pre-activation stays NaN.
+    #[test]
+    fn simd_silu_saturates_and_keeps_nan() {
+        if !Kernel::Avx512Bf16.available() {
+            return;
+        }
+        let zs = [
+            -1e30f32,
+            -1000.0,
+            -104.0,
+            -89.0,
+            -88.0,
+            -20.0,
+            -1e-30,
+            0.0,
+            1e-30,
+            20.0,
+            88.0,
+            89.0,
+            104.0,
+            1000.0,
+            1e30,
+            f32::NAN,
+        ];
+        let n = zs.len();
+        let mut c = vec![0.0f32; STRIPE * n];
+        c[..n].copy_from_slice(&zs);
+        let bias = vec![0.0f32; n];
+        let (mut ds, mut post) = (vec![0.0f32; STRIPE * n], vec![0u16; STRIPE * n]);
+        silu_forward_stripe(
+            Kernel::Avx512Bf16,
+            &c,
+            n,
+            &bias,
+            &mut ds,
+            n,
+            &mut post,
+            n,
+            0,
+        );
+        for (j, &z) in zs.iter().enumerate() {
+            let (d, p) = (ds[j], crate::bf16_to_f32(post[j]));
+            if z.is_nan() {
+                assert!(d.is_nan() && p.is_nan(), "NaN in, {d} / {p} out");
+                continue;
+            }
+            let (sd, sp) = {
+                let s = sigmoid(z);
+                (s * (1.0 + z * (1.0 - s)), z * s)
+            };
+            assert!(d.is_finite() && p.is_finite(), "z = {z}: {d} / {p}");
+            assert!((d - sd).abs() <= 1e-3, "SiLU'({z}) = {d}, want {sd}");
+            assert!(
+                (p - sp).abs() <= 1e-2 * sp.abs().max(1e-3),
+                "SiLU({z}) = {p}, want {sp}"
+            );
+        }
+    }
 
     #[test]
     fn simd_and_scalar_stripes_agree() {

@@ -13,7 +13,7 @@
 
 use roverfly_kernels::bf16::{convert_slice, interleave_rows};
 use roverfly_kernels::vmath::{bias_row, dz_stripe, silu_forward_stripe, STRIPE};
-use roverfly_kernels::{gemm_bf16, padded, Bf16, Kernel};
+use roverfly_kernels::{gemm_bf16, padded, AlignedVec, Bf16, Kernel};
 
 use super::{ActorCritic, PolicyConfig};
 use roverfly_env::ObsLayout;
@@ -31,6 +31,20 @@ pub enum InputRows<'a> {
         /// The rows to read, in order.
         index: &'a [usize],
     },
+    /// Rows `index` of a batch already rounded to bf16 (`[n, d]`; the learner converts its
+    /// batch once per update instead of once per epoch: the same values).
+    GatherBf16 {
+        /// The whole batch, as bf16.
+        batch: &'a [Bf16],
+        /// The rows to read, in order.
+        index: &'a [usize],
+    },
+}
+
+/// One row of [`InputRows`].
+enum Row<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [Bf16]),
 }
 
 impl<'a> InputRows<'a> {
@@ -42,26 +56,45 @@ impl<'a> InputRows<'a> {
                 batch,
                 index: &index[r],
             },
+            InputRows::GatherBf16 { batch, index } => InputRows::GatherBf16 {
+                batch,
+                index: &index[r],
+            },
         }
     }
 
-    fn len(&self, d: usize) -> usize {
+    /// The number of rows.
+    pub fn len(&self, d: usize) -> usize {
         match self {
             InputRows::Contiguous(x) => x.len() / d.max(1),
-            InputRows::Gather { index, .. } => index.len(),
+            InputRows::Gather { index, .. } | InputRows::GatherBf16 { index, .. } => index.len(),
+        }
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self, d: usize) -> bool {
+        self.len(d) == 0
+    }
+
+    /// Row `r` as f32 (bf16 rows widened exactly), appended to `out`.
+    pub fn extend_row(&self, r: usize, d: usize, out: &mut Vec<f32>) {
+        match self.row(r, d) {
+            Row::F32(x) => out.extend_from_slice(x),
+            Row::Bf16(x) => out.extend(x.iter().map(|&v| roverfly_kernels::bf16_to_f32(v))),
         }
     }
 
     /// Row `r`, `d` wide.
-    fn row(&self, r: usize, d: usize) -> &[f32] {
-        let i = match self {
-            InputRows::Contiguous(_) => r,
-            InputRows::Gather { index, .. } => index[r],
-        };
-        let x = match self {
-            InputRows::Contiguous(x) | InputRows::Gather { batch: x, .. } => x,
-        };
-        &x[i * d..(i + 1) * d]
+    fn row(&self, r: usize, d: usize) -> Row<'a> {
+        match *self {
+            InputRows::Contiguous(x) => Row::F32(&x[r * d..(r + 1) * d]),
+            InputRows::Gather { batch, index } => {
+                Row::F32(&batch[index[r] * d..(index[r] + 1) * d])
+            }
+            InputRows::GatherBf16 { batch, index } => {
+                Row::Bf16(&batch[index[r] * d..(index[r] + 1) * d])
+            }
+        }
     }
 }
 
@@ -116,10 +149,10 @@ pub struct Bf16Net {
 #[derive(Debug, Clone, Default)]
 pub struct PackedNet {
     /// Per layer, `Wᵀ` as the B operand of the forward product `[in_p/2][out_p][2]`.
-    fwd: Vec<Vec<Bf16>>,
+    fwd: Vec<AlignedVec<Bf16>>,
     /// Per layer, `W` as the B operand of the input-gradient product `[out_p/2][in_p][2]`
     /// (empty when packed for acting only).
-    bwd: Vec<Vec<Bf16>>,
+    bwd: Vec<AlignedVec<Bf16>>,
     /// Per layer, the bias padded to `out_p`.
     bias: Vec<Vec<f32>>,
     /// Per action dimension.
@@ -142,8 +175,8 @@ fn dzt_ld(rows: usize) -> usize {
 /// One layer to pack: the layer and its forward, backward and bias buffers.
 type PackJob<'a> = (
     Layer,
-    &'a mut Vec<Bf16>,
-    Option<&'a mut Vec<Bf16>>,
+    &'a mut AlignedVec<Bf16>,
+    Option<&'a mut AlignedVec<Bf16>>,
     &'a mut Vec<f32>,
 );
 
@@ -152,10 +185,10 @@ type PackJob<'a> = (
 struct Acts {
     /// The bf16 input `[rows, in_p]` (for encoders and the trunk's first layer the packed
     /// observation blocks; otherwise the previous layer's output).
-    x: Vec<Bf16>,
+    x: AlignedVec<Bf16>,
     /// SiLU's derivative at the pre-activation `[rows, out_p]` (activated layers), or the
     /// output incl. bias (the last layer).
-    d: Vec<f32>,
+    d: AlignedVec<f32>,
 }
 
 /// Per-thread buffers, reused across calls of the same row count.
@@ -166,17 +199,17 @@ pub struct Workspace {
     cap: usize,
     acts: Vec<Acts>,
     /// One stripe of a product's output.
-    stripe: Vec<f32>,
+    stripe: AlignedVec<f32>,
     /// The gradient at a chain's top output `[rows, out_p]`.
-    g: Vec<f32>,
+    g: AlignedVec<f32>,
     /// The gradient at a chain's input `[rows, in_p]`.
-    gx: Vec<f32>,
+    gx: AlignedVec<f32>,
     /// dz as bf16 rows and columns, double-buffered (this layer's, the next one down's).
-    dz: [Vec<Bf16>; 2],
-    dzt: [Vec<Bf16>; 2],
+    dz: [AlignedVec<Bf16>; 2],
+    dzt: [AlignedVec<Bf16>; 2],
     /// Input rows interleaved in pairs (the B operand of dW).
-    xv: Vec<Bf16>,
-    dw: Vec<f32>,
+    xv: AlignedVec<Bf16>,
+    dw: AlignedVec<f32>,
     bias_grad: Vec<f32>,
 }
 
@@ -276,9 +309,10 @@ impl Bf16Net {
         threads: usize,
     ) {
         let n = self.layers.len();
-        out.fwd.resize_with(n, Vec::new);
+        out.fwd.resize_with(n, AlignedVec::new);
         out.bias.resize_with(n, Vec::new);
-        out.bwd.resize_with(if backward { n } else { 0 }, Vec::new);
+        out.bwd
+            .resize_with(if backward { n } else { 0 }, AlignedVec::new);
         out.log_std.clear();
         out.log_std.extend_from_slice(&p[self.log_std]);
         let mut bwd_iter = out.bwd.iter_mut();
@@ -290,8 +324,8 @@ impl Bf16Net {
             .collect();
         let pack_one = |(l, fwd, bwd, bias): (
             Layer,
-            &mut Vec<Bf16>,
-            Option<&mut Vec<Bf16>>,
+            &mut AlignedVec<Bf16>,
+            Option<&mut AlignedVec<Bf16>>,
             &mut Vec<f32>,
         )| {
             let w = &p[l.w];
@@ -350,8 +384,8 @@ impl Bf16Net {
             .layers
             .iter()
             .map(|l| Acts {
-                x: vec![0; rows * l.inp_p],
-                d: vec![0.0; rows * l.out_p],
+                x: AlignedVec::from_elem(0, rows * l.inp_p),
+                d: AlignedVec::from_elem(0.0, rows * l.out_p),
             })
             .collect();
         let (max_out, max_in) = self
@@ -359,16 +393,19 @@ impl Bf16Net {
             .iter()
             .fold((0, 0), |(o, i), l| (o.max(l.out_p), i.max(l.inp_p)));
         let wide = max_out.max(max_in);
-        ws.stripe = vec![0.0; STRIPE * wide];
-        ws.g = vec![0.0; rows * max_out];
-        ws.gx = vec![0.0; rows * max_in];
-        ws.dz = [vec![0; rows * max_out], vec![0; rows * max_out]];
-        ws.dzt = [
-            vec![0; max_out * dzt_ld(rows)],
-            vec![0; max_out * dzt_ld(rows)],
+        ws.stripe = AlignedVec::from_elem(0.0, STRIPE * wide);
+        ws.g = AlignedVec::from_elem(0.0, rows * max_out);
+        ws.gx = AlignedVec::from_elem(0.0, rows * max_in);
+        ws.dz = [
+            AlignedVec::from_elem(0, rows * max_out),
+            AlignedVec::from_elem(0, rows * max_out),
         ];
-        ws.xv = vec![0; rows * max_in];
-        ws.dw = vec![0.0; max_out * max_in];
+        ws.dzt = [
+            AlignedVec::from_elem(0, max_out * dzt_ld(rows)),
+            AlignedVec::from_elem(0, max_out * dzt_ld(rows)),
+        ];
+        ws.xv = AlignedVec::from_elem(0, rows * max_in);
+        ws.dw = AlignedVec::from_elem(0.0, max_out * max_in);
         ws.bias_grad = vec![0.0; max_out];
     }
 
@@ -391,10 +428,11 @@ impl Bf16Net {
             let src = x.row(r, d);
             for &(li, col, off, len) in &targets {
                 let ld = self.layers[li].inp_p;
-                convert_slice(
-                    &src[off..off + len],
-                    &mut ws.acts[li].x[r * ld + col..r * ld + col + len],
-                );
+                let dst = &mut ws.acts[li].x[r * ld + col..r * ld + col + len];
+                match src {
+                    Row::F32(s) => convert_slice(&s[off..off + len], dst),
+                    Row::Bf16(s) => dst.copy_from_slice(&s[off..off + len]),
+                }
             }
         }
         for &(li, col, _, _) in &targets {
