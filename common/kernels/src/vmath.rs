@@ -1,7 +1,7 @@
 //! Row operations around the matrix products: bias + SiLU forward, SiLU's derivative, bias
-//! gradients and conversion to bf16. Each has an AVX-512 version (σ from a degree-4
-//! polynomial 2ˣ and a 14-bit reciprocal, about 10⁻⁴ relative: the activations are rounded
-//! to bf16, 2⁻⁹ relative, before anything uses them) and a scalar one; `Kernel::simd` picks.
+//! gradients and conversion to bf16. Each has an AVX-512 version (σ from a degree-5
+//! polynomial 2ˣ and a refined reciprocal, about 2·10⁻⁷ relative) and a scalar one;
+//! `Kernel::simd` picks.
 
 use crate::{f32_to_bf16, Bf16, Kernel};
 
@@ -113,26 +113,30 @@ pub(crate) mod avx512 {
 
     use crate::{f32_to_bf16, Bf16};
 
-    /// σ(z) to about 10⁻⁴ relative, for activations that are rounded to bf16 (2⁻⁹ relative)
-    /// before they are used: σ(z) = 1/(1 + 2ᵗ) with t = −z·log₂e, 2ᵗ = 2^⌊t⌋·q(t − ⌊t⌋)
-    /// (`vreduceps` gives the fraction, `vscalefps` applies the floor), q a degree-4
-    /// minimax fit of 2^f on [0, 1) (2.6·10⁻⁶ relative), and a bare 14-bit reciprocal
-    /// (6·10⁻⁵). No clamp is needed: for z below about −88, 2ᵗ overflows to ∞ and σ is 0;
-    /// for z above about 104 it underflows and σ is 1; a NaN stays NaN (and is caught as a
-    /// non-finite gradient).
+    /// σ(z) to about 2·10⁻⁷ relative (as accurate as f32's own `exp`-based σ to within a few
+    /// units of its last place): σ(z) = 1/(1 + 2ᵗ) with t = −z·log₂e, 2ᵗ = 2^⌊t⌋·q(t − ⌊t⌋)
+    /// (`vreduceps` gives the fraction, `vscalefps` applies the floor), q a degree-5 minimax
+    /// fit of 2^f on [0, 1) (7.5·10⁻⁸ relative), and a 14-bit reciprocal refined by one
+    /// Newton step. t is capped at 125, so 1 + 2ᵗ stays finite and σ(z) for z below about −87
+    /// is 2⁻¹²⁵ (a normal number, no denormal slow path) rather than 0; for z above about 104,
+    /// 2ᵗ underflows and σ is 1. A NaN stays NaN (and is caught as a non-finite gradient).
     #[inline]
     #[target_feature(enable = "avx512f,avx512dq")]
     pub(super) fn sigmoid(z: __m512) -> __m512 {
         let t = _mm512_mul_ps(z, _mm512_set1_ps(-std::f32::consts::LOG2_E));
+        // vminps returns its second operand when either is NaN: t second keeps a NaN.
+        let t = _mm512_min_ps(_mm512_set1_ps(125.0), t);
         // imm 0x09: keep no fraction bits of the rounded value, round down, no exceptions.
         let f = _mm512_reduce_ps::<0x09>(t);
-        let mut q = _mm512_set1_ps(1.353_416_8e-2);
-        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(5.201_146_6e-2));
-        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(2.414_427_5e-1));
-        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(6.930_038_4e-1));
-        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(1.000_002_6));
-        let e = _mm512_scalef_ps(q, t);
-        _mm512_rcp14_ps(_mm512_add_ps(_mm512_set1_ps(1.0), e))
+        let mut q = _mm512_set1_ps(1.877_576_7e-3);
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(8.989_340_7e-3));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(5.582_631_7e-2));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(2.401_536_2e-1));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(6.931_530_7e-1));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(9.999_999_3e-1));
+        let den = _mm512_add_ps(_mm512_set1_ps(1.0), _mm512_scalef_ps(q, t));
+        let r = _mm512_rcp14_ps(den);
+        _mm512_mul_ps(r, _mm512_fnmadd_ps(den, r, _mm512_set1_ps(2.0)))
     }
 
     /// Round-to-nearest-even f32 → bf16 of 16 lanes: `vcvtneps2bf16` (every kernel that
@@ -401,8 +405,8 @@ mod tests {
         };
         let (d1, p1) = fw(Kernel::Avx512Bf16);
         let (d2, p2) = fw(Kernel::Portable);
-        // σ is good to about 10⁻⁴ relative in the SIMD path; SiLU' = s·(1 + z·(1 − s)) carries
-        // that error times 1 + |z| (z up to about 8 here). Exactly 0 and 1 at the padding.
+        // σ is good to about 2·10⁻⁷ relative in the SIMD path; SiLU' = s·(1 + z·(1 − s))
+        // carries that error times 1 + |z| (z up to about 8 here).
         for (i, (a, b)) in d1.iter().zip(&d2).enumerate() {
             let (r, j) = (i / ld, i % ld);
             let z = if j < bias.len() {
@@ -411,7 +415,7 @@ mod tests {
                 0.0
             };
             assert!(
-                (a - b).abs() <= 2e-4 * (1.0 + z.abs()),
+                (a - b).abs() <= 1e-6 * (1.0 + z.abs()),
                 "dsilu at z = {z}: {a} vs {b}"
             );
         }
