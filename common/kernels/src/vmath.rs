@@ -129,10 +129,10 @@ pub(crate) mod avx512 {
         // imm 0x09: keep no fraction bits of the rounded value, round down, no exceptions.
         let f = _mm512_reduce_ps::<0x09>(t);
         let mut q = _mm512_set1_ps(1.877_576_7e-3);
-        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(8.989_340_7e-3));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(8.989_341e-3));
         q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(5.582_631_7e-2));
         q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(2.401_536_2e-1));
-        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(6.931_530_7e-1));
+        q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(6.931_531e-1));
         q = _mm512_fmadd_ps(q, f, _mm512_set1_ps(9.999_999_3e-1));
         let den = _mm512_add_ps(_mm512_set1_ps(1.0), _mm512_scalef_ps(q, t));
         let r = _mm512_rcp14_ps(den);
