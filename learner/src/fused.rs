@@ -483,6 +483,7 @@ impl FusedNet {
         clip: f64,
         cfg: &PpoConfig,
     ) -> (Vec<Vec<f32>>, FusedStats) {
+        let samples = (actions, old_log_probs, advantages, returns, old_values);
         let b = old_log_probs.len();
         // Below a few hundred rows a thread costs more than it saves.
         let parts = cfg.threads.clamp(1, (b / 128).max(1));
@@ -507,11 +508,7 @@ impl FusedNet {
                 self.partial(
                     p,
                     &rows_of(r.clone()),
-                    &actions[r.start * a..r.end * a],
-                    &old_log_probs[r.clone()],
-                    &advantages[r.clone()],
-                    &returns[r.clone()],
-                    &old_values[r.clone()],
+                    sample_rows(samples, r, a),
                     clip,
                     cfg,
                     b,
@@ -533,11 +530,7 @@ impl FusedNet {
                         w,
                         p,
                         x.sub(r.clone(), d),
-                        &actions[r.start * a..r.end * a],
-                        &old_log_probs[r.clone()],
-                        &advantages[r.clone()],
-                        &returns[r.clone()],
-                        &old_values[r.clone()],
+                        sample_rows(samples, r, a),
                         clip,
                         cfg,
                         b,
@@ -562,16 +555,12 @@ impl FusedNet {
         &self,
         p: &[Vec<f32>],
         x: &[f32],
-        actions: &[f32],
-        old_log_probs: &[f32],
-        advantages: &[f32],
-        returns: &[f32],
-        old_values: &[f32],
+        samples: SampleRows<'_>,
         clip: f64,
         cfg: &PpoConfig,
         norm: usize,
     ) -> (Vec<Vec<f32>>, FusedStats) {
-        let b = old_log_probs.len();
+        let b = samples.1.len();
         let mut grads: Vec<Vec<f32>> = self.sizes.iter().map(|&n| vec![0.0; n]).collect();
         let (mean, ca) = self.head_forward(p, &self.actor, x, b);
         let (value, cc) = self.head_forward(p, &self.critic, x, b);
@@ -580,7 +569,7 @@ impl FusedNet {
             &value,
             &p[self.log_std],
             &mut grads[self.log_std],
-            (actions, old_log_probs, advantages, returns, old_values),
+            samples,
             clip,
             cfg,
             norm,
@@ -599,11 +588,7 @@ impl FusedNet {
         ws: &mut Workspace,
         p: &[Vec<f32>],
         x: Rows<'_>,
-        actions: &[f32],
-        old_log_probs: &[f32],
-        advantages: &[f32],
-        returns: &[f32],
-        old_values: &[f32],
+        samples: SampleRows<'_>,
         clip: f64,
         cfg: &PpoConfig,
         norm: usize,
@@ -611,7 +596,7 @@ impl FusedNet {
         // Empty buffers: the backward pass writes each gradient once (no zeroing pass).
         let mut grads: Vec<Vec<f32>> = vec![Vec::new(); self.sizes.len()];
         grads[self.log_std] = vec![0.0; self.sizes[self.log_std]];
-        let b = old_log_probs.len();
+        let b = samples.1.len();
         let (d, a) = (self.d, self.a);
         let chunk = bf16_chunk_rows();
         let mut st = FusedStats::default();
@@ -624,13 +609,7 @@ impl FusedNet {
                 &value,
                 &p[self.log_std],
                 &mut dls,
-                (
-                    &actions[r.start * a..r.end * a],
-                    &old_log_probs[r.clone()],
-                    &advantages[r.clone()],
-                    &returns[r.clone()],
-                    &old_values[r.clone()],
-                ),
+                sample_rows(samples, r, a),
                 clip,
                 cfg,
                 norm,
@@ -691,6 +670,17 @@ fn split_rows<S: Send>(
 /// A minibatch's per-sample inputs: actions, behaviour log-probs, advantages, returns and
 /// behaviour values.
 type SampleRows<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [f32], &'a [f32]);
+
+/// Rows `r` of a minibatch's per-sample inputs (`a` actions per sample).
+fn sample_rows(s: SampleRows<'_>, r: std::ops::Range<usize>, a: usize) -> SampleRows<'_> {
+    (
+        &s.0[r.start * a..r.end * a],
+        &s.1[r.clone()],
+        &s.2[r.clone()],
+        &s.3[r.clone()],
+        &s.4[r],
+    )
+}
 
 /// The PPO loss of rows of a minibatch of `norm` rows from the network's outputs `mean`
 /// `[b, a]` and `value` `[b]`: its derivatives at the outputs (dmean, dvalue), the

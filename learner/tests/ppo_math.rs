@@ -503,20 +503,13 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
                 big.extend_from_slice(&x[r * layout.dim..(r + 1) * layout.dim]);
                 big.extend(std::iter::repeat_n(-0.25f32, layout.dim));
             }
-            let (gg, gs) = fused.loss_and_grads_of(
-                &params,
-                Rows::Gather {
-                    batch: &big,
-                    index: &index,
-                },
-                &a,
-                &old,
-                &adv,
-                &ret,
-                &oldv,
-                clip,
-                &ppo,
-            );
+            let of_rows = |rows: Rows<'_>| {
+                fused.loss_and_grads_of(&params, rows, &a, &old, &adv, &ret, &oldv, clip, &ppo)
+            };
+            let (gg, gs) = of_rows(Rows::Gather {
+                batch: &big,
+                index: &index,
+            });
             assert_eq!(gg, fg, "{name} case {k}: gathered rows");
             assert_eq!(gs, fs, "{name} case {k}: gathered rows' statistics");
             // And from a batch rounded to bf16 beforehand (what the learner does once per
@@ -525,20 +518,10 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
                 .iter()
                 .map(|&v| roverfly_kernels::f32_to_bf16(v))
                 .collect();
-            let (gb, bs) = fused.loss_and_grads_of(
-                &params,
-                Rows::GatherBf16 {
-                    batch: &big_b,
-                    index: &index,
-                },
-                &a,
-                &old,
-                &adv,
-                &ret,
-                &oldv,
-                clip,
-                &ppo,
-            );
+            let (gb, bs) = of_rows(Rows::GatherBf16 {
+                batch: &big_b,
+                index: &index,
+            });
             assert_eq!(gb, fg, "{name} case {k}: rows gathered from bf16");
             assert_eq!(
                 bs, fs,
