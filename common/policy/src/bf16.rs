@@ -191,7 +191,7 @@ struct Acts {
     d: AlignedVec<f32>,
 }
 
-/// Per-thread buffers, reused across calls of the same row count.
+/// Per-thread buffers, reused across calls of at most the row count they were sized for.
 #[derive(Debug, Default)]
 pub struct Workspace {
     rows: usize,
