@@ -593,7 +593,8 @@ impl FusedNet {
         cfg: &PpoConfig,
         norm: usize,
     ) -> (Vec<Vec<f32>>, FusedStats) {
-        // Empty buffers: the backward pass writes each gradient once (no zeroing pass).
+        // Empty buffers: the first chunk's backward pass writes each gradient, later chunks add
+        // to it (no zeroing pass).
         let mut grads: Vec<Vec<f32>> = vec![Vec::new(); self.sizes.len()];
         grads[self.log_std] = vec![0.0; self.sizes[self.log_std]];
         let b = samples.1.len();

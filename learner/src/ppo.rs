@@ -352,8 +352,9 @@ pub struct Ppo {
     pub version: u64,
     rng: ChaCha8Rng,
     config_hash: String,
-    /// The last update's batch buffers (raw and normalised observations), kept so that an
-    /// update does not fault in megabytes of fresh pages.
+    /// The last update's batch buffers (raw, normalised, and for the bf16 path normalised and
+    /// rounded to bf16 observations), kept so that an update does not fault in megabytes of
+    /// fresh pages.
     scratch: (Vec<f32>, Vec<f32>, Vec<roverfly_kernels::Bf16>),
 }
 

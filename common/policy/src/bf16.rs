@@ -64,16 +64,11 @@ impl<'a> InputRows<'a> {
     }
 
     /// The number of rows.
-    pub fn len(&self, d: usize) -> usize {
+    fn len(&self, d: usize) -> usize {
         match self {
             InputRows::Contiguous(x) => x.len() / d.max(1),
             InputRows::Gather { index, .. } | InputRows::GatherBf16 { index, .. } => index.len(),
         }
-    }
-
-    /// Whether there are no rows.
-    pub fn is_empty(&self, d: usize) -> bool {
-        self.len(d) == 0
     }
 
     /// Row `r` as f32 (bf16 rows widened exactly), appended to `out`.
@@ -663,8 +658,8 @@ impl Bf16Net {
             );
             let gw = &mut grads[l.w];
             if gw.is_empty() {
-                // The first (and, in this network, only) gradient of this weight: written, so
-                // the caller need not zero the buffers.
+                // This weight's first gradient (the first chunk of rows): written, so the
+                // caller need not zero the buffers; later chunks add to it below.
                 gw.reserve_exact(l.out * l.inp);
                 for o in 0..l.out {
                     gw.extend_from_slice(&ws.dw[o * l.inp_p..o * l.inp_p + l.inp]);
