@@ -593,8 +593,6 @@ impl FusedNet {
         cfg: &PpoConfig,
         norm: usize,
     ) -> (Vec<Vec<f32>>, FusedStats) {
-        // Empty buffers: the first chunk's backward pass writes each gradient, later chunks add
-        // to it (no zeroing pass).
         let mut grads: Vec<Vec<f32>> = vec![Vec::new(); self.sizes.len()];
         grads[self.log_std] = vec![0.0; self.sizes[self.log_std]];
         let b = samples.1.len();
@@ -619,8 +617,9 @@ impl FusedNet {
                 *g += v;
             }
             st.add(&sc);
-            net.backward(packed, ws, &dmean, &dvalue, &mut grads);
+            net.backward(packed, ws, &dmean, &dvalue);
         }
+        net.take_grads(ws, &mut grads);
         for (g, &n) in grads.iter_mut().zip(&self.sizes) {
             // A parameter the loss does not reach (none in this network) has zero gradient.
             if g.is_empty() {

@@ -66,6 +66,19 @@ impl Adam {
         lr: f64,
         threads: usize,
     ) {
+        self.update_scaled(params, grads, 1.0, lr, threads);
+    }
+
+    /// [`Self::update_threads`] for the gradients `scale · grads` (each product rounded to f32
+    /// as a separate scaling pass would round it): gradient clipping without that pass.
+    pub fn update_scaled(
+        &mut self,
+        params: &mut [Vec<f32>],
+        grads: &[Vec<f32>],
+        scale: f32,
+        lr: f64,
+        threads: usize,
+    ) {
         self.step += 1;
         let c = self.config;
         let t = self.step as i32;
@@ -78,6 +91,7 @@ impl Adam {
             sq: bc2.sqrt() as f32,
             eps: c.eps as f32,
             decay: (lr * c.weight_decay) as f32,
+            scale,
         };
         let mut work: Vec<_> = params
             .iter_mut()
@@ -123,6 +137,8 @@ struct StepConsts {
     sq: f32,
     eps: f32,
     decay: f32,
+    /// The gradients' factor (the clipping scale; 1 leaves them as they are).
+    scale: f32,
 }
 
 impl StepConsts {
@@ -134,10 +150,12 @@ impl StepConsts {
             sq,
             eps,
             decay,
+            scale,
         } = self;
         // Zipped iterators (no bounds checks) let the compiler vectorise this; the arithmetic
         // and its order are the same for every element.
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let g = g * scale;
             *m = b1 * *m + (1.0 - b1) * g;
             *v = b2 * *v + (1.0 - b2) * g * g;
             *p -= step * *m / (v.sqrt() / sq + eps) + decay * *p;
@@ -147,11 +165,24 @@ impl StepConsts {
 
 /// Scales `grads` so their global L2 norm is at most `max_norm`; returns the norm before.
 pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
+    let norm = grad_norm(grads);
+    let k = clip_scale(norm, max_norm);
+    if k != 1.0 {
+        grads
+            .iter_mut()
+            .flat_map(|g| g.iter_mut())
+            .for_each(|x| *x *= k);
+    }
+    norm
+}
+
+/// The global L2 norm of `grads`, in f64.
+pub fn grad_norm(grads: &[Vec<f32>]) -> f64 {
     // Eight running sums (element i of each tensor into sum i mod 8), added in a fixed order
     // at the end: the same result every time, and a loop the compiler vectorises (one f64 sum
     // cannot be reordered).
     let mut acc = [0.0f64; 8];
-    for g in grads.iter() {
+    for g in grads {
         let mut it = g.chunks_exact(8);
         for c in &mut it {
             for (a, &x) in acc.iter_mut().zip(c) {
@@ -162,15 +193,17 @@ pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
             *a += f64::from(x) * f64::from(x);
         }
     }
-    let norm = acc.iter().sum::<f64>().sqrt();
+    acc.iter().sum::<f64>().sqrt()
+}
+
+/// The factor that brings gradients of global norm `norm` to at most `max_norm` (1 when they
+/// are within it or `max_norm` is not positive).
+pub fn clip_scale(norm: f64, max_norm: f64) -> f32 {
     if max_norm > 0.0 && norm > max_norm {
-        let k = (max_norm / (norm + 1e-6)) as f32;
-        grads
-            .iter_mut()
-            .flat_map(|g| g.iter_mut())
-            .for_each(|x| *x *= k);
+        (max_norm / (norm + 1e-6)) as f32
+    } else {
+        1.0
     }
-    norm
 }
 
 #[cfg(test)]
@@ -202,6 +235,36 @@ mod tests {
             opt.update(&mut p, &g, 0.01);
         }
         assert!(p[0].iter().all(|x| x.abs() < 1e-2), "{:?}", p[0]);
+    }
+
+    #[test]
+    fn a_scaled_update_equals_clipping_then_updating_bit_for_bit() {
+        let sizes = [37usize, 1000];
+        let grads: Vec<Vec<f32>> = sizes
+            .iter()
+            .map(|&n| {
+                (0..n)
+                    .map(|i| ((i * 7919) % 613) as f32 / 97.0 - 3.0)
+                    .collect()
+            })
+            .collect();
+        let params: Vec<Vec<f32>> = sizes.iter().map(|&n| vec![0.25; n]).collect();
+        let norm = grad_norm(&grads);
+        let k = clip_scale(norm, 0.5);
+        assert!(k < 1.0, "the test's gradients must be clipped ({norm})");
+        let (mut a, mut b) = (
+            Adam::new(AdamConfig::default(), &sizes),
+            Adam::new(AdamConfig::default(), &sizes),
+        );
+        let (mut pa, mut pb) = (params.clone(), params);
+        for _ in 0..3 {
+            let mut g = grads.clone();
+            assert_eq!(clip_grad_norm(&mut g, 0.5), norm);
+            a.update(&mut pa, &g, 1e-3);
+            b.update_scaled(&mut pb, &grads, k, 1e-3, 2);
+        }
+        assert_eq!(pa, pb);
+        assert_eq!((a.m, a.v), (b.m, b.v));
     }
 
     #[test]

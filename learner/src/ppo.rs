@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::fused::FusedNet;
 use crate::gae::gae;
-use crate::optim::{clip_grad_norm, Adam, AdamConfig};
+use crate::optim::{clip_grad_norm, clip_scale, grad_norm, Adam, AdamConfig};
 
 /// How a coefficient changes over training.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -568,7 +568,7 @@ impl Ppo {
                 }
                 let (policy_loss, value_loss, entropy, approx_kl, clipfrac) = match cfg.backend {
                     Backend::Fused => {
-                        let (mut g, fs) = self.fused.loss_and_grads_of(
+                        let (g, fs) = self.fused.loss_and_grads_of(
                             &self.params,
                             if bf16 {
                                 crate::fused::Rows::GatherBf16 {
@@ -592,11 +592,17 @@ impl Ppo {
                         if steps == 0 {
                             st.first_ratio_dev = (fs.ratio_dev_mean, fs.ratio_dev_max);
                         }
-                        let norm = clip_grad_norm(&mut g, cfg.max_grad_norm);
+                        // Clipping is a factor on the gradients inside the Adam step.
+                        let norm = grad_norm(&g);
                         if norm.is_finite() {
                             st.grad_norm += norm;
-                            self.opt
-                                .update_threads(&mut self.params, &g, lr, cfg.threads);
+                            self.opt.update_scaled(
+                                &mut self.params,
+                                &g,
+                                clip_scale(norm, cfg.max_grad_norm),
+                                lr,
+                                cfg.threads,
+                            );
                         } else {
                             // A non-finite gradient (overflow, or a non-finite input) would
                             // poison every weight through Adam's moments: skip the step.

@@ -58,25 +58,33 @@ unsafe fn convert_slice_avx512(src: &[f32], dst: &mut [Bf16]) {
     use std::arch::x86_64::*;
     let n = src.len().min(dst.len());
     let mut i = 0;
-    let one = _mm512_set1_epi32(1);
-    let bias = _mm512_set1_epi32(0x7fff);
     while i + 16 <= n {
         // SAFETY: i + 16 <= n, inside both slices.
-        let v = unsafe { _mm512_loadu_si512(src.as_ptr().add(i).cast()) };
-        let lsb = _mm512_and_si512(_mm512_srli_epi32(v, 16), one);
-        let r = _mm512_srli_epi32(_mm512_add_epi32(v, _mm512_add_epi32(bias, lsb)), 16);
-        // NaNs keep a quiet NaN pattern.
-        let nan = _mm512_cmp_ps_mask(_mm512_castsi512_ps(v), _mm512_castsi512_ps(v), _CMP_UNORD_Q);
-        let q = _mm512_or_si512(_mm512_srli_epi32(v, 16), _mm512_set1_epi32(0x40));
-        let r = _mm512_mask_mov_epi32(r, nan, q);
-        let h = _mm512_cvtepi32_epi16(r);
-        // SAFETY: 16 u16 at i, inside `dst`.
-        unsafe { _mm256_storeu_si256(dst.as_mut_ptr().add(i).cast(), h) };
+        unsafe {
+            let h = cvt16(_mm512_loadu_si512(src.as_ptr().add(i).cast()));
+            _mm256_storeu_si256(dst.as_mut_ptr().add(i).cast(), h);
+        }
         i += 16;
     }
     for j in i..n {
         dst[j] = f32_to_bf16(src[j]);
     }
+}
+
+/// [`f32_to_bf16`] on 16 lanes (the f32 bit patterns in `v`), bit for bit.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn cvt16(v: std::arch::x86_64::__m512i) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let one = _mm512_set1_epi32(1);
+    let bias = _mm512_set1_epi32(0x7fff);
+    let lsb = _mm512_and_si512(_mm512_srli_epi32(v, 16), one);
+    let r = _mm512_srli_epi32(_mm512_add_epi32(v, _mm512_add_epi32(bias, lsb)), 16);
+    // NaNs keep a quiet NaN pattern.
+    let nan = _mm512_cmp_ps_mask(_mm512_castsi512_ps(v), _mm512_castsi512_ps(v), _CMP_UNORD_Q);
+    let q = _mm512_or_si512(_mm512_srli_epi32(v, 16), _mm512_set1_epi32(0x40));
+    _mm512_cvtepi32_epi16(_mm512_mask_mov_epi32(r, nan, q))
 }
 
 /// Packs the f32 matrix `src` `[k, n]` (leading dimension `lds`) as the B operand
@@ -100,12 +108,68 @@ pub fn pack_pairs_into(
     np: usize,
     dst: &mut [Bf16],
 ) {
+    assert!(
+        n <= np
+            && n <= lds
+            && dst.len() >= k.div_ceil(2) * np * 2
+            && (k == 0 || src.len() >= (k - 1) * lds + n),
+        "pack_pairs_into: views out of bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if crate::Kernel::Avx512Bf16.available() {
+        // SAFETY: AVX-512F/BW present (checked); bounds asserted above.
+        unsafe { pack_pairs_avx512(src, lds, (k, n), np, dst) };
+        return;
+    }
     for r in 0..k {
         let (p, t) = (r / 2, r % 2);
         let row = &src[r * lds..r * lds + n];
         let d = &mut dst[p * np * 2..(p + 1) * np * 2];
         for (j, &v) in row.iter().enumerate() {
             d[j * 2 + t] = f32_to_bf16(v);
+        }
+    }
+}
+
+/// [`pack_pairs_into`]: two rows converted and interleaved 16 columns at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn pack_pairs_avx512(
+    src: &[f32],
+    lds: usize,
+    (k, n): (usize, usize),
+    np: usize,
+    dst: &mut [Bf16],
+) {
+    use std::arch::x86_64::*;
+    // Lane i of the result takes u16 i/2 of the first row (i even) or of the second (i odd).
+    let idx: [u16; 32] = std::array::from_fn(|i| (i / 2 + (i % 2) * 16) as u16);
+    // SAFETY: a 64-byte array.
+    let idx = unsafe { _mm512_loadu_si512(idx.as_ptr().cast()) };
+    for p in 0..k.div_ceil(2) {
+        let r0 = &src[2 * p * lds..2 * p * lds + n];
+        let r1 = (2 * p + 1 < k).then(|| &src[(2 * p + 1) * lds..(2 * p + 1) * lds + n]);
+        let d = &mut dst[p * np * 2..p * np * 2 + 2 * n];
+        let mut j = 0;
+        while j + 16 <= n {
+            // SAFETY: j + 16 <= n: inside r0, r1 (n long) and d (2n long).
+            unsafe {
+                let a = cvt16(_mm512_loadu_si512(r0.as_ptr().add(j).cast()));
+                let b = match r1 {
+                    Some(r1) => cvt16(_mm512_loadu_si512(r1.as_ptr().add(j).cast())),
+                    None => _mm256_setzero_si256(),
+                };
+                let ab = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(a), b);
+                _mm512_storeu_si512(
+                    d.as_mut_ptr().add(2 * j).cast(),
+                    _mm512_permutexvar_epi16(idx, ab),
+                );
+            }
+            j += 16;
+        }
+        for jj in j..n {
+            d[2 * jj] = f32_to_bf16(r0[jj]);
+            d[2 * jj + 1] = r1.map_or(0, |r1| f32_to_bf16(r1[jj]));
         }
     }
 }
@@ -139,50 +203,69 @@ pub fn pack_pairs_transposed_into(
             && n <= np
             && k <= kp
     );
-    // The rows of `src` as bf16 in a zero-padded [np, kp] matrix, whose pairs (u32) are then
-    // transposed: B[r/2][j] = pair(src[j][r], src[j][r + 1]).
-    let mut rows = vec![0u16; np * kp];
-    convert_rows(src, lds, (n, k), &mut rows, kp, 0);
+    // Row j of `src` as bf16 is column j of the u32 (pair) matrix B: B[r/2][j] =
+    // pair(src[j][r], src[j][r + 1]). Rows go through a zero-padded block of 16 whose pairs are
+    // transposed 16 × 16 at a time.
+    let mut block = vec![0u16; 16 * kp];
     #[cfg(target_arch = "x86_64")]
     if crate::Kernel::Avx512Bf16.available() {
-        // SAFETY: AVX-512F present (checked); sizes asserted above.
-        unsafe { transpose_pairs_avx512(&rows, (np, kp / 2), dst) };
+        for j0 in (0..np).step_by(16) {
+            for i in 0..16 {
+                let b = &mut block[i * kp..(i + 1) * kp];
+                if j0 + i < n {
+                    convert_slice(&src[(j0 + i) * lds..(j0 + i) * lds + k], &mut b[..k]);
+                    b[k..].fill(0);
+                } else {
+                    b.fill(0);
+                }
+            }
+            // SAFETY: AVX-512F present (checked); the block is 16 × kp, and B's rows
+            // 0..kp/2 × columns j0..j0 + 16 lie inside `dst` (kp × np, np a multiple of 16).
+            unsafe { transpose_block_avx512(&block, kp / 2, dst, np, j0) };
+        }
         return;
     }
-    for j in 0..np {
-        for p in 0..kp / 2 {
-            dst[(p * np + j) * 2] = rows[j * kp + 2 * p];
-            dst[(p * np + j) * 2 + 1] = rows[j * kp + 2 * p + 1];
+    for j0 in (0..np).step_by(16) {
+        for i in 0..16 {
+            let b = &mut block[i * kp..(i + 1) * kp];
+            b.fill(0);
+            if j0 + i < n {
+                convert_slice(&src[(j0 + i) * lds..(j0 + i) * lds + k], &mut b[..k]);
+            }
+        }
+        for i in 0..16 {
+            for p in 0..kp / 2 {
+                dst[(p * np + j0 + i) * 2] = block[i * kp + 2 * p];
+                dst[(p * np + j0 + i) * 2 + 1] = block[i * kp + 2 * p + 1];
+            }
         }
     }
 }
 
-/// Transposes the u32 (bf16-pair) matrix `src` `[r, c]` into `dst` `[c, r]`; `r`, `c`
-/// multiples of 16.
+/// Transposes the u32 (bf16-pair) block `src` `[16, c]` (`c` a multiple of 16) into columns
+/// `j0..j0 + 16` of the u32 matrix `dst` `[c, ld]`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn transpose_pairs_avx512(src: &[Bf16], (r, c): (usize, usize), dst: &mut [Bf16]) {
+unsafe fn transpose_block_avx512(src: &[Bf16], c: usize, dst: &mut [Bf16], ld: usize, j0: usize) {
     use std::arch::x86_64::*;
     assert!(
-        src.len() >= 2 * r * c
-            && dst.len() >= 2 * r * c
-            && r.is_multiple_of(16)
+        src.len() >= 32 * c
             && c.is_multiple_of(16)
+            && j0 + 16 <= ld
+            && (c == 0 || dst.len() >= 2 * ((c - 1) * ld + j0 + 16))
     );
     let (sp, dp) = (src.as_ptr().cast::<f32>(), dst.as_mut_ptr().cast::<f32>());
-    for r0 in (0..r).step_by(16) {
-        for c0 in (0..c).step_by(16) {
-            let mut blk = [_mm512_setzero_ps(); 16];
-            // SAFETY: rows r0..r0+16 × pair columns c0..c0+16 lie inside both matrices
-            // (asserted); unaligned loads and stores.
-            unsafe {
-                for (i, v) in blk.iter_mut().enumerate() {
-                    *v = _mm512_loadu_ps(sp.add((r0 + i) * c + c0));
-                }
-                crate::vmath::avx512::transpose16(&mut blk);
-                for (j, v) in blk.iter().enumerate() {
-                    _mm512_storeu_ps(dp.add((c0 + j) * r + r0), *v);
-                }
+    for c0 in (0..c).step_by(16) {
+        let mut blk = [_mm512_setzero_ps(); 16];
+        // SAFETY: rows 0..16 × pair columns c0..c0 + 16 of `src` and rows c0..c0 + 16 ×
+        // columns j0..j0 + 16 of `dst` lie inside them (asserted); unaligned loads and stores.
+        unsafe {
+            for (i, v) in blk.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(sp.add(i * c + c0));
+            }
+            crate::vmath::avx512::transpose16(&mut blk);
+            for (j, v) in blk.iter().enumerate() {
+                _mm512_storeu_ps(dp.add((c0 + j) * ld + j0), *v);
             }
         }
     }

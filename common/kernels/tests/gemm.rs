@@ -123,25 +123,40 @@ fn the_fast_kernels_agree_with_the_portable_one_to_rounding() {
 #[test]
 fn packings_follow_their_definitions() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let (k, n) = (6, 5);
-    let w = random(k * n, &mut rng);
-    let p = pack_pairs(&w, n, (k, n), (32, 32));
-    for r in 0..32 {
-        for j in 0..32 {
-            let got = p[((r / 2) * 32 + j) * 2 + r % 2];
-            let want = if r < k && j < n {
-                f32_to_bf16(w[r * n + j])
-            } else {
-                0
-            };
-            assert_eq!(got, want, "pack_pairs at ({r},{j})");
+    // Small, odd and wide shapes: the vector paths run 16 columns at a time with a scalar tail
+    // and pad an odd last row pair.
+    for (k, n) in [(6usize, 5usize), (37, 70), (64, 48), (1, 16)] {
+        let (kp, np) = (k.next_multiple_of(32), n.next_multiple_of(32));
+        let w = random(k * n, &mut rng);
+        let p = pack_pairs(&w, n, (k, n), (kp, np));
+        for r in 0..kp {
+            for j in 0..np {
+                let got = p[((r / 2) * np + j) * 2 + r % 2];
+                let want = if r < k && j < n {
+                    f32_to_bf16(w[r * n + j])
+                } else {
+                    0
+                };
+                assert_eq!(got, want, "pack_pairs {k}×{n} at ({r},{j})");
+            }
         }
-    }
-    // Transposed: B = srcᵀ with src [n, k].
-    let t = pack_pairs_transposed(&w, n, (k, n), (32, 32));
-    for r in 0..n {
-        for j in 0..k {
-            assert_eq!(t[((r / 2) * 32 + j) * 2 + r % 2], f32_to_bf16(w[j * n + r]));
+        // Transposed: B = srcᵀ with src [n, k] read from the same buffer: B[r][j] = src[j][r].
+        let (tk, tn) = (n, k);
+        let (tkp, tnp) = (tk.next_multiple_of(32), tn.next_multiple_of(32));
+        let t = pack_pairs_transposed(&w, n, (tn, tk), (tkp, tnp));
+        for r in 0..tkp {
+            for j in 0..tnp {
+                let want = if r < tk && j < tn {
+                    f32_to_bf16(w[j * n + r])
+                } else {
+                    0
+                };
+                assert_eq!(
+                    t[((r / 2) * tnp + j) * 2 + r % 2],
+                    want,
+                    "pack_pairs_transposed {tn}×{tk} at ({r},{j})"
+                );
+            }
         }
     }
     // Interleaving bf16 rows (scalar and AVX-512 paths: n = 64 takes the vector path).

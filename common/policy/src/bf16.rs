@@ -204,8 +204,15 @@ pub struct Workspace {
     dzt: [AlignedVec<Bf16>; 2],
     /// Input rows interleaved in pairs (the B operand of dW).
     xv: AlignedVec<Bf16>,
-    dw: AlignedVec<f32>,
     bias_grad: Vec<f32>,
+    /// Per layer, the padded weight gradient `[out_p, in_p]` summed over the chunks of rows
+    /// since the last [`Bf16Net::take_grads`]: the dW product accumulates into it.
+    dw: Vec<AlignedVec<f32>>,
+    /// Per layer, the bias gradient `[out]` summed likewise.
+    db: Vec<Vec<f32>>,
+    /// Chunks back-propagated since the last [`Bf16Net::take_grads`] (0: the next one writes
+    /// the sums instead of adding to them, so nothing needs zeroing).
+    chunks: usize,
 }
 
 impl Bf16Net {
@@ -400,8 +407,17 @@ impl Bf16Net {
             AlignedVec::from_elem(0, max_out * dzt_ld(rows)),
         ];
         ws.xv = AlignedVec::from_elem(0, rows * max_in);
-        ws.dw = AlignedVec::from_elem(0.0, max_out * max_in);
         ws.bias_grad = vec![0.0; max_out];
+        if ws.dw.len() != self.layers.len() {
+            // Sized by the layers, not the rows: the sums survive a re-sizing between chunks.
+            ws.dw = self
+                .layers
+                .iter()
+                .map(|l| AlignedVec::from_elem(0.0, l.out_p * l.inp_p))
+                .collect();
+            ws.db = self.layers.iter().map(|l| vec![0.0; l.out]).collect();
+            ws.chunks = 0;
+        }
     }
 
     /// Writes the normalised observations `x` (`b` rows) into the first layers' inputs of
@@ -593,28 +609,28 @@ impl Bf16Net {
         self.outputs(ws, b)
     }
 
-    /// Adds the padded bias gradient in `ws.bias_grad` into `grads[layer.b]` and clears it.
-    fn flush_bias_grad(ws: &mut Workspace, grads: &mut [Vec<f32>], l: Layer) {
-        let g = &mut grads[l.b];
-        if g.is_empty() {
-            g.extend_from_slice(&ws.bias_grad[..l.out]);
+    /// Adds the padded bias gradient in `ws.bias_grad` into layer `li`'s sum and clears it.
+    fn flush_bias_grad(ws: &mut Workspace, li: usize, l: Layer) {
+        let first = ws.chunks == 0;
+        let (db, bias_grad) = (&mut ws.db[li], &mut ws.bias_grad);
+        if first {
+            db.copy_from_slice(&bias_grad[..l.out]);
         } else {
-            for (g, b) in g.iter_mut().zip(&ws.bias_grad[..l.out]) {
+            for (g, b) in db.iter_mut().zip(&bias_grad[..l.out]) {
                 *g += b;
             }
         }
-        ws.bias_grad[..l.out_p].fill(0.0);
+        bias_grad[..l.out_p].fill(0.0);
     }
 
     /// Back-propagates the gradient at the output of `layers.last()` (in `ws.g`,
     /// `[rows, out_p]`, padding zero) through `layers`, accumulating weight and bias gradients
-    /// into `grads`; with `need_input` leaves the gradient of the first layer's input in
-    /// `ws.gx` (`[rows, in_p]`).
+    /// into the workspace's sums; with `need_input` leaves the gradient of the first layer's
+    /// input in `ws.gx` (`[rows, in_p]`).
     fn chain_backward(
         &self,
         pk: &PackedNet,
         ws: &mut Workspace,
-        grads: &mut [Vec<f32>],
         layers: &[usize],
         need_input: bool,
     ) {
@@ -639,11 +655,11 @@ impl Bf16Net {
                 (r0, dzt_ld(rows)),
             );
         }
-        Self::flush_bias_grad(ws, grads, t);
+        Self::flush_bias_grad(ws, top, t);
         for pos in (0..layers.len()).rev() {
             let li = layers[pos];
             let l = self.layers[li];
-            // dW = dzᵀ · x.
+            // dW = dzᵀ · x, written by the first chunk and added to by later ones.
             interleave_rows(&ws.acts[li].x, l.inp_p, 0, (rows, l.inp_p), &mut ws.xv);
             gemm_bf16(
                 kernel,
@@ -651,27 +667,11 @@ impl Bf16Net {
                 &ws.dzt[cur],
                 dzt_ld(rows),
                 &ws.xv,
-                &mut ws.dw,
+                &mut ws.dw[li],
                 l.inp_p,
-                false,
+                ws.chunks > 0,
                 &mut |_, _| {},
             );
-            let gw = &mut grads[l.w];
-            if gw.is_empty() {
-                // This weight's first gradient (the first chunk of rows): written, so the
-                // caller need not zero the buffers; later chunks add to it below.
-                gw.reserve_exact(l.out * l.inp);
-                for o in 0..l.out {
-                    gw.extend_from_slice(&ws.dw[o * l.inp_p..o * l.inp_p + l.inp]);
-                }
-            } else {
-                for o in 0..l.out {
-                    let src = &ws.dw[o * l.inp_p..o * l.inp_p + l.inp];
-                    for (d, s) in gw[o * l.inp..(o + 1) * l.inp].iter_mut().zip(src) {
-                        *d += s;
-                    }
-                }
-            }
             if pos > 0 {
                 // dx = dz · W, stripe by stripe, straight into the layer below's dz.
                 let pi = layers[pos - 1];
@@ -711,7 +711,7 @@ impl Bf16Net {
                         (r0, dzt_ld(rows)),
                     );
                 }
-                Self::flush_bias_grad(ws, grads, p);
+                Self::flush_bias_grad(ws, pi, p);
                 cur = nxt;
             } else if need_input {
                 gemm_bf16(
@@ -729,9 +729,9 @@ impl Bf16Net {
         }
     }
 
-    fn head_backward(&self, pk: &PackedNet, h: &Head, ws: &mut Workspace, grads: &mut [Vec<f32>]) {
+    fn head_backward(&self, pk: &PackedNet, h: &Head, ws: &mut Workspace) {
         let need = h.blocks.iter().any(|b| matches!(b, Block::Encoded { .. }));
-        self.chain_backward(pk, ws, grads, &h.trunk, need);
+        self.chain_backward(pk, ws, &h.trunk, need);
         if !need {
             return;
         }
@@ -748,24 +748,17 @@ impl Bf16Net {
                     dst[..last.out].copy_from_slice(src);
                     dst[last.out..].fill(0.0);
                 }
-                self.chain_backward(pk, ws, grads, layers, false);
+                self.chain_backward(pk, ws, layers, false);
             }
         }
         ws.gx = gx;
     }
 
     /// Gradients of a loss whose derivatives at the outputs of the last
-    /// [`Self::forward_train`] are `dmean` `[b, a]` and `dvalue` `[b]`; accumulated into
-    /// `grads` (parameter order, `actor.log_std` untouched). An empty buffer in `grads` is
-    /// filled (no need to pass zeros).
-    pub fn backward(
-        &self,
-        pk: &PackedNet,
-        ws: &mut Workspace,
-        dmean: &[f32],
-        dvalue: &[f32],
-        grads: &mut [Vec<f32>],
-    ) {
+    /// [`Self::forward_train`] are `dmean` `[b, a]` and `dvalue` `[b]`, added to the sums in
+    /// `ws` (the first call after [`Self::take_grads`] starts them). Call once per chunk of
+    /// rows, then [`Self::take_grads`].
+    pub fn backward(&self, pk: &PackedNet, ws: &mut Workspace, dmean: &[f32], dvalue: &[f32]) {
         let b = dvalue.len();
         let rows = ws.rows;
         for (h, d, width) in [(&self.actor, dmean, self.a), (&self.critic, dvalue, 1)] {
@@ -775,7 +768,36 @@ impl Bf16Net {
                 ws.g[r * out.out_p..r * out.out_p + width]
                     .copy_from_slice(&d[r * width..(r + 1) * width]);
             }
-            self.head_backward(pk, h, ws, grads);
+            self.head_backward(pk, h, ws);
         }
+        ws.chunks += 1;
+    }
+
+    /// Writes the weight and bias gradients summed by [`Self::backward`] since the last call
+    /// into `grads` (parameter order; each buffer resized to its parameter; `actor.log_std`
+    /// and any parameter no layer owns untouched) and starts new sums. Without a `backward`
+    /// since, they are zero.
+    pub fn take_grads(&self, ws: &mut Workspace, grads: &mut [Vec<f32>]) {
+        let none = ws.chunks == 0 || ws.dw.len() != self.layers.len();
+        for (li, l) in self.layers.iter().enumerate() {
+            let gw = &mut grads[l.w];
+            gw.clear();
+            if none {
+                gw.resize(l.out * l.inp, 0.0);
+            } else {
+                let dw = &ws.dw[li];
+                for o in 0..l.out {
+                    gw.extend_from_slice(&dw[o * l.inp_p..o * l.inp_p + l.inp]);
+                }
+            }
+            let gb = &mut grads[l.b];
+            gb.clear();
+            if none {
+                gb.resize(l.out, 0.0);
+            } else {
+                gb.extend_from_slice(&ws.db[li]);
+            }
+        }
+        ws.chunks = 0;
     }
 }
