@@ -125,9 +125,13 @@ pub struct FusedNet {
 #[derive(Debug)]
 struct Bf16Path {
     net: Bf16Net,
-    /// The packed weights (rewritten every minibatch) and one workspace per thread.
-    workspaces: Mutex<(PackedNet, Vec<Workspace>)>,
+    /// The packed weights (rewritten every minibatch) and, per thread, a workspace and (for
+    /// threads after the first) the buffers its gradients are summed in.
+    workspaces: Mutex<(PackedNet, Vec<ThreadBuffers>)>,
 }
+
+/// One thread's workspace and the buffers its share of the gradients is summed in.
+type ThreadBuffers = (Workspace, Vec<Vec<f32>>);
 
 impl Clone for Bf16Path {
     fn clone(&self) -> Self {
@@ -483,8 +487,32 @@ impl FusedNet {
         clip: f64,
         cfg: &PpoConfig,
     ) -> (Vec<Vec<f32>>, FusedStats) {
-        let samples = (actions, old_log_probs, advantages, returns, old_values);
-        let b = old_log_probs.len();
+        let mut grads = Vec::new();
+        let st = self.loss_and_grads_into(
+            &mut grads,
+            p,
+            x,
+            (actions, old_log_probs, advantages, returns, old_values),
+            clip,
+            cfg,
+        );
+        (grads, st)
+    }
+
+    /// [`Self::loss_and_grads_of`] into `grads` (one buffer per parameter, resized as needed):
+    /// on the bf16 path a caller that keeps `grads` between minibatches allocates nothing.
+    /// `samples` are the actions, behaviour log-probs, advantages, returns and behaviour
+    /// values.
+    pub fn loss_and_grads_into(
+        &self,
+        grads: &mut Vec<Vec<f32>>,
+        p: &[Vec<f32>],
+        x: Rows<'_>,
+        samples: SampleRows<'_>,
+        clip: f64,
+        cfg: &PpoConfig,
+    ) -> FusedStats {
+        let b = samples.1.len();
         // Below a few hundred rows a thread costs more than it saves.
         let parts = cfg.threads.clamp(1, (b / 128).max(1));
         let rows = b.div_ceil(parts);
@@ -502,18 +530,22 @@ impl FusedNet {
                 }
             }
         };
-        let (mut grads, mut st) = match &self.bf16 {
-            None => split_rows(parts, &mut vec![(); parts], |k, _| {
-                let r = block(k);
-                self.partial(
-                    p,
-                    &rows_of(r.clone()),
-                    sample_rows(samples, r, a),
-                    clip,
-                    cfg,
-                    b,
-                )
-            }),
+        let mut st = match &self.bf16 {
+            None => {
+                let (g, st) = split_rows(parts, &mut vec![(); parts], |k, _| {
+                    let r = block(k);
+                    self.partial(
+                        p,
+                        &rows_of(r.clone()),
+                        sample_rows(samples, r, a),
+                        clip,
+                        cfg,
+                        b,
+                    )
+                });
+                *grads = g;
+                st
+            }
             Some(path) => {
                 // A poisoned lock only means an earlier update panicked; the buffers are
                 // rewritten before use.
@@ -521,13 +553,14 @@ impl FusedNet {
                 let (packed, ws) = &mut *guard;
                 path.net.pack_into_threads(p, true, packed, parts);
                 let packed = &*packed;
-                ws.resize_with(parts, Workspace::default);
-                split_rows(parts, ws, |k, w| {
+                ws.resize_with(parts, Default::default);
+                let run = |k: usize, w: &mut Workspace, g: &mut Vec<Vec<f32>>| {
                     let r = block(k);
                     self.partial_bf16(
                         &path.net,
                         packed,
                         w,
+                        g,
                         p,
                         x.sub(r.clone(), d),
                         sample_rows(samples, r, a),
@@ -535,7 +568,38 @@ impl FusedNet {
                         cfg,
                         b,
                     )
-                })
+                };
+                let (first, rest) = ws.split_at_mut(1);
+                let mut st = FusedStats::default();
+                if rest.is_empty() {
+                    st = run(0, &mut first[0].0, grads);
+                } else {
+                    let parts_st =
+                        std::thread::scope(|scope| {
+                            let run = &run;
+                            let handles: Vec<_> = rest
+                                .iter_mut()
+                                .enumerate()
+                                .map(|(i, (w, g))| scope.spawn(move || run(i + 1, w, g)))
+                                .collect();
+                            let mut out = vec![run(0, &mut first[0].0, grads)];
+                            // A worker cannot panic short of a bug in the arithmetic; re-raise it.
+                            out.extend(handles.into_iter().map(|h| {
+                                h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))
+                            }));
+                            out
+                        });
+                    // Summed in block order: a given thread count always gives the same result.
+                    for (_, g) in rest.iter() {
+                        for (acc, part) in grads.iter_mut().zip(g) {
+                            acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+                        }
+                    }
+                    for s in &parts_st {
+                        st.add(s);
+                    }
+                }
+                st
             }
         };
         let log_std = &p[self.log_std];
@@ -545,7 +609,7 @@ impl FusedNet {
         for g in grads[self.log_std].iter_mut() {
             *g -= cfg.ent_coef as f32;
         }
-        (grads, st)
+        st
     }
 
     /// The loss terms and gradients of rows `x` of a minibatch of `norm` rows, without the
@@ -579,22 +643,24 @@ impl FusedNet {
         (grads, st)
     }
 
-    /// [`Self::partial`] on the bf16 path.
+    /// [`Self::partial`] on the bf16 path, into `grads` (its buffers reused).
     #[allow(clippy::too_many_arguments)]
     fn partial_bf16(
         &self,
         net: &Bf16Net,
         packed: &PackedNet,
         ws: &mut Workspace,
+        grads: &mut Vec<Vec<f32>>,
         p: &[Vec<f32>],
         x: Rows<'_>,
         samples: SampleRows<'_>,
         clip: f64,
         cfg: &PpoConfig,
         norm: usize,
-    ) -> (Vec<Vec<f32>>, FusedStats) {
-        let mut grads: Vec<Vec<f32>> = vec![Vec::new(); self.sizes.len()];
-        grads[self.log_std] = vec![0.0; self.sizes[self.log_std]];
+    ) -> FusedStats {
+        grads.resize_with(self.sizes.len(), Vec::new);
+        grads.iter_mut().for_each(Vec::clear);
+        grads[self.log_std].resize(self.sizes[self.log_std], 0.0);
         let b = samples.1.len();
         let (d, a) = (self.d, self.a);
         let chunk = bf16_chunk_rows();
@@ -619,14 +685,14 @@ impl FusedNet {
             st.add(&sc);
             net.backward(packed, ws, &dmean, &dvalue);
         }
-        net.take_grads(ws, &mut grads);
+        net.take_grads(ws, grads);
         for (g, &n) in grads.iter_mut().zip(&self.sizes) {
             // A parameter the loss does not reach (none in this network) has zero gradient.
             if g.is_empty() {
                 g.resize(n, 0.0);
             }
         }
-        (grads, st)
+        st
     }
 }
 
@@ -669,7 +735,7 @@ fn split_rows<S: Send>(
 
 /// A minibatch's per-sample inputs: actions, behaviour log-probs, advantages, returns and
 /// behaviour values.
-type SampleRows<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [f32], &'a [f32]);
+pub type SampleRows<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [f32], &'a [f32]);
 
 /// Rows `r` of a minibatch's per-sample inputs (`a` actions per sample).
 fn sample_rows(s: SampleRows<'_>, r: std::ops::Range<usize>, a: usize) -> SampleRows<'_> {

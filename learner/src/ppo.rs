@@ -356,6 +356,8 @@ pub struct Ppo {
     /// rounded to bf16 observations), kept so that an update does not fault in megabytes of
     /// fresh pages.
     scratch: (Vec<f32>, Vec<f32>, Vec<roverfly_kernels::Bf16>),
+    /// The fused backend's gradient buffers, one per parameter, reused by every minibatch.
+    grads: Vec<Vec<f32>>,
 }
 
 fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
@@ -400,6 +402,7 @@ impl Ppo {
             rng,
             config_hash: config_hash.to_owned(),
             scratch: Default::default(),
+            grads: Vec::new(),
         })
     }
 
@@ -488,6 +491,7 @@ impl Ppo {
         let a = self.layout.action_dim;
         let cfg = self.cfg.clone();
         let (mut obs, mut obs_n, mut obs_b) = std::mem::take(&mut self.scratch);
+        let mut g = std::mem::take(&mut self.grads);
         obs.clear();
         let mut acts = Vec::new();
         let mut logp = Vec::new();
@@ -568,7 +572,8 @@ impl Ppo {
                 }
                 let (policy_loss, value_loss, entropy, approx_kl, clipfrac) = match cfg.backend {
                     Backend::Fused => {
-                        let (g, fs) = self.fused.loss_and_grads_of(
+                        let fs = self.fused.loss_and_grads_into(
+                            &mut g,
                             &self.params,
                             if bf16 {
                                 crate::fused::Rows::GatherBf16 {
@@ -581,11 +586,7 @@ impl Ppo {
                                     index: batch,
                                 }
                             },
-                            &ac,
-                            &lp,
-                            &ad,
-                            &re,
-                            &ov,
+                            (&ac, &lp, &ad, &re, &ov),
                             clip,
                             &cfg,
                         );
@@ -685,6 +686,7 @@ impl Ppo {
         st.std = ls.iter().map(|&x| f64::from(x).exp()).sum::<f64>() / ls.len().max(1) as f64;
         self.normalizer.update(&obs);
         self.scratch = (obs, obs_n, obs_b);
+        self.grads = g;
         self.version += 1;
         Ok(st)
     }

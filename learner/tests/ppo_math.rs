@@ -527,6 +527,34 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
                 bs, fs,
                 "{name} case {k}: rows gathered from bf16, statistics"
             );
+            // Into buffers that hold another minibatch's gradients (the learner keeps them
+            // between minibatches): nothing of the earlier one is left.
+            let mut reused = Vec::new();
+            let half = b / 2;
+            fused.loss_and_grads_into(
+                &mut reused,
+                &params,
+                Rows::Contiguous(&x[..half * layout.dim]),
+                (
+                    &a[..half * layout.action_dim],
+                    &old[..half],
+                    &adv[..half],
+                    &ret[..half],
+                    &oldv[..half],
+                ),
+                clip,
+                &ppo,
+            );
+            let rs = fused.loss_and_grads_into(
+                &mut reused,
+                &params,
+                Rows::Contiguous(&x),
+                (&a, &old, &adv, &ret, &oldv),
+                clip,
+                &ppo,
+            );
+            assert_eq!(reused, fg, "{name} case {k}: reused gradient buffers");
+            assert_eq!(rs, fs, "{name} case {k}: reused buffers' statistics");
             let close = |x: f64, y: f64| (x - y).abs() <= 0.01 * y.abs() + 1e-4;
             assert!(
                 close(fs.policy, l.policy),

@@ -121,6 +121,11 @@ pub fn pack_pairs_into(
         unsafe { pack_pairs_avx512(src, lds, (k, n), np, dst) };
         return;
     }
+    pack_pairs_scalar(src, lds, (k, n), np, dst);
+}
+
+/// [`pack_pairs_into`] one element at a time (the fallback; bounds as there).
+fn pack_pairs_scalar(src: &[f32], lds: usize, (k, n): (usize, usize), np: usize, dst: &mut [Bf16]) {
     for r in 0..k {
         let (p, t) = (r / 2, r % 2);
         let row = &src[r * lds..r * lds + n];
@@ -225,12 +230,29 @@ pub fn pack_pairs_transposed_into(
         }
         return;
     }
+    pack_pairs_transposed_scalar(src, lds, (n, k), (kp, np), dst, &mut block);
+}
+
+/// [`pack_pairs_transposed_into`] one element at a time (the fallback; `block` 16 × kp).
+fn pack_pairs_transposed_scalar(
+    src: &[f32],
+    lds: usize,
+    (n, k): (usize, usize),
+    (kp, np): (usize, usize),
+    dst: &mut [Bf16],
+    block: &mut [Bf16],
+) {
     for j0 in (0..np).step_by(16) {
         for i in 0..16 {
             let b = &mut block[i * kp..(i + 1) * kp];
             b.fill(0);
             if j0 + i < n {
-                convert_slice(&src[(j0 + i) * lds..(j0 + i) * lds + k], &mut b[..k]);
+                for (d, &v) in b[..k]
+                    .iter_mut()
+                    .zip(&src[(j0 + i) * lds..(j0 + i) * lds + k])
+                {
+                    *d = f32_to_bf16(v);
+                }
             }
         }
         for i in 0..16 {
@@ -334,6 +356,36 @@ unsafe fn interleave_rows_avx512(
                     _mm512_permutex2var_epi16(a, hi, b),
                 );
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fallback packings give the same bits as the public (on AVX-512 machines, vector)
+    /// ones, so the tests of the public functions against their definitions cover both.
+    #[test]
+    fn scalar_packings_equal_the_dispatched_ones() {
+        for (k, n) in [(6usize, 5usize), (37, 70), (64, 48), (1, 16), (33, 1)] {
+            let (kp, np) = (k.next_multiple_of(32), n.next_multiple_of(32));
+            let w: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            let mut a = vec![0u16; kp * np];
+            let mut b = vec![0u16; kp * np];
+            pack_pairs_into(&w, n, (k, n), np, &mut a);
+            pack_pairs_scalar(&w, n, (k, n), np, &mut b);
+            assert_eq!(a, b, "pack_pairs {k}×{n}");
+            // The transpose of the same buffer read as [k, n] rows: n = rows, k = columns.
+            let (tkp, tnp) = (n.next_multiple_of(32), k.next_multiple_of(32));
+            let mut ta = vec![7u16; tkp * tnp];
+            let mut tb = vec![9u16; tkp * tnp];
+            pack_pairs_transposed_into(&w, n, (k, n), (tkp, tnp), &mut ta);
+            let mut block = vec![0u16; 16 * tkp];
+            pack_pairs_transposed_scalar(&w, n, (k, n), (tkp, tnp), &mut tb, &mut block);
+            assert_eq!(ta, tb, "pack_pairs_transposed {k}×{n}");
         }
     }
 }

@@ -265,8 +265,10 @@ impl NetConfig {
                 "net.inbox_messages × net.max_message_bytes",
                 format!("{} × {} bytes", self.inbox_messages, self.max_message_bytes),
                 format!(
-                    "at most {} MiB in the learner's inbox",
-                    MAX_INBOX_BYTES >> 20
+                    "at most {} MiB in the learner's inbox; a run configured before this bound \
+                     resumes with a lower one, e.g. --set net.max_message_bytes={}",
+                    MAX_INBOX_BYTES >> 20,
+                    DEFAULT_MAX_MESSAGE_BYTES
                 ),
             ));
         }
