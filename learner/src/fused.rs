@@ -500,7 +500,8 @@ impl FusedNet {
     }
 
     /// [`Self::loss_and_grads_of`] into `grads` (one buffer per parameter, resized as needed):
-    /// on the bf16 path a caller that keeps `grads` between minibatches allocates nothing.
+    /// on the bf16 path a caller that keeps `grads` between minibatches allocates no gradient
+    /// buffers (only a few small per-chunk vectors).
     /// `samples` are the actions, behaviour log-probs, advantages, returns and behaviour
     /// values.
     pub fn loss_and_grads_into(
@@ -548,7 +549,7 @@ impl FusedNet {
             }
             Some(path) => {
                 // A poisoned lock only means an earlier update panicked; the buffers are
-                // rewritten before use.
+                // rewritten before use (and each pass starts new gradient sums).
                 let mut guard = path.workspaces.lock().unwrap_or_else(|e| e.into_inner());
                 let (packed, ws) = &mut *guard;
                 path.net.pack_into_threads(p, true, packed, parts);
@@ -658,6 +659,8 @@ impl FusedNet {
         cfg: &PpoConfig,
         norm: usize,
     ) -> FusedStats {
+        // Sums an interrupted earlier pass may have left in the workspace are not ours.
+        Bf16Net::discard_grads(ws);
         grads.resize_with(self.sizes.len(), Vec::new);
         grads.iter_mut().for_each(Vec::clear);
         grads[self.log_std].resize(self.sizes[self.log_std], 0.0);

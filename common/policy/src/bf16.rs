@@ -297,7 +297,8 @@ impl Bf16Net {
         out
     }
 
-    /// [`Self::pack`] into the buffers of an earlier packing (no allocation after the first).
+    /// [`Self::pack`] into the buffers of an earlier packing (after the first, only a 16-row
+    /// staging block per layer is allocated).
     pub fn pack_into(&self, p: &[Vec<f32>], backward: bool, out: &mut PackedNet) {
         self.pack_into_threads(p, backward, out, 1);
     }
@@ -771,6 +772,12 @@ impl Bf16Net {
             self.head_backward(pk, h, ws);
         }
         ws.chunks += 1;
+    }
+
+    /// Drops whatever [`Self::backward`] summed since the last [`Self::take_grads`] (after an
+    /// interrupted pass): the next `backward` starts new sums.
+    pub fn discard_grads(ws: &mut Workspace) {
+        ws.chunks = 0;
     }
 
     /// Writes the weight and bias gradients summed by [`Self::backward`] since the last call
