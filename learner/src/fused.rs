@@ -533,19 +533,20 @@ impl FusedNet {
         };
         let mut st = match &self.bf16 {
             None => {
-                let (g, st) = split_rows(parts, &mut vec![(); parts], |k, _| {
+                let mut states = vec![((), Vec::new()); parts];
+                split_rows(grads, &mut states, |k, _, g| {
                     let r = block(k);
-                    self.partial(
+                    let (gk, st) = self.partial(
                         p,
                         &rows_of(r.clone()),
                         sample_rows(samples, r, a),
                         clip,
                         cfg,
                         b,
-                    )
-                });
-                *grads = g;
-                st
+                    );
+                    *g = gk;
+                    st
+                })
             }
             Some(path) => {
                 // A poisoned lock only means an earlier update panicked; the buffers are
@@ -555,7 +556,7 @@ impl FusedNet {
                 path.net.pack_into_threads(p, true, packed, parts);
                 let packed = &*packed;
                 ws.resize_with(parts, Default::default);
-                let run = |k: usize, w: &mut Workspace, g: &mut Vec<Vec<f32>>| {
+                split_rows(grads, ws, |k, w, g| {
                     let r = block(k);
                     self.partial_bf16(
                         &path.net,
@@ -569,38 +570,7 @@ impl FusedNet {
                         cfg,
                         b,
                     )
-                };
-                let (first, rest) = ws.split_at_mut(1);
-                let mut st = FusedStats::default();
-                if rest.is_empty() {
-                    st = run(0, &mut first[0].0, grads);
-                } else {
-                    let parts_st =
-                        std::thread::scope(|scope| {
-                            let run = &run;
-                            let handles: Vec<_> = rest
-                                .iter_mut()
-                                .enumerate()
-                                .map(|(i, (w, g))| scope.spawn(move || run(i + 1, w, g)))
-                                .collect();
-                            let mut out = vec![run(0, &mut first[0].0, grads)];
-                            // A worker cannot panic short of a bug in the arithmetic; re-raise it.
-                            out.extend(handles.into_iter().map(|h| {
-                                h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))
-                            }));
-                            out
-                        });
-                    // Summed in block order: a given thread count always gives the same result.
-                    for (_, g) in rest.iter() {
-                        for (acc, part) in grads.iter_mut().zip(g) {
-                            acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
-                        }
-                    }
-                    for s in &parts_st {
-                        st.add(s);
-                    }
-                }
-                st
+                })
             }
         };
         let log_std = &p[self.log_std];
@@ -660,7 +630,7 @@ impl FusedNet {
         norm: usize,
     ) -> FusedStats {
         // Sums an interrupted earlier pass may have left in the workspace are not ours.
-        Bf16Net::discard_grads(ws);
+        ws.discard_grads();
         grads.resize_with(self.sizes.len(), Vec::new);
         grads.iter_mut().for_each(Vec::clear);
         grads[self.log_std].resize(self.sizes[self.log_std], 0.0);
@@ -699,41 +669,43 @@ impl FusedNet {
     }
 }
 
-/// Runs `work(k, state_k)` for the row blocks `k = 0..parts` (block 0 on this thread, the
-/// others on scoped threads) and sums their gradients and statistics in block order, so a
-/// given thread count always gives the same result.
+/// Runs `work(k, state_k, grads_k)` for the row blocks `k = 0..states.len()`: block 0 on this
+/// thread into `grads`, the others on scoped threads into their own buffers (the second part of
+/// their state, kept by the caller between calls). Their gradients and statistics are then
+/// added to block 0's in block order, so a given thread count always gives the same result.
 fn split_rows<S: Send>(
-    parts: usize,
-    states: &mut [S],
-    work: impl Fn(usize, &mut S) -> (Vec<Vec<f32>>, FusedStats) + Sync,
-) -> (Vec<Vec<f32>>, FusedStats) {
-    let results: Vec<(Vec<Vec<f32>>, FusedStats)> = if parts <= 1 {
-        states.iter_mut().take(1).map(|s| work(0, s)).collect()
-    } else {
-        std::thread::scope(|scope| {
-            let work = &work;
-            let mut it = states.iter_mut().enumerate().take(parts);
-            let first = it.next();
-            let handles: Vec<_> = it.map(|(k, s)| scope.spawn(move || work(k, s))).collect();
-            let mut out: Vec<_> = first.map(|(_, s)| work(0, s)).into_iter().collect();
-            // A worker cannot panic short of a bug in the arithmetic; re-raise it here.
-            out.extend(
-                handles
-                    .into_iter()
-                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
-            );
-            out
-        })
+    grads: &mut Vec<Vec<f32>>,
+    states: &mut [(S, Vec<Vec<f32>>)],
+    work: impl Fn(usize, &mut S, &mut Vec<Vec<f32>>) -> FusedStats + Sync,
+) -> FusedStats {
+    let Some(((s0, _), rest)) = states.split_first_mut() else {
+        return FusedStats::default();
     };
-    let mut it = results.into_iter();
-    let (mut g, mut st) = it.next().unwrap_or_default();
-    for (gk, sk) in it {
-        for (acc, part) in g.iter_mut().zip(&gk) {
+    if rest.is_empty() {
+        return work(0, s0, grads);
+    }
+    let (mut st, rest_st) = std::thread::scope(|scope| {
+        let work = &work;
+        let handles: Vec<_> = rest
+            .iter_mut()
+            .enumerate()
+            .map(|(i, (s, g))| scope.spawn(move || work(i + 1, s, g)))
+            .collect();
+        let st = work(0, s0, grads);
+        // A worker cannot panic short of a bug in the arithmetic; re-raise it here.
+        let rest_st: Vec<FusedStats> = handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect();
+        (st, rest_st)
+    });
+    for ((_, gk), sk) in rest.iter().zip(&rest_st) {
+        for (acc, part) in grads.iter_mut().zip(gk) {
             acc.iter_mut().zip(part).for_each(|(a, b)| *a += b);
         }
-        st.add(&sk);
+        st.add(sk);
     }
-    (g, st)
+    st
 }
 
 /// A minibatch's per-sample inputs: actions, behaviour log-probs, advantages, returns and

@@ -215,6 +215,14 @@ pub struct Workspace {
     chunks: usize,
 }
 
+impl Workspace {
+    /// Drops whatever [`Bf16Net::backward`] summed since the last [`Bf16Net::take_grads`]
+    /// (after an interrupted pass): the next `backward` starts new sums.
+    pub fn discard_grads(&mut self) {
+        self.chunks = 0;
+    }
+}
+
 impl Bf16Net {
     /// The layer plan of `cfg` on `layout`, run by `kernel`.
     pub fn new(cfg: &PolicyConfig, layout: &ObsLayout, kernel: Kernel) -> Self {
@@ -772,12 +780,6 @@ impl Bf16Net {
             self.head_backward(pk, h, ws);
         }
         ws.chunks += 1;
-    }
-
-    /// Drops whatever [`Self::backward`] summed since the last [`Self::take_grads`] (after an
-    /// interrupted pass): the next `backward` starts new sums.
-    pub fn discard_grads(ws: &mut Workspace) {
-        ws.chunks = 0;
     }
 
     /// Writes the weight and bias gradients summed by [`Self::backward`] since the last call
