@@ -626,3 +626,138 @@ fn impulse_disturbances_push_the_quadrotor() {
     assert!(dv.norm() > 1e-3, "{dv}");
     assert!(dv.amax() < 0.5 * 0.3 / m + 0.02, "{dv}");
 }
+
+#[test]
+fn training_settings_act_in_training_and_evaluations_fly_without_them() {
+    // Zero thrust as above: the protocol's 2 m/s velocity bound ends the fall after 18–26
+    // steps. With the training table's looser bounds (4 m/s, 2 m) the same fall runs until
+    // v = 4 m/s (≈ 0.41 s) and ends on the velocity bound again.
+    let fall = |cfg: EnvConfig| {
+        let mut env = Env::new(Arc::new(cfg), 2, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        for _ in 0..200 {
+            let out = env.step(&[-1.0, 0.0, 0.0, 0.0], &mut obs).expect("step");
+            if let Some(stats) = out.finished {
+                return (stats.length, out.terminated);
+            }
+        }
+        panic!("the fall never ended");
+    };
+    let mut cfg = EnvConfig::paper();
+    cfg.episode_steps = 200;
+    let protocol = fall(cfg.clone());
+    cfg.training.max_payload_velocity_error = Some(4.0);
+    cfg.training.max_payload_position_error = Some(2.0);
+    cfg.validate().expect("valid");
+    let trained = fall(cfg.clone());
+    assert_eq!(protocol.1, Some(TerminationCause::PayloadVelocityError));
+    assert!((18..=26).contains(&protocol.0), "{}", protocol.0);
+    assert_eq!(trained.1, Some(TerminationCause::PayloadVelocityError));
+    assert!((38..=48).contains(&trained.0), "{}", trained.0);
+    // Evaluations strip the table: the same draws give the protocol's episode bit for bit.
+    assert!(cfg.without_training_emphasis().training.is_empty());
+    assert_eq!(fall(cfg.without_training_emphasis()), protocol);
+    // The position bound alone: 2 m/s is still the bound, so the fall ends as before.
+    let mut pos_only = EnvConfig::paper();
+    pos_only.episode_steps = 200;
+    pos_only.training.max_payload_position_error = Some(2.0);
+    assert_eq!(fall(pos_only), protocol);
+
+    // A shorter training episode truncates there; evaluations fly the full length.
+    let mut calm = EnvConfig::paper();
+    calm.randomization = RandomizationConfig::nominal(&calm.sim);
+    calm.initial.position = 0.0;
+    calm.initial.velocity = 0.0;
+    calm.initial.attitude = 0.0;
+    calm.initial.body_rate = 0.0;
+    calm.initial.cable_tilt = 0.0;
+    calm.task.kind = TaskKind::Hover;
+    calm.noise.enabled = false;
+    calm.episode_steps = 40;
+    calm.training.episode_steps = Some(15);
+    let length = |cfg: EnvConfig| {
+        let mut env = Env::new(Arc::new(cfg), 2, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let hover = env.hover_action();
+        for k in 1..=40u32 {
+            let out = env.step(&hover, &mut obs).expect("step");
+            assert!(out.terminated.is_none());
+            if out.truncated {
+                return k;
+            }
+        }
+        panic!("no truncation");
+    };
+    assert_eq!(length(calm.clone()), 15);
+    assert_eq!(length(calm.without_training_emphasis()), 40);
+}
+
+#[test]
+fn a_training_cable_tilt_replaces_the_start_tilt_only_in_training() {
+    // Horizontal distance between the hook and the payload at each reset.
+    let offsets = |cfg: EnvConfig| {
+        let mut env = Env::new(Arc::new(cfg), 7, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        (0..40)
+            .map(|_| {
+                env.reset(&mut obs).expect("reset");
+                let s = env.sim().state();
+                let q = UnitQuaternion::from_quaternion(s.attitude);
+                let hook = s.pos_world + q * env.sim().params().hook_from_com_body();
+                let d = hook - s.payload_pos_world;
+                (d.x * d.x + d.y * d.y).sqrt()
+            })
+            .collect::<Vec<f64>>()
+    };
+    let mut cfg = EnvConfig::paper();
+    cfg.randomization.payload_mass = Range::fixed(0.2);
+    cfg.randomization.cable_length = Range::fixed(1.0);
+    cfg.training.cable_tilt = Some(0.0);
+    assert!(offsets(cfg.clone()).iter().all(|d| *d < 1e-9));
+    // The protocol's starts tilt up to 30°: up to l·sin 30° = 0.5 m to the side.
+    let eval = offsets(cfg.without_training_emphasis());
+    assert!(eval.iter().any(|d| *d > 0.3), "{eval:?}");
+    assert!(eval.iter().all(|d| *d <= 0.5 + 1e-9), "{eval:?}");
+}
+
+#[test]
+fn the_training_table_is_read_checked_and_kept() {
+    let cfg = EnvConfig::from_toml_str(
+        "[training]\nepisode_steps = 1500\nmax_payload_position_error = 1.0\ncable_tilt = 0.6\n",
+    )
+    .expect("parses");
+    assert_eq!(cfg.training.episode_steps, Some(1500));
+    assert_eq!(cfg.training.max_payload_position_error, Some(1.0));
+    assert_eq!(cfg.training.max_payload_velocity_error, None);
+    let trained = cfg.as_trained();
+    assert_eq!(trained.episode_steps, 1500);
+    assert_eq!(trained.termination.max_payload_position_error, 1.0);
+    assert_eq!(trained.termination.max_payload_velocity_error, 2.0);
+    assert_eq!(trained.initial.cable_tilt, 0.6);
+    assert!(trained.training.is_empty());
+    // A saved run's configuration keeps the table.
+    let table = roverfly_common::env::layered::to_table(&cfg).expect("table");
+    let back = EnvConfig::from_table_with_overrides(table, &[]).expect("reads back");
+    assert_eq!(back, cfg);
+    for (text, field) in [
+        (
+            "[training]\nmax_payload_position_error = -1.0",
+            "training.max_payload_position_error",
+        ),
+        (
+            "[training]\nmax_payload_velocity_error = 0.0",
+            "training.max_payload_velocity_error",
+        ),
+        ("[training]\nepisode_steps = 0", "training.episode_steps"),
+        ("[training]\ncable_tilt = 4.0", "training.cable_tilt"),
+    ] {
+        let e = EnvConfig::from_toml_str(text).expect_err(text).to_string();
+        assert!(e.contains(field), "{text}: {e}");
+    }
+    let e = EnvConfig::from_toml_str("[training]\ntermination = 1.0")
+        .expect_err("unknown key")
+        .to_string();
+    assert!(e.contains("termination"), "{e}");
+}

@@ -8,7 +8,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EnvConfig};
 use roverfly_common::policy::{
-    ActingPolicy, ActorCritic, Normalizer, PolicyConfig, PolicySnapshot,
+    ActingPolicy, ActorCritic, ExplorationNoise, Normalizer, PolicyConfig, PolicySnapshot,
 };
 
 fn snapshot() -> PolicySnapshot {
@@ -117,4 +117,106 @@ fn equal_snapshots_serialise_to_identical_bytes() {
     let v: serde_json::Value = serde_json::from_str(header).expect("json");
     let meta = v["__metadata__"].as_object().expect("metadata");
     assert_eq!(meta["format"], roverfly_common::policy::SNAPSHOT_FORMAT);
+}
+
+#[test]
+fn correlated_exploration_keeps_each_action_gaussian_and_white_noise_unchanged() {
+    let mut s = snapshot();
+    let n = 3;
+    let obs: Vec<f32> = (0..n * 372)
+        .map(|i| ((i % 13) as f32) * 0.1 - 0.6)
+        .collect();
+    let mean = ActingPolicy::from_snapshot(&s)
+        .expect("policy")
+        .act(&obs, n, true, &mut ChaCha8Rng::seed_from_u64(0))
+        .expect("act")
+        .actions;
+    let a = mean.len() / n;
+
+    // ρ = 0: the same bits as white-noise acting, step after step.
+    let mut white = ActingPolicy::from_snapshot(&s).expect("policy");
+    let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(4), ChaCha8Rng::seed_from_u64(4));
+    let mut noise = ExplorationNoise::default();
+    for _ in 0..5 {
+        let x = white.act(&obs, n, false, &mut r1).expect("act");
+        let y = white
+            .act_exploring(&obs, n, &mut noise, &mut r2)
+            .expect("act");
+        assert_eq!(x.actions, y.actions);
+        assert_eq!(x.log_probs, y.log_probs);
+    }
+
+    // ρ = 0.9: each ε is standard normal with lag-one correlation ρ, and the log-probability
+    // is the Gaussian's of the action taken.
+    s.policy.exploration_correlation = 0.9;
+    s.policy.validate().expect("valid");
+    let mut p = ActingPolicy::from_snapshot(&s).expect("policy");
+    let std: Vec<f32> = s
+        .network()
+        .expect("net")
+        .log_std()
+        .exp()
+        .and_then(|t| t.to_vec1())
+        .expect("std");
+    let log_norm: f32 = std.iter().map(|v| v.ln()).sum::<f32>()
+        + 0.5 * a as f32 * (2.0 * std::f32::consts::PI).ln();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut noise = ExplorationNoise::default();
+    let steps = 4_000;
+    // One series per environment and action entry.
+    let mut eps = vec![Vec::with_capacity(steps); n * a];
+    for _ in 0..steps {
+        let out = p.act_exploring(&obs, n, &mut noise, &mut rng).expect("act");
+        for i in 0..n {
+            let q: f32 = (0..a)
+                .map(|j| ((out.actions[i * a + j] - mean[i * a + j]) / std[j]).powi(2))
+                .sum();
+            let lp = -0.5 * q - log_norm;
+            assert!(
+                (out.log_probs[i] - lp).abs() < 1e-3,
+                "{} vs {lp}",
+                out.log_probs[i]
+            );
+        }
+        for (series, e) in eps.iter_mut().zip(noise.draws()) {
+            series.push(f64::from(*e));
+        }
+    }
+    let all = (n * a * steps) as f64;
+    let m = eps.iter().flatten().sum::<f64>() / all;
+    let var = eps.iter().flatten().map(|e| (e - m).powi(2)).sum::<f64>() / all;
+    let lag1 = eps
+        .iter()
+        .flat_map(|x| x.windows(2).map(|w| (w[0] - m) * (w[1] - m)))
+        .sum::<f64>()
+        / ((n * a * (steps - 1)) as f64 * var);
+    assert!(m.abs() < 0.1, "mean {m}");
+    assert!((var - 1.0).abs() < 0.1, "variance {var}");
+    assert!((lag1 - 0.9).abs() < 0.02, "lag-one correlation {lag1}");
+
+    // A restarted environment draws afresh: its actions are a new noise state's.
+    let mut fresh = ExplorationNoise::default();
+    let mut continued = noise.clone();
+    for i in 0..n {
+        noise.restart(i);
+    }
+    let (mut r1, mut r2, mut r3) = (
+        ChaCha8Rng::seed_from_u64(5),
+        ChaCha8Rng::seed_from_u64(5),
+        ChaCha8Rng::seed_from_u64(5),
+    );
+    let x = p.act_exploring(&obs, n, &mut noise, &mut r1).expect("act");
+    let y = p.act_exploring(&obs, n, &mut fresh, &mut r2).expect("act");
+    let z = p
+        .act_exploring(&obs, n, &mut continued, &mut r3)
+        .expect("act");
+    assert_eq!(x.actions, y.actions);
+    assert_ne!(x.actions, z.actions);
+
+    // Out of range is refused by name.
+    for bad in [1.0, -0.1, f64::NAN] {
+        s.policy.exploration_correlation = bad;
+        let e = s.policy.validate().expect_err("refused").to_string();
+        assert!(e.contains("policy.exploration_correlation"), "{e}");
+    }
 }

@@ -445,6 +445,25 @@ mod tests {
     }
 
     #[test]
+    fn the_in_training_evaluation_flies_without_the_training_table() {
+        let sets = [
+            "env.training.max_payload_position_error=1.0".to_owned(),
+            "env.training.episode_steps=1500".to_owned(),
+        ];
+        let cfg = TrainConfig::from_toml_str("", &sets).expect("config");
+        assert_eq!(cfg.env.training.max_payload_position_error, Some(1.0));
+        let eval = cfg.eval_env().expect("eval env");
+        assert!(eval.training.is_empty());
+        assert_eq!(eval.termination.max_payload_position_error, 0.5);
+        assert_eq!(eval.episode_steps, 3000);
+        // The setting is part of the configuration hash that names the run on the wire.
+        assert_ne!(
+            cfg.hash(),
+            TrainConfig::from_toml_str("", &[]).expect("config").hash()
+        );
+    }
+
+    #[test]
     fn chunks_and_snapshots_that_would_not_fit_a_message_are_refused_by_name() {
         let cfg = |sets: &[&str]| {
             let sets: Vec<String> = sets.iter().map(|s| (*s).to_owned()).collect();

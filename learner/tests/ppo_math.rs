@@ -17,6 +17,7 @@ fn tiny_cfg() -> PolicyConfig {
         critic_hidden: vec![6],
         log_std_init: -0.3,
         obs_clip: 10.0,
+        exploration_correlation: 0.0,
     }
 }
 
@@ -236,6 +237,7 @@ fn ppo_solves_a_point_mass_in_seconds() {
         critic_hidden: vec![32, 32],
         log_std_init: -0.5,
         obs_clip: 10.0,
+        exploration_correlation: 0.0,
     };
     let cfg = PpoConfig {
         lr: 3e-3,

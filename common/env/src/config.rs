@@ -136,6 +136,35 @@ pub struct EnvConfig {
     pub disturbances: DisturbanceConfig,
     /// Nominal simulator parameters that randomisation perturbs.
     pub sim: Params,
+    /// Training-only settings, which every evaluation flies without. Left out of the written
+    /// configuration when empty, so a run written before the table reads and hashes as before.
+    #[serde(default, skip_serializing_if = "TrainingConfig::is_empty")]
+    pub training: TrainingConfig,
+}
+
+/// Training-only settings. Training flies with each one that is set in place of the field it
+/// names; every evaluation (the learner's own, `roverfly-eval run`, `follow`, `recover`) flies
+/// without them ([`EnvConfig::without_training_emphasis`]), so a policy trained with looser
+/// bounds or other starts is still judged by the protocol's. An unset field changes nothing:
+/// a configuration without the table trains as before.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingConfig {
+    /// In place of `episode_steps`.
+    pub episode_steps: Option<u32>,
+    /// In place of `termination.max_payload_position_error`, m.
+    pub max_payload_position_error: Option<f64>,
+    /// In place of `termination.max_payload_velocity_error`, m/s.
+    pub max_payload_velocity_error: Option<f64>,
+    /// In place of `initial.cable_tilt`, rad.
+    pub cable_tilt: Option<f64>,
+}
+
+impl TrainingConfig {
+    /// Whether no field is set (training flies the configuration as written).
+    pub fn is_empty(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// Tracking a random reference, or holding a point.
@@ -631,6 +660,7 @@ impl EnvConfig {
             initial: InitialStateConfig::default(),
             disturbances: DisturbanceConfig::default(),
             sim: Params::default(),
+            training: TrainingConfig::default(),
         }
     }
 
@@ -692,6 +722,7 @@ impl EnvConfig {
                 },
                 ..sim
             },
+            training: TrainingConfig::default(),
         }
     }
 
@@ -745,10 +776,32 @@ impl EnvConfig {
     }
 
     /// This environment as evaluations fly it: the paper's distribution, without the
-    /// training emphasis (`randomization.payload_corner_fraction`).
+    /// training emphasis (`randomization.payload_corner_fraction` and the `training` table).
     pub fn without_training_emphasis(&self) -> Self {
         let mut env = self.clone();
         env.randomization.payload_corner_fraction = 0.0;
+        env.training = TrainingConfig::default();
+        env
+    }
+
+    /// This environment as training flies it: each field the `training` table sets written
+    /// in place of the one it names, and the table emptied. [`crate::Env::new`] applies it,
+    /// so every trainer (local, remote actors) gets the same episodes.
+    pub fn as_trained(&self) -> Self {
+        let mut env = self.clone();
+        let t = std::mem::take(&mut env.training);
+        if let Some(v) = t.episode_steps {
+            env.episode_steps = v;
+        }
+        if let Some(v) = t.max_payload_position_error {
+            env.termination.max_payload_position_error = v;
+        }
+        if let Some(v) = t.max_payload_velocity_error {
+            env.termination.max_payload_velocity_error = v;
+        }
+        if let Some(v) = t.cable_tilt {
+            env.initial.cable_tilt = v;
+        }
         env
     }
 
@@ -937,6 +990,28 @@ impl EnvConfig {
         non_negative("initial.cable_slack", i.cable_slack)?;
 
         self.disturbances.validate()?;
+
+        let tr = &self.training;
+        if let Some(v) = tr.episode_steps {
+            if !(1..=1_000_000).contains(&v) {
+                return Err(ConfigError::invalid(
+                    "training.episode_steps",
+                    v,
+                    "1..=1000000",
+                ));
+            }
+        }
+        if let Some(v) = tr.max_payload_position_error {
+            positive("training.max_payload_position_error", v)?;
+        }
+        if let Some(v) = tr.max_payload_velocity_error {
+            positive("training.max_payload_velocity_error", v)?;
+        }
+        if let Some(v) = tr.cable_tilt {
+            if !(v.is_finite() && (0.0..=PI).contains(&v)) {
+                return Err(ConfigError::invalid("training.cable_tilt", v, "0..=π rad"));
+            }
+        }
 
         if self.profile == Profile::Reference {
             self.check_reference_contract()?;

@@ -47,7 +47,8 @@ pub use action::{
 pub use config::{
     ActionConfig, ActionKind, ClippedGaussian, DelayModel, EnvConfig, InitialStateConfig,
     InnerLoopState, NoiseConfig, ObservationConfig, Profile, QuadPoint, RandomizationConfig, Range,
-    TaskConfig, TaskKind, TvecConfig, MAX_HISTORY, MAX_PREVIEW, REFERENCE_CABLE_NATURAL_FREQUENCY,
+    TaskConfig, TaskKind, TrainingConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
+    REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
 pub use disturbance::DisturbanceConfig;
 pub use error::{ConfigError, EnvError, ParamsError, SimError};
@@ -232,8 +233,16 @@ impl Env {
     /// An environment for `cfg` whose generator is stream `stream` of `seed`: environment `i`
     /// of a batch uses stream `i`, so its episodes do not depend on the batch size or on how
     /// the batch is split over threads. Draws the first episode.
+    ///
+    /// The environment flies `cfg` as training does ([`EnvConfig::as_trained`]): an evaluation
+    /// passes a configuration without its training settings.
     pub fn new(cfg: Arc<EnvConfig>, seed: u64, stream: u64) -> Result<Self, ConfigError> {
         cfg.validate()?;
+        let cfg = if cfg.training.is_empty() {
+            cfg
+        } else {
+            Arc::new(cfg.as_trained())
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(stream);
         let layout = cfg.layout();

@@ -70,6 +70,17 @@ pub struct PolicyConfig {
     pub log_std_init: f64,
     /// Clip of the normalised observation.
     pub obs_clip: f64,
+    /// Step-to-step correlation ρ of the exploration noise, in [0, 1): each environment's
+    /// standard-normal draw is ε_t = ρ ε_{t−1} + √(1 − ρ²) ξ_t, a fresh ε at each episode's
+    /// start, so every step's action is still N(μ, σ²) (the log-probability PPO uses) while
+    /// the perturbation holds for about 1/(1 − ρ) steps. 0 (the default) is white noise, the
+    /// same draws as before the option. Left out of the written configuration at 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub exploration_correlation: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Default for PolicyConfig {
@@ -81,6 +92,7 @@ impl Default for PolicyConfig {
             critic_hidden: vec![256, 256],
             log_std_init: 0.0,
             obs_clip: 10.0,
+            exploration_correlation: 0.0,
         }
     }
 }
@@ -95,6 +107,7 @@ impl PolicyConfig {
             critic_hidden: vec![256, 128, 64],
             log_std_init: 0.0,
             obs_clip: 10.0,
+            exploration_correlation: 0.0,
         }
     }
 
@@ -133,6 +146,13 @@ impl PolicyConfig {
                 "policy.obs_clip",
                 self.obs_clip,
                 "a finite value > 0",
+            ));
+        }
+        if !(0.0..1.0).contains(&self.exploration_correlation) {
+            return Err(ConfigError::invalid(
+                "policy.exploration_correlation",
+                self.exploration_correlation,
+                "a value in [0, 1)",
             ));
         }
         Ok(())
@@ -515,6 +535,30 @@ pub struct ActingPolicy {
     /// The bf16 forward pass, for a snapshot trained in bf16: the learner computes the
     /// behaviour log-probabilities' means on the same kernels, so the PPO ratio starts at 1.
     fast: Option<Bf16Acting>,
+    /// [`PolicyConfig::exploration_correlation`].
+    correlation: f32,
+}
+
+/// Each environment's last exploration draw, kept between steps for correlated exploration
+/// ([`PolicyConfig::exploration_correlation`], [`ActingPolicy::act_exploring`]).
+#[derive(Debug, Clone, Default)]
+pub struct ExplorationNoise {
+    eps: Vec<f32>,
+    fresh: Vec<bool>,
+}
+
+impl ExplorationNoise {
+    /// Environment `env`'s episode is new: its next draw does not continue the last one.
+    pub fn restart(&mut self, env: usize) {
+        if let Some(f) = self.fresh.get_mut(env) {
+            *f = true;
+        }
+    }
+
+    /// The last standard-normal draws, `[n, A]` (empty before the first step).
+    pub fn draws(&self) -> &[f32] {
+        &self.eps
+    }
 }
 
 #[derive(Debug)]
@@ -563,6 +607,7 @@ impl ActingPolicy {
             std,
             scratch: Vec::new(),
             fast,
+            correlation: s.policy.exploration_correlation as f32,
         })
     }
 
@@ -606,6 +651,8 @@ impl ActingPolicy {
 
     /// Acts on `n` raw observations: samples (or, `deterministic`, takes the mean), with the
     /// log-probabilities and values PPO needs.
+    /// Each step's noise is independent of the last (white), whatever the policy's
+    /// `exploration_correlation`: [`Self::act_exploring`] is the training rollout's call.
     pub fn act<R: Rng + ?Sized>(
         &mut self,
         obs: &[f32],
@@ -613,18 +660,67 @@ impl ActingPolicy {
         deterministic: bool,
         rng: &mut R,
     ) -> PolicyResult<ActOutput> {
+        self.act_with(obs, n, deterministic, None, rng)
+    }
+
+    /// Samples as [`Self::act`] does, with each environment's draw continuing its last one in
+    /// `noise` by the policy's `exploration_correlation` ρ: ε_t = ρ ε_{t−1} + √(1 − ρ²) ξ_t,
+    /// or a fresh ξ for an environment new to `noise` or [`ExplorationNoise::restart`]ed. Every
+    /// ε is standard normal, so the log-probability is the Gaussian's as before. At ρ = 0 the
+    /// actions and log-probabilities are bit for bit [`Self::act`]'s.
+    pub fn act_exploring<R: Rng + ?Sized>(
+        &mut self,
+        obs: &[f32],
+        n: usize,
+        noise: &mut ExplorationNoise,
+        rng: &mut R,
+    ) -> PolicyResult<ActOutput> {
+        self.act_with(obs, n, false, Some(noise), rng)
+    }
+
+    fn act_with<R: Rng + ?Sized>(
+        &mut self,
+        obs: &[f32],
+        n: usize,
+        deterministic: bool,
+        mut noise: Option<&mut ExplorationNoise>,
+        rng: &mut R,
+    ) -> PolicyResult<ActOutput> {
         let (mut actions, values) = self.forward(obs, n)?;
         let a = self.net.action_dim;
         let mut log_probs = vec![0.0f32; n];
         let log_norm: f32 = self.std.iter().map(|s| s.ln()).sum::<f32>()
             + 0.5 * a as f32 * (2.0 * std::f32::consts::PI).ln();
+        if let Some(nz) = noise.as_deref_mut() {
+            if nz.eps.len() != n * a || nz.fresh.len() != n {
+                nz.eps = vec![0.0; n * a];
+                nz.fresh = vec![true; n];
+            }
+        }
+        let rho = self.correlation;
+        let innovation = (1.0 - rho * rho).sqrt();
         for (i, lp) in log_probs.iter_mut().enumerate() {
             let mut q = 0.0f32;
-            for j in 0..a {
-                if !deterministic {
-                    let eps: f32 = rng.sample(StandardNormal);
+            if !deterministic {
+                for j in 0..a {
+                    let xi: f32 = rng.sample(StandardNormal);
+                    let eps = match noise.as_deref_mut() {
+                        Some(nz) => {
+                            let k = i * a + j;
+                            if !nz.fresh[i] {
+                                nz.eps[k] = rho * nz.eps[k] + innovation * xi;
+                            } else {
+                                nz.eps[k] = xi;
+                            }
+                            nz.eps[k]
+                        }
+                        None => xi,
+                    };
                     actions[i * a + j] += self.std[j] * eps;
                     q += eps * eps;
+                }
+                if let Some(nz) = noise.as_deref_mut() {
+                    nz.fresh[i] = false;
                 }
             }
             *lp = -0.5 * q - log_norm;

@@ -8,7 +8,7 @@ use std::time::Duration;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use roverfly_env::VecEnv;
-use roverfly_policy::{ActingPolicy, PolicySnapshot};
+use roverfly_policy::{ActingPolicy, ExplorationNoise, PolicySnapshot};
 use roverfly_wire::transport::{ChunkSink, TransportClosed, WeightSource};
 use roverfly_wire::TrajectoryChunk;
 
@@ -42,6 +42,9 @@ pub struct RolloutWorker {
     envs: VecEnv,
     policy: Option<ActingPolicy>,
     rng: ChaCha8Rng,
+    /// Each environment's exploration draw, continued across chunks and policy versions and
+    /// restarted with each episode (the policy's `exploration_correlation`).
+    noise: ExplorationNoise,
 }
 
 impl RolloutWorker {
@@ -55,6 +58,7 @@ impl RolloutWorker {
             envs,
             policy: None,
             rng,
+            noise: ExplorationNoise::default(),
         }
     }
 
@@ -119,10 +123,15 @@ impl RolloutWorker {
         };
         for _ in 0..steps {
             let out = policy
-                .act(self.envs.observations(), n, false, &mut self.rng)
+                .act_exploring(self.envs.observations(), n, &mut self.noise, &mut self.rng)
                 .map_err(pe)?;
             c.obs.extend_from_slice(self.envs.observations());
             self.envs.step(&out.actions)?;
+            for i in 0..n {
+                if self.envs.terminated()[i] || self.envs.truncated()[i] {
+                    self.noise.restart(i);
+                }
+            }
             c.actions.extend_from_slice(&out.actions);
             c.log_probs.extend_from_slice(&out.log_probs);
             c.values.extend_from_slice(&out.values);
