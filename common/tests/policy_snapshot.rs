@@ -213,8 +213,19 @@ fn correlated_exploration_keeps_each_action_gaussian_and_white_noise_unchanged()
     assert_eq!(x.actions, y.actions);
     assert_ne!(x.actions, z.actions);
 
+    // The setting travels in the snapshot (to remote actors), and is left out at 0, so
+    // snapshots without it read and hash as before.
+    let back = PolicySnapshot::from_bytes(&s.to_bytes().expect("bytes")).expect("parse");
+    assert_eq!(back.policy.exploration_correlation, 0.9);
+    let white = snapshot();
+    let json = serde_json::to_string(&white.policy).expect("json");
+    assert!(!json.contains("exploration_correlation"), "{json}");
+    assert!(serde_json::to_string(&s.policy)
+        .expect("json")
+        .contains("exploration_correlation"));
+
     // Out of range is refused by name.
-    for bad in [1.0, -0.1, f64::NAN] {
+    for bad in [1.0, 0.9995, -0.1, f64::NAN] {
         s.policy.exploration_correlation = bad;
         let e = s.policy.validate().expect_err("refused").to_string();
         assert!(e.contains("policy.exploration_correlation"), "{e}");

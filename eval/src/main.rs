@@ -148,6 +148,10 @@ impl ProtocolArgs {
             return Ok(policy);
         }
         let env = with_env_sets(&policy.env, &sets)?;
+        ensure!(
+            env.training.is_empty(),
+            "--set env.training.…: training-only settings never act in an evaluation"
+        );
         let layout = roverfly_common::env::Env::new(std::sync::Arc::new(env.clone()), 0, 0)
             .context("--set made the evaluation environment invalid")?
             .layout()

@@ -202,7 +202,7 @@ pub fn read_snapshot(path: &Path, best: bool) -> Result<(PolicySnapshot, EnvConf
         (run, s, steps, kind)
     };
     let cfg_path = run_dir.join("config.toml");
-    let cfg = TrainConfig::from_file(&cfg_path, &[]).with_context(|| {
+    let cfg = TrainConfig::from_file_for_evaluation(&cfg_path).with_context(|| {
         format!(
             "cannot read the training configuration `{}`",
             cfg_path.display()

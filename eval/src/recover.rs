@@ -156,6 +156,11 @@ pub struct Recovery {
     pub corrected_window_margin: f64,
     /// Largest |δ| of the best candidate, action units.
     pub correction_max: f64,
+    /// The best candidate's correction δ, `knots × action_dim` row-major: knot `k` adds its
+    /// row to the policy's action over the knot's policy steps (`knot_seconds` rounded to
+    /// whole steps, the last knot cut at the window's end) from `correction_from`; the sum is
+    /// clamped to the action's [−1, 1].
+    pub correction: Vec<f32>,
     /// Search iterations run.
     pub iterations: usize,
 }
@@ -546,6 +551,7 @@ fn search(
         correction_max: correction
             .iter()
             .fold(0.0f64, |m, &x| m.max(f64::from(x).abs())),
+        correction,
         iterations,
     })
 }

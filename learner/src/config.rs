@@ -204,7 +204,30 @@ fn located(e: ConfigError, at: &str) -> ConfigError {
 impl TrainConfig {
     /// Parses TOML `text` (empty: all defaults) with `overrides` on top, and validates.
     pub fn from_toml_str(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
-        let mut table = config::parse_table(text)?;
+        Self::from_table(config::parse_table(text)?, overrides)
+    }
+
+    /// A run's configuration as an evaluation reads it: the `[net]` table (the Zenoh session
+    /// and the message bounds) plays no part in flying a policy, so it is left at its
+    /// defaults, and a run whose `[net]` a later version refuses (one configured before a
+    /// bound existed) still evaluates. Everything else is read and checked as for training.
+    pub fn from_file_for_evaluation(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let mut table = config::parse_table(&text).map_err(|e| match e {
+            ConfigError::Parse { message } => ConfigError::Parse {
+                message: format!("{}: {message}", path.display()),
+            },
+            other => other,
+        })?;
+        table.remove("net");
+        Self::from_table(table, &[])
+    }
+
+    /// [`Self::from_toml_str`] on a parsed table.
+    fn from_table(mut table: toml::Table, overrides: &[String]) -> Result<Self, ConfigError> {
         // Without an [env] table: the default file's environment (the recipe's changes to the
         // paper profile), under the overrides. With one: that table on its profile's preset.
         if !table.contains_key("env") {
@@ -244,11 +267,21 @@ impl TrainConfig {
     }
 
     /// The evaluation environment: the training environment without its training emphasis
-    /// (`randomization.payload_corner_fraction`), with `eval.env` applied.
+    /// (`randomization.payload_corner_fraction` and the `[env.training]` table), with
+    /// `eval.env` applied; `eval.env` may not set training-only settings.
     pub fn eval_env(&self) -> Result<EnvConfig, ConfigError> {
         let table = config::to_table(&self.env.without_training_emphasis())?;
-        EnvConfig::from_table_with_overrides(table, &self.eval.env)
-            .map_err(|e| located(e, "eval.env: "))
+        let env = EnvConfig::from_table_with_overrides(table, &self.eval.env)
+            .map_err(|e| located(e, "eval.env: "))?;
+        if !env.training.is_empty() {
+            return Err(ConfigError::invalid(
+                "eval.env",
+                format!("{:?}", self.eval.env),
+                "changes of the evaluation environment, not of training.* (training-only \
+                 settings never act in an evaluation)",
+            ));
+        }
+        Ok(env)
     }
 
     /// Reads a file (see [`Self::from_toml_str`]).
@@ -445,6 +478,30 @@ mod tests {
     }
 
     #[test]
+    fn an_evaluation_reads_a_run_whose_net_table_training_would_refuse() {
+        let dir = std::env::temp_dir().join(format!("roverfly-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("config.toml");
+        // The inbox a run configured before the bound had: 32 × 256 MiB.
+        std::fs::write(
+            &path,
+            "seed = 5\n[net]\ninbox_messages = 32\nmax_message_bytes = 268435456\n",
+        )
+        .expect("write");
+        let e = TrainConfig::from_file(&path, &[])
+            .expect_err("training refuses it")
+            .to_string();
+        assert!(e.contains("net.inbox_messages"), "{e}");
+        let cfg = TrainConfig::from_file_for_evaluation(&path).expect("evaluation reads it");
+        assert_eq!(cfg.seed, 5);
+        assert_eq!(cfg.net, NetConfig::default());
+        // Everything else is still checked.
+        std::fs::write(&path, "seed = 5\n[ppo]\nepochs = 0\n").expect("write");
+        assert!(TrainConfig::from_file_for_evaluation(&path).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn the_in_training_evaluation_flies_without_the_training_table() {
         let sets = [
             "env.training.max_payload_position_error=1.0".to_owned(),
@@ -454,6 +511,13 @@ mod tests {
         assert_eq!(cfg.env.training.max_payload_position_error, Some(1.0));
         let eval = cfg.eval_env().expect("eval env");
         assert!(eval.training.is_empty());
+        let e = TrainConfig::from_toml_str(
+            "",
+            &["eval.env=[\"training.episode_steps=10\"]".to_owned()],
+        )
+        .expect_err("eval.env may not set training settings")
+        .to_string();
+        assert!(e.contains("eval.env"), "{e}");
         assert_eq!(eval.termination.max_payload_position_error, 0.5);
         assert_eq!(eval.episode_steps, 3000);
         // The setting is part of the configuration hash that names the run on the wire.

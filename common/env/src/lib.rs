@@ -305,7 +305,8 @@ impl Env {
         Ok(env)
     }
 
-    /// The configuration.
+    /// The configuration as this environment flies it (with any `[env.training]` settings
+    /// written in, [`EnvConfig::as_trained`]).
     pub fn config(&self) -> &EnvConfig {
         &self.cfg
     }

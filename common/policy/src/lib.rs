@@ -70,11 +70,13 @@ pub struct PolicyConfig {
     pub log_std_init: f64,
     /// Clip of the normalised observation.
     pub obs_clip: f64,
-    /// Step-to-step correlation ρ of the exploration noise, in [0, 1): each environment's
+    /// Step-to-step correlation ρ of the exploration noise, in [0, 0.999]: each environment's
     /// standard-normal draw is ε_t = ρ ε_{t−1} + √(1 − ρ²) ξ_t, a fresh ε at each episode's
-    /// start, so every step's action is still N(μ, σ²) (the log-probability PPO uses) while
-    /// the perturbation holds for about 1/(1 − ρ) steps. 0 (the default) is white noise, the
-    /// same draws as before the option. Left out of the written configuration at 0.
+    /// start, so a perturbation holds for about 1/(1 − ρ) steps while each step's action is
+    /// still N(μ, σ²) on its own. PPO's log-probability is that marginal density; given the
+    /// last draw the action is N(μ + σρε_{t−1}, σ²(1 − ρ²)), so for ρ > 0 the ratio is an
+    /// approximation, as for other correlated-exploration schemes. 0 (the default) is white
+    /// noise, the same draws as before the option. Left out of the written configuration at 0.
     #[serde(skip_serializing_if = "is_zero")]
     pub exploration_correlation: f64,
 }
@@ -148,11 +150,11 @@ impl PolicyConfig {
                 "a finite value > 0",
             ));
         }
-        if !(0.0..1.0).contains(&self.exploration_correlation) {
+        if !(0.0..=0.999).contains(&self.exploration_correlation) {
             return Err(ConfigError::invalid(
                 "policy.exploration_correlation",
                 self.exploration_correlation,
-                "a value in [0, 1)",
+                "a value in [0, 0.999]",
             ));
         }
         Ok(())
@@ -666,8 +668,9 @@ impl ActingPolicy {
     /// Samples as [`Self::act`] does, with each environment's draw continuing its last one in
     /// `noise` by the policy's `exploration_correlation` ρ: ε_t = ρ ε_{t−1} + √(1 − ρ²) ξ_t,
     /// or a fresh ξ for an environment new to `noise` or [`ExplorationNoise::restart`]ed. Every
-    /// ε is standard normal, so the log-probability is the Gaussian's as before. At ρ = 0 the
-    /// actions and log-probabilities are bit for bit [`Self::act`]'s.
+    /// ε is standard normal on its own, and the log-probability is that Gaussian's, as before
+    /// (see [`PolicyConfig::exploration_correlation`]). At ρ = 0 the actions and
+    /// log-probabilities are bit for bit [`Self::act`]'s.
     pub fn act_exploring<R: Rng + ?Sized>(
         &mut self,
         obs: &[f32],
@@ -698,7 +701,7 @@ impl ActingPolicy {
             }
         }
         let rho = self.correlation;
-        let innovation = (1.0 - rho * rho).sqrt();
+        let innovation = (1.0 - f64::from(rho).powi(2)).sqrt() as f32;
         for (i, lp) in log_probs.iter_mut().enumerate() {
             let mut q = 0.0f32;
             if !deterministic {

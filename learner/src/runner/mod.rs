@@ -168,6 +168,16 @@ fn build_learner(
             layout
         );
     }
+    if ck.snapshot.policy.exploration_correlation != cfg.policy.exploration_correlation {
+        bail!(
+            "the checkpoint explores with policy.exploration_correlation = {}, the configuration \
+             with {}: a resumed run keeps its checkpoint's (--set \
+             policy.exploration_correlation={})",
+            ck.snapshot.policy.exploration_correlation,
+            cfg.policy.exploration_correlation,
+            ck.snapshot.policy.exploration_correlation
+        );
+    }
     if ck.snapshot.policy != cfg.policy {
         bail!("checkpoint network configuration does not match the configured [policy]");
     }
