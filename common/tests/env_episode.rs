@@ -90,6 +90,20 @@ fn each_termination_fires_exactly_at_its_threshold() {
     );
 }
 
+/// `cfg` hovering from rest: nominal parameters, no initial perturbation, no sensor noise.
+fn calm(mut cfg: EnvConfig) -> EnvConfig {
+    cfg.randomization = RandomizationConfig::nominal(&cfg.sim);
+    cfg.initial.position = 0.0;
+    cfg.initial.velocity = 0.0;
+    cfg.initial.attitude = 0.0;
+    cfg.initial.body_rate = 0.0;
+    cfg.initial.cable_tilt = 0.0;
+    cfg.initial.cable_slack = 0.0;
+    cfg.task.kind = TaskKind::Hover;
+    cfg.noise.enabled = false;
+    cfg
+}
+
 #[test]
 fn a_crash_terminates_and_the_time_limit_truncates() {
     // Zero thrust: in free fall the velocity error reaches 2 m/s (t ≈ 0.2 s) before the
@@ -118,17 +132,7 @@ fn a_crash_terminates_and_the_time_limit_truncates() {
     assert!((18..=26).contains(&stats.length), "{}", stats.length);
 
     // Scripted hover to the limit: truncated, not terminated, after exactly 50 steps.
-    let mut calm = (*cfg).clone();
-    calm.randomization = RandomizationConfig::nominal(&calm.sim);
-    calm.initial.position = 0.0;
-    calm.initial.velocity = 0.0;
-    calm.initial.attitude = 0.0;
-    calm.initial.body_rate = 0.0;
-    calm.initial.cable_tilt = 0.0;
-    calm.initial.cable_slack = 0.0;
-    calm.task.kind = TaskKind::Hover;
-    calm.noise.enabled = false;
-    let mut env = Env::new(Arc::new(calm), 2, 0).expect("env");
+    let mut env = Env::new(Arc::new(calm((*cfg).clone())), 2, 0).expect("env");
     env.reset(&mut obs).expect("reset");
     let hover = env.hover_action();
     for k in 1..=50 {
@@ -665,17 +669,9 @@ fn training_settings_act_in_training_and_evaluations_fly_without_them() {
     assert_eq!(fall(pos_only), protocol);
 
     // A shorter training episode truncates there; evaluations fly the full length.
-    let mut calm = EnvConfig::paper();
-    calm.randomization = RandomizationConfig::nominal(&calm.sim);
-    calm.initial.position = 0.0;
-    calm.initial.velocity = 0.0;
-    calm.initial.attitude = 0.0;
-    calm.initial.body_rate = 0.0;
-    calm.initial.cable_tilt = 0.0;
-    calm.task.kind = TaskKind::Hover;
-    calm.noise.enabled = false;
-    calm.episode_steps = 40;
-    calm.training.episode_steps = Some(15);
+    let mut short = calm(EnvConfig::paper());
+    short.episode_steps = 40;
+    short.training.episode_steps = Some(15);
     let length = |cfg: EnvConfig| {
         let mut env = Env::new(Arc::new(cfg), 2, 0).expect("env");
         let mut obs = vec![0.0f32; env.obs_dim()];
@@ -690,8 +686,8 @@ fn training_settings_act_in_training_and_evaluations_fly_without_them() {
         }
         panic!("no truncation");
     };
-    assert_eq!(length(calm.clone()), 15);
-    assert_eq!(length(calm.without_training_emphasis()), 40);
+    assert_eq!(length(short.clone()), 15);
+    assert_eq!(length(short.without_training_emphasis()), 40);
 }
 
 #[test]

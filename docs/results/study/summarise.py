@@ -35,7 +35,8 @@ def row(name, d):
         ess = num(r["steady_state_error"])
         ratio = num(r["settling_ratio"])
         out.append(
-            f"{100 * ess:.2f}, {r['settled'] or 0}/{r['episodes']}"
+            (f"{100 * ess:.2f}" if ess is not None else "—")
+            + f", {r['settled'] or 0}/{r['episodes']}"
             + (f", {ratio:.2f}" if ratio is not None else "")
         )
     cells = [r for r in g if r["suite"].startswith("grid_tracking")]
