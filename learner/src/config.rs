@@ -201,6 +201,24 @@ fn located(e: ConfigError, at: &str) -> ConfigError {
     }
 }
 
+/// The text of the configuration file `path`.
+fn read_text(path: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// A parse error of the file `path`, with the file named.
+fn in_file(path: &Path, e: ConfigError) -> ConfigError {
+    match e {
+        ConfigError::Parse { message } => ConfigError::Parse {
+            message: format!("{}: {message}", path.display()),
+        },
+        other => other,
+    }
+}
+
 impl TrainConfig {
     /// Parses TOML `text` (empty: all defaults) with `overrides` on top, and validates.
     pub fn from_toml_str(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
@@ -212,18 +230,13 @@ impl TrainConfig {
     /// defaults, and a run whose `[net]` a later version refuses (one configured before a
     /// bound existed) still evaluates. Everything else is read and checked as for training.
     pub fn from_file_for_evaluation(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
-        let mut table = config::parse_table(&text).map_err(|e| match e {
-            ConfigError::Parse { message } => ConfigError::Parse {
-                message: format!("{}: {message}", path.display()),
-            },
-            other => other,
-        })?;
-        table.remove("net");
-        Self::from_table(table, &[])
+        let text = read_text(path)?;
+        config::parse_table(&text)
+            .and_then(|mut table| {
+                table.remove("net");
+                Self::from_table(table, &[])
+            })
+            .map_err(|e| in_file(path, e))
     }
 
     /// [`Self::from_toml_str`] on a parsed table.
@@ -286,16 +299,8 @@ impl TrainConfig {
 
     /// Reads a file (see [`Self::from_toml_str`]).
     pub fn from_file(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_toml_str(&text, overrides).map_err(|e| match e {
-            ConfigError::Parse { message } => ConfigError::Parse {
-                message: format!("{}: {message}", path.display()),
-            },
-            other => other,
-        })
+        let text = read_text(path)?;
+        Self::from_toml_str(&text, overrides).map_err(|e| in_file(path, e))
     }
 
     /// Refuses nonsense with the field named.
