@@ -493,6 +493,36 @@ fn vec_env_reports_final_observations_and_episode_stats() {
         steps,
         v.envs().iter().map(|e| e.steps()).collect::<Vec<_>>()
     );
+    // So is a bad observed batch, by its own name, before anything moves.
+    let err = v
+        .step_observing(&hover, &hover[..a])
+        .expect_err("short batch");
+    assert!(
+        matches!(
+            err,
+            EnvError::BufferLength {
+                what: "observed action batch",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = v.step_observing(&hover, &bad).expect_err("NaN");
+    assert!(
+        matches!(
+            err,
+            EnvError::NonFiniteAction {
+                env: 1,
+                index: 1,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert_eq!(
+        steps,
+        v.envs().iter().map(|e| e.steps()).collect::<Vec<_>>()
+    );
 }
 
 #[test]

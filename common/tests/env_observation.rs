@@ -345,3 +345,115 @@ fn noise_is_clipped_at_the_stated_bounds() {
         );
     }
 }
+
+/// `step_observing` flies the taken action and writes the observed one into the observation's
+/// action entries, clipped and (in the reference profile) filtered the way the taken one is;
+/// everything else is the plain step's, bit for bit, and observing the taken action is `step`.
+#[test]
+fn step_observing_records_the_observed_action_and_flies_the_taken_one() {
+    for cfg in [EnvConfig::paper(), EnvConfig::reference()] {
+        let filtered = cfg.action.filter_cutoff_hz;
+        let fs = 1.0 / cfg.policy_dt();
+        let cfg = Arc::new(cfg);
+        let mut plain = Env::new(Arc::clone(&cfg), 7, 3).expect("env");
+        let mut same = Env::new(Arc::clone(&cfg), 7, 3).expect("env");
+        let mut seen = Env::new(Arc::clone(&cfg), 7, 3).expect("env");
+        let d = plain.obs_dim();
+        let (mut o_plain, mut o_same, mut o_seen) = (vec![0.0; d], vec![0.0; d], vec![0.0; d]);
+        plain.reset(&mut o_plain).expect("reset");
+        same.reset(&mut o_same).expect("reset");
+        seen.reset(&mut o_seen).expect("reset");
+        let layout = plain.layout().clone();
+        let prev = layout.block("previous_action").expect("block").clone();
+        let hist = layout.block("history_action").expect("block").clone();
+        let a = plain.action_dim();
+        let initial: Vec<f64> = o_seen[prev.range()].iter().map(|&x| f64::from(x)).collect();
+        let mut shadow = filtered.map(|fc| Butterworth::new(fc, fs));
+        let mut init = [0.0; 4];
+        init[..a].copy_from_slice(&initial);
+        if let Some(f) = &mut shadow {
+            f.reset(&init);
+        }
+        let hover = plain.hover_action();
+        let mut last_clipped: Option<Vec<f64>> = None;
+        for t in 0..60 {
+            let taken: Vec<f32> = (0..a)
+                .map(|i| hover[i] + 0.2 * ((t * 7 + i * 3) as f32 * 0.37).sin())
+                .collect();
+            // Off by a noise-sized amount, and out of range on one entry every few steps.
+            let observed: Vec<f32> = (0..a)
+                .map(|i| match (t + i) % 5 {
+                    0 => 1.7,
+                    _ => taken[i] - 0.3 * ((t + 2 * i) as f32 * 0.91).cos(),
+                })
+                .collect();
+            let r_plain = plain.step(&taken, &mut o_plain).expect("step");
+            let r_same = same
+                .step_observing(&taken, &taken, &mut o_same)
+                .expect("step");
+            let r_seen = seen
+                .step_observing(&taken, &observed, &mut o_seen)
+                .expect("step");
+            assert_eq!(
+                o_same, o_plain,
+                "observing the taken action is step (t {t})"
+            );
+            assert_eq!(r_same.reward.to_bits(), r_plain.reward.to_bits());
+            assert_eq!(r_seen.reward.to_bits(), r_plain.reward.to_bits(), "t {t}");
+            assert_eq!(r_seen.terminated, r_plain.terminated);
+            assert_eq!(
+                seen.sim().state(),
+                plain.sim().state(),
+                "the taken action flies"
+            );
+            let clipped: Vec<f64> = observed
+                .iter()
+                .map(|&x| f64::from(x).clamp(-1.0, 1.0))
+                .collect();
+            let mut c = [0.0; 4];
+            c[..a].copy_from_slice(&clipped);
+            let applied = match &mut shadow {
+                Some(f) => f.apply(&c),
+                None => c,
+            };
+            for i in 0..a {
+                assert_eq!(
+                    o_seen[prev.offset + i],
+                    applied[i] as f32,
+                    "t {t} entry {i}"
+                );
+            }
+            if let (true, Some(last)) = (hist.rows > 0, &last_clipped) {
+                // The newest history row is the last observation's, with the observed action
+                // that led to it.
+                let newest = hist.offset + (hist.rows - 1) * a;
+                for i in 0..a {
+                    assert_eq!(o_seen[newest + i], last[i] as f32, "t {t} entry {i}");
+                }
+            }
+            last_clipped = Some(clipped.clone());
+            for k in 0..d {
+                if !prev.range().contains(&k) && !hist.range().contains(&k) {
+                    assert_eq!(
+                        o_seen[k].to_bits(),
+                        o_plain[k].to_bits(),
+                        "entry {k}, t {t}"
+                    );
+                }
+            }
+            assert!(r_plain.terminated.is_none() && !r_plain.truncated, "t {t}");
+        }
+        // A bad observed action is refused by name, before the step.
+        let e = seen
+            .step_observing(&hover, &vec![f32::NAN; a], &mut o_seen)
+            .expect_err("NaN");
+        assert!(
+            e.to_string().contains("NaN") || e.to_string().contains("finite"),
+            "{e}"
+        );
+        let e = seen
+            .step_observing(&hover, &hover[..a - 1], &mut o_seen)
+            .expect_err("short");
+        assert!(e.to_string().contains("action"), "{e}");
+    }
+}

@@ -224,6 +224,24 @@ fn correlated_exploration_keeps_each_action_gaussian_and_white_noise_unchanged()
         .expect("json")
         .contains("exploration_correlation"));
 
+    // The means come with every sample: they are the deterministic actions.
+    let mut r = ChaCha8Rng::seed_from_u64(3);
+    let sampled = p.act_exploring(&obs, n, &mut noise, &mut r).expect("act");
+    let det = p.act(&obs, n, true, &mut r).expect("act");
+    assert_eq!(sampled.means, det.actions);
+    assert_eq!(det.means, det.actions);
+    assert_ne!(sampled.actions, sampled.means);
+
+    // observe_mean_action travels in the snapshot too, and is left out when off.
+    assert!(!p.observes_mean_action());
+    assert!(!json.contains("observe_mean_action"), "{json}");
+    s.policy.observe_mean_action = true;
+    let back = PolicySnapshot::from_bytes(&s.to_bytes().expect("bytes")).expect("parse");
+    assert!(back.policy.observe_mean_action);
+    assert!(ActingPolicy::from_snapshot(&back)
+        .expect("policy")
+        .observes_mean_action());
+
     // Out of range is refused by name.
     for bad in [1.0, 0.9995, -0.1, f64::NAN] {
         s.policy.exploration_correlation = bad;

@@ -18,6 +18,7 @@ fn tiny_cfg() -> PolicyConfig {
         log_std_init: -0.3,
         obs_clip: 10.0,
         exploration_correlation: 0.0,
+        observe_mean_action: false,
     }
 }
 
@@ -238,6 +239,7 @@ fn ppo_solves_a_point_mass_in_seconds() {
         log_std_init: -0.5,
         obs_clip: 10.0,
         exploration_correlation: 0.0,
+        observe_mean_action: false,
     };
     let cfg = PpoConfig {
         lr: 3e-3,
@@ -289,6 +291,7 @@ fn fused_gradients_equal_candle_autograd() {
                 log_std_init: 0.2,
                 obs_clip: 10.0,
                 exploration_correlation: 0.0,
+                observe_mean_action: false,
             },
             None,
         ),
@@ -439,6 +442,7 @@ fn bf16_gradients_match_candle_autograd_within_bf16_rounding() {
                 log_std_init: 0.2,
                 obs_clip: 10.0,
                 exploration_correlation: 0.0,
+                observe_mean_action: false,
             },
             None,
             70,

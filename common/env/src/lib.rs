@@ -212,6 +212,9 @@ pub struct Env {
     episode: Episode,
     tvec: TvecController,
     filter: Option<Butterworth>,
+    /// The filter run on the observed actions ([`Env::step_observing`]): the same inputs as
+    /// `filter` unless a step observes another action than it flies.
+    seen_filter: Option<Butterworth>,
     delay: ActionDelay,
     refs: ReferenceWindow,
     step: u32,
@@ -219,6 +222,9 @@ pub struct Env {
     history_head: usize,
     raw_actions: VecDeque<ActionVec>,
     applied: ActionVec,
+    /// The applied action as the observation reports it (`applied` unless a step observes
+    /// another action than it flies).
+    seen_applied: ActionVec,
     initial_action: ActionVec,
     measured: Measured,
     next_impulse_tick: u64,
@@ -276,6 +282,7 @@ impl Env {
             sim,
             episode,
             tvec,
+            seen_filter: filter.clone(),
             filter,
             delay,
             refs: ReferenceWindow::default(),
@@ -284,6 +291,7 @@ impl Env {
             history_head: 0,
             raw_actions: VecDeque::with_capacity(n + 1),
             applied: [0.0; MAX_ACTION_DIM],
+            seen_applied: [0.0; MAX_ACTION_DIM],
             initial_action: [0.0; MAX_ACTION_DIM],
             measured: Measured {
                 x_q: Vector3::zeros(),
@@ -444,7 +452,11 @@ impl Env {
         }
         self.initial_action = initial;
         self.applied = initial;
-        if let Some(f) = &mut self.filter {
+        self.seen_applied = initial;
+        for f in [&mut self.filter, &mut self.seen_filter]
+            .into_iter()
+            .flatten()
+        {
             f.reset(&initial);
         }
         match &mut self.delay {
@@ -616,6 +628,8 @@ impl Env {
     /// reference window for this step. `euler`: the true state's ZYX angles when the caller
     /// has them.
     fn observe(&mut self, raw: &ActionVec, euler: Option<Vector3<f64>>, obs: &mut [f32]) {
+        // `raw` and `seen_applied` are the observed actions: the flown ones unless the step
+        // observed others (`Env::step_observing`).
         let m = self.measure(euler);
         self.measured = m;
         let a = self.action_dim();
@@ -639,7 +653,7 @@ impl Env {
         body(m.v_q - cur.v_q, &mut e[9..12]);
         let mut k = STATE_DIM + ERROR_DIM;
         for i in 0..a {
-            obs[k + i] = self.applied[i] as f32;
+            obs[k + i] = self.seen_applied[i] as f32;
         }
         k += a;
 
@@ -715,15 +729,26 @@ impl Env {
     /// Takes one policy step with `action` (clipped to [−1, 1]; NaN is refused) and writes the
     /// next observation into `obs`. After `terminated` or `truncated`, call [`Env::reset`].
     pub fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
-        self.step_indexed(0, action, obs)
+        self.step_indexed(0, action, None, obs)
     }
 
-    pub(crate) fn step_indexed(
+    /// Flies `action` as [`Env::step`] does, but the observation's action entries (the
+    /// applied action and, from this step on, the history's action rows) record `observed`
+    /// (clipped and filtered the same way) instead. A training rollout passes the policy's
+    /// mean here so that the observation does not reveal the exploration noise
+    /// (`policy.observe_mean_action`). The physics, reward and termination see only `action`;
+    /// with `observed == action` this is `step` bit for bit.
+    pub fn step_observing(
         &mut self,
-        env_index: usize,
         action: &[f32],
+        observed: &[f32],
         obs: &mut [f32],
     ) -> Result<StepOutcome, EnvError> {
+        self.step_indexed(0, action, Some(observed), obs)
+    }
+
+    /// `action` clipped to [−1, 1], with a non-finite or missing entry refused.
+    fn clipped(&self, env_index: usize, action: &[f32]) -> Result<ActionVec, EnvError> {
         let a = self.action_dim();
         if action.len() != a {
             return Err(EnvError::ActionLength {
@@ -731,7 +756,6 @@ impl Env {
                 got: action.len(),
             });
         }
-        self.check_obs(obs)?;
         let mut raw = [0.0; MAX_ACTION_DIM];
         for (i, &x) in action.iter().enumerate() {
             if !x.is_finite() {
@@ -743,9 +767,29 @@ impl Env {
             }
             raw[i] = f64::from(x).clamp(-1.0, 1.0);
         }
+        Ok(raw)
+    }
+
+    pub(crate) fn step_indexed(
+        &mut self,
+        env_index: usize,
+        action: &[f32],
+        observed: Option<&[f32]>,
+        obs: &mut [f32],
+    ) -> Result<StepOutcome, EnvError> {
+        let raw = self.clipped(env_index, action)?;
+        let seen = match observed {
+            Some(o) => self.clipped(env_index, o)?,
+            None => raw,
+        };
+        self.check_obs(obs)?;
         self.applied = match &mut self.filter {
             Some(f) => f.apply(&raw),
             None => raw,
+        };
+        self.seen_applied = match &mut self.seen_filter {
+            Some(f) => f.apply(&seen),
+            None => seen,
         };
         let fault = self.advance_plant();
         self.step += 1;
@@ -776,7 +820,7 @@ impl Env {
 
         self.raw_actions.pop_front();
         self.raw_actions.push_back(raw);
-        self.observe(&raw, Some(euler), obs);
+        self.observe(&seen, Some(euler), obs);
 
         let finished = (terminated.is_some() || truncated).then(|| {
             let n = f64::from(self.step);

@@ -155,30 +155,52 @@ impl VecEnv {
     /// whose episode ends. A batch of the wrong length or with a NaN or infinite entry is
     /// refused before any environment moves.
     pub fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        self.step_batch(actions, None)
+    }
+
+    /// Steps as [`VecEnv::step`] does, with each environment's observation recording its row
+    /// of `observed` as the action taken ([`Env::step_observing`]): a training rollout's
+    /// policy means, so that the observations do not reveal the exploration noise.
+    pub fn step_observing(&mut self, actions: &[f32], observed: &[f32]) -> Result<(), EnvError> {
+        self.step_batch(actions, Some(observed))
+    }
+
+    fn step_batch(&mut self, actions: &[f32], observed: Option<&[f32]>) -> Result<(), EnvError> {
         let n = self.envs.len();
-        if actions.len() != n * self.action_dim {
-            return Err(EnvError::BufferLength {
-                what: "action batch",
-                expected: n * self.action_dim,
-                got: actions.len(),
-            });
-        }
         // Refuse a bad batch before any environment moves, so an error leaves the batch as it was.
-        if let Some(k) = actions.iter().position(|x| !x.is_finite()) {
-            return Err(EnvError::NonFiniteAction {
-                env: k / self.action_dim,
-                index: k % self.action_dim,
-                value: actions[k],
-            });
+        for (what, batch) in [
+            ("action batch", Some(actions)),
+            ("observed action batch", observed),
+        ] {
+            let Some(batch) = batch else { continue };
+            if batch.len() != n * self.action_dim {
+                return Err(EnvError::BufferLength {
+                    what,
+                    expected: n * self.action_dim,
+                    got: batch.len(),
+                });
+            }
+            if let Some(k) = batch.iter().position(|x| !x.is_finite()) {
+                return Err(EnvError::NonFiniteAction {
+                    env: k / self.action_dim,
+                    index: k % self.action_dim,
+                    value: batch[k],
+                });
+            }
         }
         self.finished.clear();
         let threads = self.threads.min(n);
         let per = n.div_ceil(threads);
         let (d, a) = (self.obs_dim, self.action_dim);
+        let seen: Vec<Option<&[f32]>> = match observed {
+            Some(o) => o.chunks(per * a).map(Some).collect(),
+            None => vec![None; n.div_ceil(per)],
+        };
         let chunks = self
             .envs
             .chunks_mut(per)
             .zip(actions.chunks(per * a))
+            .zip(seen)
             .zip(self.obs.chunks_mut(per * d))
             .zip(self.final_obs.chunks_mut(per * d))
             .zip(self.rewards.chunks_mut(per))
@@ -186,11 +208,14 @@ impl VecEnv {
             .zip(self.truncated.chunks_mut(per))
             .enumerate()
             .map(
-                |(k, ((((((envs, acts), obs), final_obs), rewards), terminated), truncated))| {
+                |(
+                    k,
+                    (((((((envs, acts), seen), obs), final_obs), rewards), terminated), truncated),
+                )| {
                     (
                         k * per,
                         envs,
-                        acts,
+                        (acts, seen),
                         Slots {
                             obs,
                             final_obs,
@@ -231,7 +256,7 @@ impl VecEnv {
 fn step_chunk(
     base: usize,
     envs: &mut [Env],
-    actions: &[f32],
+    (actions, observed): (&[f32], Option<&[f32]>),
     s: Slots<'_>,
     d: usize,
     a: usize,
@@ -239,7 +264,8 @@ fn step_chunk(
     let mut finished = Vec::new();
     for (i, env) in envs.iter_mut().enumerate() {
         let obs = &mut s.obs[i * d..(i + 1) * d];
-        let out = env.step_indexed(base + i, &actions[i * a..(i + 1) * a], obs)?;
+        let seen = observed.map(|o| &o[i * a..(i + 1) * a]);
+        let out = env.step_indexed(base + i, &actions[i * a..(i + 1) * a], seen, obs)?;
         s.rewards[i] = out.reward as f32;
         s.terminated[i] = out.terminated.is_some();
         s.truncated[i] = out.truncated;

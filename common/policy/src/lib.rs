@@ -79,10 +79,23 @@ pub struct PolicyConfig {
     /// noise, the same draws as before the option. Left out of the written configuration at 0.
     #[serde(skip_serializing_if = "is_zero")]
     pub exploration_correlation: f64,
+    /// Training rollouts record the policy's mean action, not the sampled one, in the
+    /// observation's action entries (the applied action and the history's action rows); the
+    /// quadrotor still flies the sample. The observation then carries no trace of the
+    /// exploration noise: with a sampled history a policy can read its last draw and, under
+    /// correlated noise, learn to cancel the draw it predicts, a feedback that misfires when
+    /// it flies without noise. A deterministic flight (evaluation, deployment) is unchanged:
+    /// its mean is its action. Off by default, and then left out of the written configuration.
+    #[serde(skip_serializing_if = "is_false")]
+    pub observe_mean_action: bool,
 }
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 impl Default for PolicyConfig {
@@ -95,6 +108,7 @@ impl Default for PolicyConfig {
             log_std_init: 0.0,
             obs_clip: 10.0,
             exploration_correlation: 0.0,
+            observe_mean_action: false,
         }
     }
 }
@@ -110,6 +124,7 @@ impl PolicyConfig {
             log_std_init: 0.0,
             obs_clip: 10.0,
             exploration_correlation: 0.0,
+            observe_mean_action: false,
         }
     }
 
@@ -523,6 +538,8 @@ pub struct ActOutput {
     pub log_probs: Vec<f32>,
     /// Value estimates, `[B]`.
     pub values: Vec<f32>,
+    /// The Gaussian's means, `[B, A]` (the actions when deterministic).
+    pub means: Vec<f32>,
 }
 
 /// A frozen policy for actors and evaluators: a snapshot's weights and normaliser, no
@@ -539,6 +556,8 @@ pub struct ActingPolicy {
     fast: Option<Bf16Acting>,
     /// [`PolicyConfig::exploration_correlation`].
     correlation: f32,
+    /// [`PolicyConfig::observe_mean_action`].
+    observe_mean: bool,
 }
 
 /// Each environment's last exploration draw, kept between steps for correlated exploration
@@ -610,6 +629,7 @@ impl ActingPolicy {
             scratch: Vec::new(),
             fast,
             correlation: s.policy.exploration_correlation as f32,
+            observe_mean: s.policy.observe_mean_action,
         })
     }
 
@@ -633,6 +653,12 @@ impl ActingPolicy {
         let mean = self.net.actor_mean(&x)?.flatten_all()?.to_vec1::<f32>()?;
         let values = self.net.value(&x)?.to_vec1::<f32>()?;
         Ok((mean, values))
+    }
+
+    /// Whether a training rollout records the mean action in the observations
+    /// ([`PolicyConfig::observe_mean_action`]).
+    pub fn observes_mean_action(&self) -> bool {
+        self.observe_mean
     }
 
     /// Policy version of the snapshot.
@@ -689,7 +715,8 @@ impl ActingPolicy {
         mut noise: Option<&mut ExplorationNoise>,
         rng: &mut R,
     ) -> PolicyResult<ActOutput> {
-        let (mut actions, values) = self.forward(obs, n)?;
+        let (means, values) = self.forward(obs, n)?;
+        let mut actions = means.clone();
         let a = self.net.action_dim;
         let mut log_probs = vec![0.0f32; n];
         let log_norm: f32 = self.std.iter().map(|s| s.ln()).sum::<f32>()
@@ -732,6 +759,7 @@ impl ActingPolicy {
             actions,
             log_probs,
             values,
+            means,
         })
     }
 

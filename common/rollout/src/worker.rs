@@ -126,7 +126,11 @@ impl RolloutWorker {
                 .act_exploring(self.envs.observations(), n, &mut self.noise, &mut self.rng)
                 .map_err(pe)?;
             c.obs.extend_from_slice(self.envs.observations());
-            self.envs.step(&out.actions)?;
+            if policy.observes_mean_action() {
+                self.envs.step_observing(&out.actions, &out.means)?;
+            } else {
+                self.envs.step(&out.actions)?;
+            }
             for i in 0..n {
                 if self.envs.terminated()[i] || self.envs.truncated()[i] {
                     self.noise.restart(i);

@@ -178,6 +178,15 @@ fn build_learner(
             ck.snapshot.policy.exploration_correlation
         );
     }
+    if ck.snapshot.policy.observe_mean_action != cfg.policy.observe_mean_action {
+        bail!(
+            "the checkpoint was trained with policy.observe_mean_action = {}, the configuration \
+             has {}: a resumed run keeps its checkpoint's (--set policy.observe_mean_action={})",
+            ck.snapshot.policy.observe_mean_action,
+            cfg.policy.observe_mean_action,
+            ck.snapshot.policy.observe_mean_action
+        );
+    }
     if ck.snapshot.policy != cfg.policy {
         bail!("checkpoint network configuration does not match the configured [policy]");
     }
