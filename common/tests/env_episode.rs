@@ -787,3 +787,108 @@ fn the_training_table_is_read_checked_and_kept() {
         .to_string();
     assert!(e.contains("termination"), "{e}");
 }
+
+#[test]
+fn training_flies_a_failed_start_again_up_to_the_retry_limit() {
+    // Zero thrust fails every start on the velocity bound after 18–26 steps (0.18–0.26 s).
+    // Each entry: the episode flown and how many times in a row its start had been retried.
+    let falls = |cfg: EnvConfig, n: usize| {
+        let mut env = Env::new(Arc::new(cfg), 4, 1).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let mut flown = Vec::new();
+        for _ in 0..n {
+            flown.push((env.episode().clone(), env.start_retries()));
+            let mut ended = false;
+            for _ in 0..200 {
+                let out = env.step(&[-1.0, 0.0, 0.0, 0.0], &mut obs).expect("step");
+                if out.finished.is_some() {
+                    assert!(out.terminated.is_some());
+                    ended = true;
+                    break;
+                }
+            }
+            assert!(ended, "the fall ends the episode");
+            env.reset(&mut obs).expect("reset");
+        }
+        flown
+    };
+    let mut cfg = EnvConfig::paper();
+    cfg.episode_steps = 200;
+    cfg.training.failed_start_retries = Some(2);
+    cfg.validate().expect("valid");
+    let f = falls(cfg.clone(), 7);
+    assert_eq!(
+        f.iter().map(|(_, r)| *r).collect::<Vec<_>>(),
+        [0, 1, 2, 0, 1, 2, 0]
+    );
+    assert!(
+        f[0].0 == f[1].0 && f[1].0 == f[2].0,
+        "the same start, flown again"
+    );
+    assert!(f[3].0 == f[4].0 && f[4].0 == f[5].0);
+    assert!(
+        f[2].0 != f[3].0 && f[5].0 != f[6].0,
+        "a new start after the limit"
+    );
+    // A failure after the window is not retried (the falls end after 0.18 s).
+    cfg.training.retry_failures_within = Some(0.1);
+    let late = falls(cfg.clone(), 4);
+    assert!(late.iter().all(|(_, r)| *r == 0));
+    assert!(late.windows(2).all(|w| w[0].0 != w[1].0));
+    cfg.training.retry_failures_within = Some(0.5);
+    assert_eq!(falls(cfg.clone(), 3)[1].1, 1);
+    // Evaluations never retry; without the setting the draws are the plain run's.
+    let eval = falls(cfg.without_training_emphasis(), 4);
+    let mut plain = EnvConfig::paper();
+    plain.episode_steps = 200;
+    let plain = falls(plain, 4);
+    assert!(eval.iter().all(|(_, r)| *r == 0));
+    assert_eq!(
+        eval.iter().map(|(e, _)| e.clone()).collect::<Vec<_>>(),
+        plain.iter().map(|(e, _)| e.clone()).collect::<Vec<_>>()
+    );
+
+    // A batch retries inside its automatic reset: the failed environment starts again
+    // from the same draws.
+    let mut batch = EnvConfig::paper();
+    batch.episode_steps = 30;
+    batch.training.failed_start_retries = Some(1);
+    let mut v = VecEnv::new(Arc::new(batch), 2, 3, 1).expect("envs");
+    let first: Vec<_> = v.envs().iter().map(|e| e.episode().clone()).collect();
+    let hover = v.envs()[1].hover_action();
+    let a = v.action_dim();
+    let mut acts = vec![0.0f32; 2 * a];
+    acts[0] = -1.0;
+    acts[a..].copy_from_slice(&hover);
+    let mut failed = false;
+    for _ in 0..30 {
+        v.step(&acts).expect("step");
+        if v.terminated()[0] {
+            failed = true;
+            break;
+        }
+    }
+    assert!(failed, "the falling environment fails");
+    assert_eq!(v.envs()[0].episode(), &first[0]);
+    assert_eq!(v.envs()[0].start_retries(), 1);
+
+    // Checked by name.
+    for (text, field) in [
+        (
+            "[training]\nfailed_start_retries = 5000",
+            "training.failed_start_retries",
+        ),
+        (
+            "[training]\nretry_failures_within = 1.0",
+            "training.retry_failures_within",
+        ),
+        (
+            "[training]\nfailed_start_retries = 2\nretry_failures_within = -1.0",
+            "training.retry_failures_within",
+        ),
+    ] {
+        let e = EnvConfig::from_toml_str(text).expect_err(text).to_string();
+        assert!(e.contains(field), "{text}: {e}");
+    }
+}

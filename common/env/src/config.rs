@@ -158,6 +158,25 @@ pub struct TrainingConfig {
     pub max_payload_velocity_error: Option<f64>,
     /// In place of `initial.cable_tilt`, rad.
     pub cable_tilt: Option<f64>,
+    /// Hard starts flown again: a training episode that fails (any termination but a
+    /// numerical fault) within `retry_failures_within` seconds is flown again from the same
+    /// start (the same plant, reference and initial state; fresh sensor noise and, under the
+    /// reference queue, delays), up to this many times in a row, before a new start is drawn.
+    /// The start distribution is the configured one; only the starts the policy fails on come
+    /// back. Unlike the fields above it names no field: it only acts in training.
+    pub failed_start_retries: Option<u32>,
+    /// The window for `failed_start_retries`, s from the episode's start (unset: the whole
+    /// episode).
+    pub retry_failures_within: Option<f64>,
+}
+
+/// [`TrainingConfig::failed_start_retries`] as an environment flies it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StartRetry {
+    /// Retries in a row of one start.
+    pub max: u32,
+    /// A failure after this step is not retried.
+    pub within_steps: u32,
 }
 
 impl TrainingConfig {
@@ -805,6 +824,17 @@ impl EnvConfig {
         env
     }
 
+    /// Whether and how training flies failed starts again
+    /// ([`TrainingConfig::failed_start_retries`]); `None` when unset or 0.
+    pub fn start_retry(&self) -> Option<StartRetry> {
+        let max = self.training.failed_start_retries.filter(|&m| m > 0)?;
+        let within_steps = match self.training.retry_failures_within {
+            Some(t) => (t / self.policy_dt()).floor().min(f64::from(u32::MAX)) as u32,
+            None => u32::MAX,
+        };
+        Some(StartRetry { max, within_steps })
+    }
+
     /// The policy step, s.
     pub fn policy_dt(&self) -> f64 {
         self.sim.integrator.dt * f64::from(self.sim.integrator.substeps)
@@ -1010,6 +1040,25 @@ impl EnvConfig {
         if let Some(v) = tr.cable_tilt {
             if !(v.is_finite() && (0.0..=PI).contains(&v)) {
                 return Err(ConfigError::invalid("training.cable_tilt", v, "0..=π rad"));
+            }
+        }
+        if let Some(v) = tr.failed_start_retries {
+            if v > 1000 {
+                return Err(ConfigError::invalid(
+                    "training.failed_start_retries",
+                    v,
+                    "0..=1000",
+                ));
+            }
+        }
+        if let Some(v) = tr.retry_failures_within {
+            positive("training.retry_failures_within", v)?;
+            if tr.failed_start_retries.is_none() {
+                return Err(ConfigError::invalid(
+                    "training.retry_failures_within",
+                    v,
+                    "only with training.failed_start_retries",
+                ));
             }
         }
 

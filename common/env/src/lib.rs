@@ -47,7 +47,7 @@ pub use action::{
 pub use config::{
     ActionConfig, ActionKind, ClippedGaussian, DelayModel, EnvConfig, InitialStateConfig,
     InnerLoopState, NoiseConfig, ObservationConfig, Profile, QuadPoint, RandomizationConfig, Range,
-    TaskConfig, TaskKind, TrainingConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
+    StartRetry, TaskConfig, TaskKind, TrainingConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
     REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
 pub use disturbance::DisturbanceConfig;
@@ -233,6 +233,12 @@ pub struct Env {
     weights: RewardTerms,
     action_rate_weights: Vec<f64>,
     row_dim: usize,
+    /// [`TrainingConfig::failed_start_retries`], read before the table is applied.
+    retry: Option<StartRetry>,
+    /// The episode failed inside the retry window: the next [`Env::reset`] flies its start again.
+    retry_pending: bool,
+    /// How many times in a row the current start has been flown again.
+    retried: u32,
 }
 
 impl Env {
@@ -244,6 +250,7 @@ impl Env {
     /// passes a configuration without its training settings.
     pub fn new(cfg: Arc<EnvConfig>, seed: u64, stream: u64) -> Result<Self, ConfigError> {
         cfg.validate()?;
+        let retry = cfg.start_retry();
         let cfg = if cfg.training.is_empty() {
             cfg
         } else {
@@ -308,6 +315,9 @@ impl Env {
             action_rate_weights,
             row_dim,
             cfg,
+            retry,
+            retry_pending: false,
+            retried: 0,
         };
         env.begin_episode_state();
         Ok(env)
@@ -372,8 +382,16 @@ impl Env {
         a[..self.action_dim()].iter().map(|&x| x as f32).collect()
     }
 
-    /// Starts a new randomised episode and writes its first observation into `obs`.
+    /// Starts a new randomised episode and writes its first observation into `obs`. Under
+    /// [`TrainingConfig::failed_start_retries`] a start that just failed is flown again instead.
     pub fn reset(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
+        if self.retry_pending {
+            self.check_obs(obs)?;
+            self.retry_pending = false;
+            self.retried += 1;
+            let episode = self.episode.clone();
+            return self.start(episode, obs);
+        }
         self.reset_with(&EpisodeOverrides::default(), obs)
     }
 
@@ -384,7 +402,18 @@ impl Env {
         obs: &mut [f32],
     ) -> Result<(), EnvError> {
         self.check_obs(obs)?;
+        self.retry_pending = false;
+        self.retried = 0;
         let episode = sample_episode(&self.cfg, overrides, &mut self.rng);
+        self.start(episode, obs)
+    }
+
+    /// How many times in a row the current start has been flown again (0 for a fresh draw).
+    pub fn start_retries(&self) -> u32 {
+        self.retried
+    }
+
+    fn start(&mut self, episode: Episode, obs: &mut [f32]) -> Result<(), EnvError> {
         self.sim = Simulator::with_mixer(episode.params.clone(), self.nominal_mixer.clone())
             .map_err(|e| EnvError::Params(e.to_string()))?;
         self.episode = episode;
@@ -809,6 +838,11 @@ impl Env {
             check_termination(&self.cfg.termination, &s, &cur, &euler, self.contact, time)
         };
         let truncated = terminated.is_none() && self.step >= self.cfg.episode_steps;
+        if let (Some(r), Some(cause)) = (self.retry, terminated) {
+            self.retry_pending = cause != TerminationCause::NumericalFault
+                && self.step <= r.within_steps
+                && self.retried < r.max;
+        }
 
         self.acc.ret += reward;
         for i in 0..3 {
