@@ -242,6 +242,21 @@ fn smoke_run_learns_resumes_and_refuses_bad_input() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("network configuration"), "{}", text(&o));
+    // The exploration settings are refused by name, with the value that resumes.
+    for (set, needle) in [
+        (
+            "policy.exploration_correlation=0.9",
+            "policy.exploration_correlation=0",
+        ),
+        (
+            "policy.observe_mean_action=true",
+            "policy.observe_mean_action=false",
+        ),
+    ] {
+        let o = run(&["--local", "--resume", d, "--set", set, "--quiet"]);
+        assert!(!o.status.success());
+        assert!(text(&o).contains(needle), "{set}: {}", text(&o));
+    }
     // Refused by the transport (a signing key that is not there), after the checkpoint
     // checks: the run folder is untouched too (config.toml used to be written before the
     // link was opened).
