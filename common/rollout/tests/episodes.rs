@@ -1,6 +1,7 @@
 //! The episode runner: its episodes are the environment's own (the same streams stepped by a
 //! `VecEnv` under the same deterministic policy finish with the same statistics, bit for bit),
-//! whatever the threads and the batch size, and it stops when asked.
+//! whatever the threads and the batch size, and it stops when asked. The training rollout
+//! records the mean action in its observations only when asked.
 
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -9,7 +10,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use roverfly_env::{EnvConfig, EpisodeOverrides, EpisodeStats, TaskKind, VecEnv};
 use roverfly_policy::{ActingPolicy, ActorCritic, Normalizer, PolicyConfig, PolicySnapshot};
-use roverfly_rollout::{run_episodes, EpisodeSpec, Schedule, SnapshotPolicy};
+use roverfly_rollout::{run_episodes, EpisodeSpec, RolloutWorker, Schedule, SnapshotPolicy};
 
 fn env() -> Arc<EnvConfig> {
     let mut cfg = EnvConfig::paper();
@@ -176,4 +177,50 @@ fn progress_counts_every_episode_and_a_stop_ends_the_run_with_an_error() {
     )
     .expect_err("empty batch");
     assert!(e.to_string().contains("at least one episode"), "{e}");
+}
+
+/// `policy.observe_mean_action`: a training rollout flies the sampled actions and, with the
+/// option on, writes the policy's means into the observations' action entries instead.
+#[test]
+fn the_observed_action_is_the_mean_only_when_asked() {
+    let cfg = env();
+    let (n, steps) = (4, 12);
+    for on in [false, true] {
+        let mut snap = snapshot(&cfg);
+        snap.policy.observe_mean_action = on;
+        let envs = VecEnv::new(Arc::clone(&cfg), n, 5, 1).expect("envs");
+        let layout = envs.envs()[0].layout().clone();
+        let prev = layout.block("previous_action").expect("block").clone();
+        let (d, a) = (envs.obs_dim(), envs.action_dim());
+        let mut worker = RolloutWorker::new(0, 0, envs, 9);
+        worker.set_policy(&snap).expect("policy");
+        let c = worker.collect(steps).expect("collect");
+        let mut p = ActingPolicy::from_snapshot(&snap).expect("policy");
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut checked = 0;
+        for t in 1..steps {
+            let rows = &c.obs[(t - 1) * n * d..t * n * d];
+            let means = p.act(rows, n, true, &mut rng).expect("act").actions;
+            for i in 0..n {
+                if c.terminated[(t - 1) * n + i] || c.truncated[(t - 1) * n + i] {
+                    continue;
+                }
+                let seen = &c.obs[(t * n + i) * d + prev.offset..][..a];
+                let taken = &c.actions[((t - 1) * n + i) * a..][..a];
+                let want: Vec<f32> = if on {
+                    &means[i * a..(i + 1) * a]
+                } else {
+                    taken
+                }
+                .iter()
+                .map(|x| x.clamp(-1.0, 1.0))
+                .collect();
+                assert_eq!(seen, &want[..], "on {on}, step {t}, env {i}");
+                let mean = &means[i * a..(i + 1) * a];
+                assert_ne!(mean, taken, "the rollout flies the sample, not the mean");
+                checked += 1;
+            }
+        }
+        assert!(checked > n * (steps - 1) / 2, "checked {checked}");
+    }
 }
