@@ -653,12 +653,11 @@ impl Env {
     }
 
     /// Builds observation `self.step` from fresh measurements into `obs`, then records its
-    /// history row (with `raw`, the raw action that led to it). The caller has refreshed the
-    /// reference window for this step. `euler`: the true state's ZYX angles when the caller
-    /// has them.
-    fn observe(&mut self, raw: &ActionVec, euler: Option<Vector3<f64>>, obs: &mut [f32]) {
-        // `raw` and `seen_applied` are the observed actions: the flown ones unless the step
-        // observed others (`Env::step_observing`).
+    /// history row (with `seen`, the raw action that led to it as the observation reports it:
+    /// the flown one unless the step observed another, [`Env::step_observing`]; the applied
+    /// block reports `seen_applied` likewise). The caller has refreshed the reference window
+    /// for this step. `euler`: the true state's ZYX angles when the caller has them.
+    fn observe(&mut self, seen: &ActionVec, euler: Option<Vector3<f64>>, obs: &mut [f32]) {
         let m = self.measure(euler);
         self.measured = m;
         let a = self.action_dim();
@@ -727,7 +726,7 @@ impl Env {
             let (refs, acts) = rest.split_at_mut(REFERENCE_ROW_DIM);
             refs.copy_from_slice(&row_ref);
             for i in 0..a {
-                acts[i] = raw[i] as f32;
+                acts[i] = seen[i] as f32;
             }
             self.history_head = (head + 1) % h;
         }

@@ -192,10 +192,9 @@ impl VecEnv {
         let threads = self.threads.min(n);
         let per = n.div_ceil(threads);
         let (d, a) = (self.obs_dim, self.action_dim);
-        let seen: Vec<Option<&[f32]>> = match observed {
-            Some(o) => o.chunks(per * a).map(Some).collect(),
-            None => vec![None; n.div_ceil(per)],
-        };
+        // Chunk k's rows of `observed`, or None for every chunk.
+        let seen =
+            (0..).map(|k| observed.map(|o| &o[k * per * a..((k + 1) * per * a).min(o.len())]));
         let chunks = self
             .envs
             .chunks_mut(per)

@@ -168,24 +168,27 @@ fn build_learner(
             layout
         );
     }
-    if ck.snapshot.policy.exploration_correlation != cfg.policy.exploration_correlation {
-        bail!(
-            "the checkpoint explores with policy.exploration_correlation = {}, the configuration \
-             with {}: a resumed run keeps its checkpoint's (--set \
-             policy.exploration_correlation={})",
-            ck.snapshot.policy.exploration_correlation,
-            cfg.policy.exploration_correlation,
-            ck.snapshot.policy.exploration_correlation
-        );
-    }
-    if ck.snapshot.policy.observe_mean_action != cfg.policy.observe_mean_action {
-        bail!(
-            "the checkpoint was trained with policy.observe_mean_action = {}, the configuration \
-             has {}: a resumed run keeps its checkpoint's (--set policy.observe_mean_action={})",
-            ck.snapshot.policy.observe_mean_action,
-            cfg.policy.observe_mean_action,
-            ck.snapshot.policy.observe_mean_action
-        );
+    // The exploration settings are named, with the value that resumes; the rest of [policy]
+    // is the network's shape.
+    let (trained, configured) = (&ck.snapshot.policy, &cfg.policy);
+    for (field, held, asked) in [
+        (
+            "exploration_correlation",
+            trained.exploration_correlation.to_string(),
+            configured.exploration_correlation.to_string(),
+        ),
+        (
+            "observe_mean_action",
+            trained.observe_mean_action.to_string(),
+            configured.observe_mean_action.to_string(),
+        ),
+    ] {
+        if held != asked {
+            bail!(
+                "the checkpoint was trained with policy.{field} = {held}, the configuration has \
+                 {asked}: a resumed run keeps its checkpoint's (--set policy.{field}={held})"
+            );
+        }
     }
     if ck.snapshot.policy != cfg.policy {
         bail!("checkpoint network configuration does not match the configured [policy]");
