@@ -228,6 +228,12 @@ enum Cmd {
         /// The correction window ends this long after the policy's failure, s.
         #[arg(long, default_value_t = 1.0)]
         margin_seconds: f64,
+        /// Also write the recovered episodes' corrected flights (each step's observation and
+        /// the corrected action flown there, over the correction window) to this
+        /// safetensors file (gzip-compressed if it ends in `.gz`), for `ppo.demonstrations`. Record them at evaluation seeds that no
+        /// policy is judged by (`--seed`).
+        #[arg(long)]
+        demonstrations: Option<PathBuf>,
         #[command(flatten)]
         protocol: ProtocolArgs,
     },
@@ -392,6 +398,7 @@ fn run(cli: Cli) -> Result<()> {
             population,
             iterations,
             margin_seconds,
+            demonstrations,
             protocol,
         } => {
             let p = protocol.protocol(None, 16)?;
@@ -421,6 +428,24 @@ fn run(cli: Cli) -> Result<()> {
                 recs.len() - saved
             );
             println!("report: {}", md.display());
+            if let Some(file) = demonstrations {
+                let source = format!(
+                    "roverfly-eval recover of {} at evaluation seed {}",
+                    source.display(),
+                    p.seed
+                );
+                match roverfly_eval::recover::demonstrations(&recs, &source)? {
+                    Some(d) => {
+                        d.write(&file)?;
+                        println!(
+                            "demonstrations: {} rows from {saved} corrected flights in {}",
+                            d.rows(),
+                            file.display()
+                        );
+                    }
+                    None => println!("demonstrations: none (no failure was recovered)"),
+                }
+            }
         }
         Cmd::Ablation {
             sources,

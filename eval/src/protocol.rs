@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use roverfly_common::env::{EnvConfig, EpisodeEnd, EpisodeOverrides, TaskKind};
 use serde::Serialize;
 
@@ -714,6 +714,23 @@ pub(crate) fn plan(base: &EnvConfig, p: &ProtocolConfig) -> Result<Vec<Batch>> {
             Batch { group: g, specs }
         })
         .collect())
+}
+
+/// The episode `stream` of group `group` (a suite or grid cell name, as in an evaluation's
+/// rows) under the protocol `p` for a policy trained in `base`: what the evaluation flies
+/// there, to fly it again.
+pub fn episode(
+    base: &EnvConfig,
+    p: &ProtocolConfig,
+    group: &str,
+    stream: u64,
+) -> Result<EpisodeSpec> {
+    plan(base, p)?
+        .into_iter()
+        .filter(|b| b.group.name == group)
+        .flat_map(|b| b.specs)
+        .find(|s| s.stream == stream)
+        .with_context(|| format!("the protocol has no episode {group} stream {stream}"))
 }
 
 /// Runs the protocol for `policy`; `progress` gets the episodes finished.

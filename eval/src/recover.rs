@@ -21,6 +21,7 @@ use anyhow::{bail, ensure, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats};
+use roverfly_common::policy::Demonstrations;
 use serde::Serialize;
 
 use crate::policy::{EvalPolicy, LoadedPolicy};
@@ -163,6 +164,11 @@ pub struct Recovery {
     pub correction: Vec<f32>,
     /// Search iterations run.
     pub iterations: usize,
+    /// For a recovered episode, the corrected flight over the correction window: each step's
+    /// observation and the corrected action flown there (for `ppo.demonstrations`; written by
+    /// `recover --demonstrations`, not part of the report).
+    #[serde(skip)]
+    pub demonstration: Option<Demonstrations>,
 }
 
 /// Every failure of `policy` under the protocol `p`, with the searched recovery; in the
@@ -311,7 +317,9 @@ fn start_facts(env: &Env) -> StartFacts {
 
 /// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
 /// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
-/// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps.
+/// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps. With
+/// `record`, the first candidate's observation and flown action at each step inside the
+/// window are appended to it.
 fn fly(
     policy: &mut dyn EvalPolicy,
     spec: &EpisodeSpec,
@@ -319,6 +327,7 @@ fn fly(
     knot_steps: usize,
     window: std::ops::Range<usize>,
     horizon: usize,
+    mut record: Option<&mut Demonstrations>,
 ) -> Result<Vec<Flight>> {
     let tm = spec.env.termination.clone();
     let mut envs = Vec::with_capacity(corrections.len());
@@ -367,6 +376,10 @@ fn fly(
                 for (x, dx) in a.iter_mut().zip(d) {
                     *x = (*x + dx).clamp(-1.0, 1.0);
                 }
+            }
+            if let (true, 0, Some(rec)) = (inside, i, record.as_deref_mut()) {
+                rec.push(&obs_of[i], &a)
+                    .with_context(|| format!("step {t} of the corrected flight"))?;
             }
             let mut o = std::mem::take(&mut obs_of[i]);
             let step = envs[i].step(&a, &mut o)?;
@@ -427,7 +440,15 @@ fn search(
     let knot_steps = steps_of(cfg.knot_seconds).max(1);
 
     // The policy alone: where and how it fails.
-    let plain = fly(policy, spec, &[Vec::new()], knot_steps, 0..0, episode_steps)?;
+    let plain = fly(
+        policy,
+        spec,
+        &[Vec::new()],
+        knot_steps,
+        0..0,
+        episode_steps,
+        None,
+    )?;
     let plain = plain.first().context("no flight")?;
     let Some(stats) = plain.finished.clone() else {
         bail!("the episode did not finish");
@@ -457,6 +478,7 @@ fn search(
             knot_steps,
             window.clone(),
             episode_steps,
+            None,
         )?
         .into_iter()
         .next()
@@ -484,7 +506,15 @@ fn search(
                     .collect(),
             );
         }
-        let flights = fly(policy, spec, &cands, knot_steps, window.clone(), horizon)?;
+        let flights = fly(
+            policy,
+            spec,
+            &cands,
+            knot_steps,
+            window.clone(),
+            horizon,
+            None,
+        )?;
         let mut scored: Vec<(f64, usize)> = flights
             .iter()
             .enumerate()
@@ -533,6 +563,27 @@ fn search(
         .finished
         .clone()
         .context("the corrected episode did not finish")?;
+    let recovered = matches!(corrected.end, EpisodeEnd::Truncated);
+    let demonstration = if recovered {
+        // The same flight again (the episode is deterministic given its draws), recording the
+        // window.
+        let mut d = Demonstrations::new(
+            env.layout().clone(),
+            &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
+        );
+        fly(
+            policy,
+            spec,
+            std::slice::from_ref(&correction),
+            knot_steps,
+            window.clone(),
+            window.end,
+            Some(&mut d),
+        )?;
+        Some(d)
+    } else {
+        None
+    };
     Ok(Recovery {
         suite: suite.to_owned(),
         seed: spec.seed,
@@ -543,7 +594,7 @@ fn search(
         end_time: stats.length as f64 * dt,
         start,
         correction_from: window.start as f64 * dt,
-        recovered: matches!(corrected.end, EpisodeEnd::Truncated),
+        recovered,
         corrected_end: end_name(corrected.end),
         corrected_end_time: corrected.length as f64 * dt,
         corrected_rmse: corrected.payload_rmse,
@@ -553,7 +604,21 @@ fn search(
             .fold(0.0f64, |m, &x| m.max(f64::from(x).abs())),
         correction,
         iterations,
+        demonstration,
     })
+}
+
+/// The corrected flights of every recovered episode, in the recoveries' order, as one set of
+/// demonstrations named `source` (`None` when nothing was recovered).
+pub fn demonstrations(recoveries: &[Recovery], source: &str) -> Result<Option<Demonstrations>> {
+    let mut all: Option<Demonstrations> = None;
+    for d in recoveries.iter().filter_map(|r| r.demonstration.as_ref()) {
+        let out = all.get_or_insert_with(|| Demonstrations::new(d.layout.clone(), source));
+        d.check_layout(&out.layout)?;
+        out.observations.extend_from_slice(&d.observations);
+        out.actions.extend_from_slice(&d.actions);
+    }
+    Ok(all)
 }
 
 /// One suite's figures with every episode, and without the starts the search could not save.

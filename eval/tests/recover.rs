@@ -76,6 +76,55 @@ fn every_failure_is_searched_and_the_split_figures_add_up_for_any_thread_count()
         assert_eq!(s.failures_saveable, s.failures - unsaved);
         assert_eq!(s.failures - s.recovered, unsaved);
     }
+    // Each recovered episode carries its corrected flight over the window; flown open loop
+    // from the episode's start, its actions reproduce its observations bit for bit.
+    let mut replayed = 0;
+    for r in &recs {
+        let Some(d) = &r.demonstration else {
+            assert!(!r.recovered, "a recovered episode has its flight: {r:?}");
+            continue;
+        };
+        assert!(r.recovered);
+        let dt = p.env.policy_dt();
+        let end = (r.end_time + 0.5).min(1.5);
+        let rows = ((end - r.correction_from) / dt).round() as usize;
+        assert_eq!(d.rows(), rows, "{} stream {}", r.suite, r.stream);
+        assert!(d.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+        if r.correction_from > 0.0 {
+            continue;
+        }
+        let spec = roverfly_eval::protocol::episode(&p.env, &protocol(2), &r.suite, r.stream)
+            .expect("the episode's spec");
+        let mut env =
+            roverfly_common::env::Env::new(spec.env.clone(), spec.seed, spec.stream).expect("env");
+        let (od, ad) = (d.layout.dim, d.layout.action_dim);
+        let mut obs = vec![0.0f32; od];
+        env.reset_with(&spec.overrides, &mut obs).expect("reset");
+        for k in 0..d.rows() {
+            assert_eq!(
+                obs.as_slice(),
+                &d.observations[k * od..(k + 1) * od],
+                "stream {} row {k}",
+                r.stream
+            );
+            let step = env
+                .step(&d.actions[k * ad..(k + 1) * ad], &mut obs)
+                .expect("step");
+            assert!(step.finished.is_none() || k + 1 == d.rows(), "row {k}");
+        }
+        replayed += 1;
+    }
+    assert!(replayed > 0, "at least one saved start is replayed");
+    let all = roverfly_eval::recover::demonstrations(&recs, "test")
+        .expect("merge")
+        .expect("some rows");
+    assert_eq!(
+        all.rows(),
+        recs.iter()
+            .filter_map(|r| r.demonstration.as_ref())
+            .map(|d| d.rows())
+            .sum::<usize>()
+    );
     // The search's draws are its own: one thread finds exactly the same.
     let (_, again) = recover_failures(&p, &protocol(1), &oracle(1), &|_, _| {}).expect("search");
     assert_eq!(format!("{recs:?}"), format!("{again:?}"));

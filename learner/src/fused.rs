@@ -583,6 +583,46 @@ impl FusedNet {
         st
     }
 
+    /// Adds to `grads` the gradient of the behaviour-cloning term
+    /// `coef · (1/b) Σ_i ‖μ(x_i) − t_i‖²` over `b` rows of normalised observations `x` and
+    /// target actions `targets` `[b, a]`, and returns the term's mean squared error (before
+    /// `coef`). A mean beyond the action bound that its target sits at is flown as that bound,
+    /// so it counts as no error there. Only the actor's mean is reached (f32 arithmetic on
+    /// either path: the rows are few next to a PPO minibatch).
+    pub fn add_imitation_grads(
+        &self,
+        grads: &mut [Vec<f32>],
+        p: &[Vec<f32>],
+        x: &[f32],
+        targets: &[f32],
+        coef: f64,
+    ) -> f64 {
+        let a = self.a;
+        let b = targets.len() / a.max(1);
+        if b == 0 {
+            return 0.0;
+        }
+        let (mean, cache) = self.head_forward(p, &self.actor, x, b);
+        let scale = 2.0 * coef / b as f64;
+        let mut sq = 0.0f64;
+        let dmean: Vec<f32> = mean
+            .iter()
+            .zip(targets)
+            .map(|(&m, &t)| {
+                let (m, t) = (f64::from(m), f64::from(t));
+                let e = if (t >= 1.0 && m > t) || (t <= -1.0 && m < t) {
+                    0.0
+                } else {
+                    m - t
+                };
+                sq += e * e;
+                (scale * e) as f32
+            })
+            .collect();
+        self.head_backward(p, grads, &self.actor, &cache, x, b, dmean);
+        sq / b as f64
+    }
+
     /// The loss terms and gradients of rows `x` of a minibatch of `norm` rows, without the
     /// entropy bonus (which does not depend on the rows).
     #[allow(clippy::too_many_arguments)]

@@ -125,6 +125,46 @@ pub struct PpoConfig {
     /// synchronous actors wait for the update; with asynchronous actors or actor processes
     /// on the same cores, 1 may be faster (BENCHMARKS.md).
     pub threads: usize,
+    /// A behaviour-cloning term toward recorded demonstrations (`[ppo.demonstrations]`; none:
+    /// plain PPO, and then left out of the written configuration).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub demonstrations: Option<DemoConfig>,
+}
+
+/// `[ppo.demonstrations]`: every minibatch step adds
+/// `coef · mean over a demonstration minibatch of ‖clip(μ(o)) − a‖²` to the PPO loss, where
+/// `(o, a)` are rows of `file` (written by `roverfly-eval recover --demonstrations`), `o`
+/// normalised with the learner's running normaliser, and μ the actor's mean (the clip: a
+/// mean past a bound the demonstration sits at is already flown as that bound). The critic and
+/// the log-std are untouched, so PPO alone decides how far to explore around the imitated
+/// mean.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemoConfig {
+    /// The demonstration file (relative to the working directory); it must be recorded
+    /// under the policy's observation layout.
+    pub file: std::path::PathBuf,
+    /// The term's weight.
+    #[serde(default = "DemoConfig::default_coef")]
+    pub coef: f64,
+    /// How the weight changes over training (`linear`: to 0 at the end).
+    #[serde(default = "DemoConfig::default_schedule")]
+    pub schedule: Schedule,
+    /// Demonstration rows per minibatch step, drawn with replacement.
+    #[serde(default = "DemoConfig::default_minibatch_size")]
+    pub minibatch_size: usize,
+}
+
+impl DemoConfig {
+    fn default_coef() -> f64 {
+        1.0
+    }
+    fn default_schedule() -> Schedule {
+        Schedule::Constant
+    }
+    fn default_minibatch_size() -> usize {
+        256
+    }
 }
 
 impl Default for PpoConfig {
@@ -153,6 +193,7 @@ impl Default for PpoConfig {
             // learning parity) at 3–4× the update speed.
             precision: PrecisionSetting::Auto,
             threads: 2,
+            demonstrations: None,
         }
     }
 }
@@ -211,6 +252,32 @@ impl PpoConfig {
         if let Some(c) = self.value_clip {
             pos("ppo.value_clip", c)?;
         }
+        if let Some(dc) = &self.demonstrations {
+            if !(dc.coef.is_finite() && dc.coef >= 0.0) {
+                return Err(E::invalid(
+                    "ppo.demonstrations.coef",
+                    dc.coef,
+                    "a finite value >= 0",
+                ));
+            }
+            if !(1..=65_536).contains(&dc.minibatch_size) {
+                return Err(E::invalid(
+                    "ppo.demonstrations.minibatch_size",
+                    dc.minibatch_size,
+                    "1..=65536",
+                ));
+            }
+            if dc.file.as_os_str().is_empty() {
+                return Err(E::invalid("ppo.demonstrations.file", "\"\"", "a file"));
+            }
+            if self.backend != Backend::Fused {
+                return Err(E::invalid(
+                    "ppo.demonstrations",
+                    "with ppo.backend = \"candle\"",
+                    "the fused backend (the behaviour-cloning term is part of its gradient)",
+                ));
+            }
+        }
         unit("ppo.adam.beta1", self.adam.beta1)?;
         unit("ppo.adam.beta2", self.adam.beta2)?;
         pos("ppo.adam.eps", self.adam.eps)?;
@@ -251,6 +318,13 @@ pub struct UpdateStats {
     pub first_ratio_dev: (f64, f64),
     /// Minibatches whose gradient was not finite: their optimiser step was skipped.
     pub skipped_steps: usize,
+    /// Mean squared error of the behaviour-cloning term over the minibatch steps (0 without
+    /// `ppo.demonstrations`), before its coefficient.
+    #[serde(default)]
+    pub imitation_error: f64,
+    /// The behaviour-cloning coefficient used (after its schedule).
+    #[serde(default)]
+    pub imitation_coef: f64,
 }
 
 /// One minibatch's losses, as tensors (for backward) and numbers.
@@ -358,6 +432,8 @@ pub struct Ppo {
     scratch: (Vec<f32>, Vec<f32>, Vec<roverfly_kernels::Bf16>),
     /// The fused backend's gradient buffers, one per parameter, reused by every minibatch.
     grads: Vec<Vec<f32>>,
+    /// The demonstrations of `cfg.demonstrations`, once set.
+    demos: Option<roverfly_common::policy::Demonstrations>,
 }
 
 fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
@@ -403,7 +479,26 @@ impl Ppo {
             config_hash: config_hash.to_owned(),
             scratch: Default::default(),
             grads: Vec::new(),
+            demos: None,
         })
+    }
+
+    /// Sets the demonstrations the behaviour-cloning term imitates (`ppo.demonstrations`):
+    /// refused unless they were recorded under this learner's observation layout and hold at
+    /// least one row, or when the configuration has no `[ppo.demonstrations]`.
+    pub fn set_demonstrations(
+        &mut self,
+        d: roverfly_common::policy::Demonstrations,
+    ) -> Result<(), String> {
+        if self.cfg.demonstrations.is_none() {
+            return Err("the configuration has no [ppo.demonstrations]".to_owned());
+        }
+        d.check_layout(&self.layout).map_err(|e| e.to_string())?;
+        if d.rows() == 0 {
+            return Err("demonstrations: the file holds no rows".to_owned());
+        }
+        self.demos = Some(d);
+        Ok(())
     }
 
     /// The precision the update runs in (the setting resolved on this CPU).
@@ -524,6 +619,18 @@ impl Ppo {
         let bf16 = cfg.backend == Backend::Fused && self.fused.kernel().is_some();
         obs_b.resize(if bf16 { obs_n.len() } else { 0 }, 0);
         roverfly_kernels::bf16::convert_slice(&obs_n[..obs_b.len()], &mut obs_b);
+        if cfg.demonstrations.is_some() && self.demos.is_none() {
+            return Err(candle_core::Error::Msg(
+                "ppo.demonstrations is configured but no demonstrations were set".to_owned(),
+            ));
+        }
+        let imitation = cfg
+            .demonstrations
+            .as_ref()
+            .map(|dc| (dc.schedule.at(dc.coef, progress), dc.minibatch_size));
+        let mut demo_x = Vec::new();
+        let mut demo_n = Vec::new();
+        let mut demo_t = Vec::new();
         let lr = cfg.lr_schedule.at(cfg.lr, progress);
         let clip = cfg.clip_schedule.at(cfg.clip, progress).max(1e-8);
         let mb = cfg.minibatch_size.min(n).max(1);
@@ -532,6 +639,7 @@ impl Ppo {
             lr,
             clip,
             samples: n,
+            imitation_coef: imitation.map_or(0.0, |(c, _)| c),
             ..UpdateStats::default()
         };
         let mut steps = 0usize;
@@ -592,6 +700,28 @@ impl Ppo {
                         );
                         if steps == 0 {
                             st.first_ratio_dev = (fs.ratio_dev_mean, fs.ratio_dev_max);
+                        }
+                        if let (Some((coef, rows)), Some(demos)) = (imitation, &self.demos) {
+                            if coef > 0.0 {
+                                use rand::Rng;
+                                demo_x.clear();
+                                demo_t.clear();
+                                for _ in 0..rows {
+                                    let i = self.rng.random_range(0..demos.rows());
+                                    demo_x
+                                        .extend_from_slice(&demos.observations[i * d..(i + 1) * d]);
+                                    demo_t.extend_from_slice(&demos.actions[i * a..(i + 1) * a]);
+                                }
+                                demo_n.resize(demo_x.len(), 0.0);
+                                self.normalizer.normalize_into(&demo_x, &mut demo_n);
+                                st.imitation_error += self.fused.add_imitation_grads(
+                                    &mut g,
+                                    &self.params,
+                                    &demo_n,
+                                    &demo_t,
+                                    coef,
+                                );
+                            }
                         }
                         // Clipping is a factor on the gradients inside the Adam step.
                         let norm = grad_norm(&g);
@@ -661,6 +791,7 @@ impl Ppo {
         st.value_loss /= k;
         st.clipfrac /= k;
         st.grad_norm /= k;
+        st.imitation_error /= k;
         let mean_r = rets.iter().map(|&r| f64::from(r)).sum::<f64>() / n.max(1) as f64;
         let var_r = rets
             .iter()

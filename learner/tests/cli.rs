@@ -489,3 +489,101 @@ fn bf16_learner_trains_on_every_kernel_and_refuses_a_bad_one() {
     );
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+/// `[ppo.demonstrations]` end to end: a file of real observations drives the imitation term
+/// (its error is logged and falls), and a missing, corrupt or mismatched file is refused by
+/// name before training starts.
+#[test]
+fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
+    use roverfly_common::env::Env;
+    use roverfly_common::policy::Demonstrations;
+    let tmp = std::env::temp_dir().join(format!("roverfly-cli-demos-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let runs = tmp.to_str().expect("utf-8 path");
+    let cfg = smoke();
+    let env_cfg = roverfly_learner::config::TrainConfig::from_file(&cfg, &[])
+        .expect("smoke config")
+        .env;
+    // Rows from a real episode of the smoke run's environment: cut the collective thrust.
+    let record = |env_cfg: roverfly_common::env::EnvConfig| {
+        let mut env = Env::new(std::sync::Arc::new(env_cfg), 5, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let mut d = Demonstrations::new(env.layout().clone(), "cli test");
+        for _ in 0..64 {
+            let a = [-1.0, 0.0, 0.0, 0.0];
+            d.push(&obs, &a).expect("row");
+            if env.step(&a, &mut obs).expect("step").finished.is_some() {
+                env.reset(&mut obs).expect("reset");
+            }
+        }
+        d
+    };
+    let good = tmp.join("demos.safetensors.gz");
+    record(env_cfg.clone()).write(&good).expect("write");
+    let cfg = cfg.to_str().expect("utf-8 path");
+    let train = |name: &str, file: &Path| {
+        run(&[
+            "--local",
+            "--config",
+            cfg,
+            "--runs-dir",
+            runs,
+            "--set",
+            &format!("run_name=\"{name}\""),
+            "--set",
+            "total_env_steps=10240",
+            "--set",
+            &format!("ppo.demonstrations.file=\"{}\"", file.display()),
+            "--set",
+            "ppo.demonstrations.coef=2.0",
+            "--quiet",
+        ])
+    };
+    let o = train("demos", &good);
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = std::fs::read_to_string(tmp.join("demos/metrics.csv")).expect("metrics");
+    let err = series(&csv, "losses/imitation_error");
+    assert_eq!(err.len(), 10, "one point per update: {err:?}");
+    assert!(err.iter().all(|p| p.1.is_finite()));
+    assert!(
+        err[err.len() - 1].1 < 0.5 * err[0].1,
+        "the imitation error falls: {err:?}"
+    );
+    assert!(series(&csv, "losses/imitation_coef")
+        .iter()
+        .all(|p| (p.1 - 2.0).abs() < 1e-12));
+    // The section is part of the run's written configuration, which a resume reads.
+    let written = std::fs::read_to_string(tmp.join("demos/config.toml")).expect("config");
+    assert!(written.contains("[ppo.demonstrations]"), "{written}");
+
+    let missing = tmp.join("missing.safetensors");
+    let garbage = tmp.join("garbage.safetensors");
+    std::fs::write(
+        &garbage,
+        b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all}",
+    )
+    .expect("w");
+    let other = tmp.join("other-layout.safetensors");
+    let mut h1 = env_cfg;
+    h1.observation.history = 1;
+    record(h1).write(&other).expect("write");
+    for (name, file, want) in [
+        ("missing", &missing, "missing.safetensors"),
+        ("garbage", &garbage, "not a demonstration file"),
+        ("other", &other, "layout"),
+    ] {
+        let o = train(name, file);
+        assert!(!o.status.success(), "{name}");
+        let t = text(&o);
+        assert!(t.contains("ppo.demonstrations.file"), "{name}: {t}");
+        assert!(t.contains(want), "{name}: {t}");
+        assert!(!t.contains("panicked"), "{name}: {t}");
+        assert!(
+            !tmp.join(name).join("checkpoints").exists(),
+            "{name}: nothing was trained"
+        );
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+}

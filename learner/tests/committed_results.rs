@@ -37,6 +37,35 @@ fn every_committed_run_configuration_reads_for_evaluation() {
     }
 }
 
+/// A committed run that imitated demonstrations names a committed file (relative to the
+/// repository root, where its training command ran), and the file reads under the run's
+/// observation layout: the run can be trained again, or resumed.
+#[test]
+fn every_committed_demonstration_file_reads_under_its_runs_layout() {
+    let mut found = Vec::new();
+    configs(&results(), &mut found);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut imitating = 0;
+    for p in &found {
+        let cfg = TrainConfig::from_file_for_evaluation(p).expect("reads");
+        let Some(dc) = &cfg.ppo.demonstrations else {
+            continue;
+        };
+        assert!(
+            dc.file.is_relative() && dc.file.starts_with("docs/results"),
+            "{}: {} is not a committed file",
+            p.display(),
+            dc.file.display()
+        );
+        let d = roverfly_common::policy::Demonstrations::read(&root.join(&dc.file))
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        d.check_layout(&cfg.env.layout())
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        imitating += 1;
+    }
+    eprintln!("{imitating} committed runs imitate demonstrations");
+}
+
 #[test]
 fn the_study_recipes_still_train() {
     for name in ["tracking-config.toml", "hover-config.toml"] {

@@ -701,3 +701,265 @@ fn a_non_finite_gradient_skips_the_step_and_is_counted() {
         assert_eq!(before, after, "{precision:?}: weights untouched");
     }
 }
+
+/// The behaviour-cloning term's gradient equals Candle's autograd of
+/// `coef · (1/b) Σ ‖μ − t‖²`, and a mean past the bound its target sits at adds nothing.
+#[test]
+fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is_no_error() {
+    use roverfly_learner::fused::FusedNet;
+    let layout = ObsLayout::new(2, 3, 4);
+    let cfg = tiny_cfg();
+    let (net, vars) = ActorCritic::init(&cfg, &layout, 41).expect("init");
+    let b = 7;
+    let (x, mut t) = batch(&layout, b, 42);
+    let mut params: Vec<Vec<f32>> = vars
+        .iter()
+        .map(|(_, v)| v.flatten_all().and_then(|t| t.to_vec1()).expect("p"))
+        .collect();
+    // Push the first action's mean well past +1 (the actor's output bias) and ask for +1
+    // there: those entries are flown as +1 already.
+    let names: Vec<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
+    let out_bias = names
+        .iter()
+        .position(|n| *n == "actor.out.0.bias")
+        .expect("actor output bias");
+    params[out_bias][0] = 4.0;
+    vars[out_bias]
+        .1
+        .set(
+            &Tensor::from_slice(&params[out_bias], params[out_bias].len(), &Device::Cpu)
+                .expect("t"),
+        )
+        .expect("set");
+    for r in 0..b {
+        t[r * layout.action_dim] = 1.0;
+    }
+    let dev = Device::Cpu;
+    let coef = 0.7;
+    let xt = Tensor::from_slice(&x, (b, layout.dim), &dev).expect("x");
+    let mean = net.actor_mean(&xt).expect("mean");
+    let mean_host: Vec<f32> = mean.flatten_all().and_then(|m| m.to_vec1()).expect("m");
+    assert!(
+        (0..b).all(|r| mean_host[r * layout.action_dim] > 1.5),
+        "the bias should push the first mean past 1: {mean_host:?}"
+    );
+    // The reference: the squared error with the first action's entries masked out.
+    let mask: Vec<f32> = (0..b * layout.action_dim)
+        .map(|k| if k % layout.action_dim == 0 { 0.0 } else { 1.0 })
+        .collect();
+    let tt = Tensor::from_slice(&t, (b, layout.action_dim), &dev).expect("t");
+    let mt = Tensor::from_slice(&mask, (b, layout.action_dim), &dev).expect("mask");
+    let sq = mean
+        .sub(&tt)
+        .and_then(|e| e.mul(&mt))
+        .and_then(|e| e.sqr())
+        .and_then(|e| e.sum_all())
+        .expect("sq");
+    let loss = (sq.clone() * (coef / b as f64)).expect("loss");
+    let grads = loss.backward().expect("backward");
+    let want_error = f64::from(sq.to_scalar::<f32>().expect("scalar")) / b as f64;
+    let fused = FusedNet::new(&cfg, &layout);
+    let mut g: Vec<Vec<f32>> = params.iter().map(|p| vec![0.0; p.len()]).collect();
+    let error = fused.add_imitation_grads(&mut g, &params, &x, &t, coef);
+    assert!(
+        (error - want_error).abs() < 1e-5 * (1.0 + want_error),
+        "error {error} vs {want_error}"
+    );
+    for ((name, var), g) in vars.iter().zip(&g) {
+        let want: Vec<f32> = match grads.get(var.as_tensor()) {
+            Some(t) => t.flatten_all().and_then(|t| t.to_vec1()).expect("grad"),
+            None => vec![0.0; g.len()],
+        };
+        if name.starts_with("critic") || name == "actor.log_std" {
+            assert!(g.iter().all(|&v| v == 0.0), "{name} is not reached");
+        }
+        for (i, (w, f)) in want.iter().zip(g).enumerate() {
+            assert!(
+                (w - f).abs() <= 1e-5 + 1e-4 * w.abs(),
+                "{name}[{i}]: candle {w}, fused {f}"
+            );
+        }
+    }
+    // Adding is adding: a second call doubles the gradient.
+    let once = g.clone();
+    fused.add_imitation_grads(&mut g, &params, &x, &t, coef);
+    for (a, b) in g.iter().flatten().zip(once.iter().flatten()) {
+        assert!((a - 2.0 * b).abs() <= 1e-6 + 1e-5 * b.abs());
+    }
+}
+
+/// PPO with `[ppo.demonstrations]` moves the deterministic action towards the demonstrated
+/// one where the demonstrations were recorded; without them it does not.
+#[test]
+fn the_imitation_term_teaches_the_demonstrated_action() {
+    use roverfly_common::policy::Demonstrations;
+    use roverfly_learner::ppo::DemoConfig;
+    let layout = ObsLayout::new(0, 1, 1);
+    let policy = PolicyConfig {
+        history_encoder: vec![],
+        preview_encoder: vec![],
+        actor_hidden: vec![32, 32],
+        critic_hidden: vec![32, 32],
+        log_std_init: -0.5,
+        obs_clip: 10.0,
+        exploration_correlation: 0.0,
+        observe_mean_action: false,
+    };
+    // The demonstration: at x > 0.5 (whatever the speed), full thrust away from the origin,
+    // against what the task's own reward teaches.
+    let mut demos = Demonstrations::new(layout.clone(), "test");
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let d = layout.dim;
+    for _ in 0..200 {
+        let mut o = vec![0.0f32; d];
+        o[0] = 0.5 + 0.5 * rng.random::<f32>();
+        o[1] = rng.random::<f32>() * 0.4 - 0.2;
+        demos.push(&o, &[1.0]).expect("row");
+    }
+    let probe: Vec<f32> = demos.observations[..20 * d].to_vec();
+    let run = |with: bool| -> (f64, Vec<f64>) {
+        let cfg = PpoConfig {
+            lr: 3e-3,
+            minibatch_size: 256,
+            epochs: 2,
+            demonstrations: with.then(|| DemoConfig {
+                file: "unused-by-this-test.safetensors".into(),
+                coef: 2.0,
+                schedule: Schedule::Constant,
+                minibatch_size: 64,
+            }),
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(cfg, &policy, &layout, 5, "test").expect("ppo");
+        if with {
+            ppo.set_demonstrations(demos.clone())
+                .expect("demonstrations");
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut errors = Vec::new();
+        for _ in 0..15 {
+            let mut p =
+                ActingPolicy::from_snapshot(&ppo.snapshot().expect("snap")).expect("policy");
+            let (chunk, _) = point_mass_rollout(&mut p, &layout, 16, 40, &mut rng, false);
+            let st = ppo.update(&[chunk], 0.0).expect("update");
+            errors.push(st.imitation_error);
+        }
+        let mut p = ActingPolicy::from_snapshot(&ppo.snapshot().expect("snap")).expect("policy");
+        let out = p.act(&probe, 20, true, &mut rng).expect("act");
+        let mean = out
+            .actions
+            .iter()
+            .map(|&a| f64::from(a.clamp(-1.0, 1.0)))
+            .sum::<f64>()
+            / 20.0;
+        (mean, errors)
+    };
+    let (with, errors) = run(true);
+    let (without, plain) = run(false);
+    eprintln!("mean action at the demonstrations: {with:.3} with, {without:.3} without; errors {errors:?}");
+    assert!(
+        plain.iter().all(|&e| e == 0.0),
+        "no term, no error: {plain:?}"
+    );
+    assert!(
+        errors[0] > 0.1,
+        "the untrained policy is far from +1: {errors:?}"
+    );
+    assert!(
+        errors[errors.len() - 1] < 0.25 * errors[0],
+        "the imitation error falls: {errors:?}"
+    );
+    assert!(with > 0.8, "the demonstrated action is learnt: {with}");
+    assert!(
+        without < 0.0,
+        "the task alone pushes towards the origin: {without}"
+    );
+}
+
+/// The term is refused where it cannot run, and a configured term needs its rows.
+#[test]
+fn demonstrations_are_refused_where_they_cannot_apply() {
+    use roverfly_common::policy::Demonstrations;
+    use roverfly_learner::ppo::{Backend, DemoConfig};
+    let demo = DemoConfig {
+        file: "d.safetensors".into(),
+        coef: 1.0,
+        schedule: Schedule::Linear,
+        minibatch_size: 32,
+    };
+    let with = |f: &dyn Fn(&mut PpoConfig)| {
+        let mut c = PpoConfig {
+            demonstrations: Some(demo.clone()),
+            ..PpoConfig::default()
+        };
+        f(&mut c);
+        c.validate().map_err(|e| e.to_string())
+    };
+    assert!(with(&|_| {}).is_ok());
+    for (f, name) in [
+        (
+            &(|c: &mut PpoConfig| c.backend = Backend::Candle) as &dyn Fn(&mut PpoConfig),
+            "ppo.demonstrations",
+        ),
+        (
+            &|c: &mut PpoConfig| {
+                if let Some(d) = c.demonstrations.as_mut() {
+                    d.coef = f64::NAN;
+                }
+            },
+            "ppo.demonstrations.coef",
+        ),
+        (
+            &|c: &mut PpoConfig| {
+                if let Some(d) = c.demonstrations.as_mut() {
+                    d.minibatch_size = 0;
+                }
+            },
+            "ppo.demonstrations.minibatch_size",
+        ),
+    ] {
+        let e = with(f).expect_err("refused");
+        assert!(e.contains(name), "{e}");
+    }
+    let layout = ObsLayout::new(1, 1, 2);
+    let cfg = PpoConfig {
+        demonstrations: Some(demo),
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::new(cfg, &tiny_cfg(), &layout, 1, "test").expect("ppo");
+    // Rows of another observation layout mean nothing to this policy.
+    let other = ObsLayout::new(2, 1, 2);
+    let mut d = Demonstrations::new(other.clone(), "test");
+    d.push(&vec![0.0; other.dim], &[0.0, 0.0]).expect("row");
+    let e = ppo.set_demonstrations(d).expect_err("layout");
+    assert!(e.contains("layout"), "{e}");
+    let e = ppo
+        .set_demonstrations(Demonstrations::new(layout.clone(), "empty"))
+        .expect_err("empty");
+    assert!(e.contains("no rows"), "{e}");
+    // Configured but never given: the update says so rather than training without it.
+    let (x, a) = batch(&layout, 8, 1);
+    let chunk = TrajectoryChunk {
+        num_envs: 8,
+        steps: 1,
+        obs_dim: layout.dim,
+        action_dim: 2,
+        obs: x,
+        actions: a,
+        log_probs: vec![-1.0; 8],
+        values: vec![0.0; 8],
+        rewards: vec![0.0; 8],
+        terminated: vec![false; 8],
+        truncated: vec![true; 8],
+        truncation_values: vec![0.0; 8],
+        last_values: vec![0.0; 8],
+        ..TrajectoryChunk::default()
+    };
+    let e = ppo.update(&[chunk], 0.0).expect_err("no rows set");
+    assert!(format!("{e}").contains("ppo.demonstrations"), "{e}");
+    // And a learner without the section refuses rows it would not use.
+    let mut plain = Ppo::new(PpoConfig::default(), &tiny_cfg(), &layout, 1, "test").expect("ppo");
+    let mut d = Demonstrations::new(layout.clone(), "test");
+    d.push(&vec![0.0; layout.dim], &[0.0, 0.0]).expect("row");
+    assert!(plain.set_demonstrations(d).is_err());
+}

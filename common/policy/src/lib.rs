@@ -12,6 +12,7 @@
 //! [`snapshot`](self::PolicySnapshot)). Actors and evaluators build an [`ActingPolicy`] from
 //! one: plain tensors, no autograd graph.
 
+mod demonstrations;
 mod normalizer;
 mod snapshot;
 
@@ -23,6 +24,10 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 pub mod bf16;
+pub use demonstrations::{
+    DemonstrationError, Demonstrations, DEMONSTRATIONS_FORMAT, DEMONSTRATIONS_FORMAT_VERSION,
+    MAX_DEMONSTRATION_BYTES,
+};
 pub use normalizer::{Normalizer, NORMALIZER_EPS};
 
 /// The arithmetic of the network's matrix products.

@@ -69,10 +69,10 @@ pub struct PolicySnapshot {
     pub precision: Precision,
 }
 
-struct Raw<'a> {
-    dtype: Dtype,
-    shape: Vec<usize>,
-    bytes: Cow<'a, [u8]>,
+pub(crate) struct Raw<'a> {
+    pub(crate) dtype: Dtype,
+    pub(crate) shape: Vec<usize>,
+    pub(crate) bytes: Cow<'a, [u8]>,
 }
 
 impl View for Raw<'_> {
@@ -94,7 +94,7 @@ fn json<T: serde::Serialize>(v: &T) -> Result<String, SnapshotError> {
     serde_json::to_string(v).map_err(|e| SnapshotError::Format(e.to_string()))
 }
 
-fn f32_bytes(v: &[f32]) -> Vec<u8> {
+pub(crate) fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 

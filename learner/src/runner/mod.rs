@@ -157,6 +157,19 @@ fn build_learner(
     }
     let mut ppo = Ppo::new(ppo_cfg, &cfg.policy, layout, cfg.seed, hash)
         .map_err(|e| anyhow!("cannot build the network: {e}"))?;
+    if let Some(dc) = &cfg.ppo.demonstrations {
+        let d = roverfly_common::policy::Demonstrations::read(&dc.file)
+            .with_context(|| "ppo.demonstrations.file")?;
+        let rows = d.rows();
+        ppo.set_demonstrations(d)
+            .map_err(|e| anyhow!("ppo.demonstrations.file {}: {e}", dc.file.display()))?;
+        info!(
+            "behaviour cloning toward {rows} demonstration rows from {} (coef {}, {:?})",
+            dc.file.display(),
+            dc.coef,
+            dc.schedule
+        );
+    }
     let Some(ck) = resume else {
         let state = TrainState::fresh(RngState::of(ppo.rng()), hash);
         return Ok((ppo, state));
@@ -365,6 +378,7 @@ pub fn train_with(
                     counters: cumulative(&prior_counters, link.source()),
                     actors: link.actors(),
                     actor_tokens: link.actor_tokens(),
+                    imitating: cfg.ppo.demonstrations.is_some(),
                 }
                 .write(&mut metrics)
                 .context("cannot write metrics")?;

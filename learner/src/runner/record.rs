@@ -43,6 +43,8 @@ pub(crate) struct UpdateRecord<'a> {
     /// Live actors that delivered, and live actor tokens (where the transport knows them).
     pub actors: Option<usize>,
     pub actor_tokens: Option<usize>,
+    /// The run has `[ppo.demonstrations]`: the behaviour-cloning term's rows are written.
+    pub imitating: bool,
 }
 
 impl UpdateRecord<'_> {
@@ -65,6 +67,10 @@ impl UpdateRecord<'_> {
         m.scalar("losses/first_ratio_dev_mean", st.first_ratio_dev.0, step)?;
         m.scalar("losses/first_ratio_dev_max", st.first_ratio_dev.1, step)?;
         m.scalar("losses/skipped_steps", st.skipped_steps as f64, step)?;
+        if self.imitating {
+            m.scalar("losses/imitation_error", st.imitation_error, step)?;
+            m.scalar("losses/imitation_coef", st.imitation_coef, step)?;
+        }
         let eps = self.episodes;
         if let Some((ret, len, rmse)) = episode_means(eps) {
             m.scalar("charts/episodic_return", ret, step)?;

@@ -1,0 +1,316 @@
+//! Demonstrations: observations paired with the actions a controller took there, for a
+//! behaviour-cloning term in the learner (`ppo.demonstrations`). `roverfly-eval recover
+//! --demonstrations FILE` writes them from the corrected flights that save failed starts.
+//!
+//! The file is a safetensors document:
+//! * `observations` f32 `[N, obs_dim]`: raw observations, as the environment produced them
+//!   (the learner normalises them with its own running normaliser);
+//! * `actions` f32 `[N, action_dim]`: the action flown there, in [−1, 1].
+//!
+//! Metadata (strings): `format` = `roverfly-demonstrations`, `format_version` = `1`,
+//! `obs_layout` (JSON of [`ObsLayout`]: a demonstration only means something to a policy that
+//! reads the same observation), `rows`, and `source` (free text: what flew them).
+
+use std::borrow::Cow;
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::Path;
+
+use safetensors::tensor::Dtype;
+use safetensors::SafeTensors;
+
+use crate::snapshot::{canonical_safetensors, f32_bytes, Raw};
+use roverfly_env::ObsLayout;
+
+/// The `format` metadata value.
+pub const DEMONSTRATIONS_FORMAT: &str = "roverfly-demonstrations";
+/// The `format_version` this code writes and reads.
+pub const DEMONSTRATIONS_FORMAT_VERSION: u32 = 1;
+/// The largest demonstration file read (bytes): about 2 M rows of the paper's observation.
+pub const MAX_DEMONSTRATION_BYTES: u64 = 1 << 30;
+
+/// A demonstration file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DemonstrationError {
+    /// The file cannot be read.
+    #[error("demonstrations {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is larger than [`MAX_DEMONSTRATION_BYTES`].
+    #[error("demonstrations {path}: {bytes} bytes, more than the {MAX_DEMONSTRATION_BYTES} read")]
+    TooLarge {
+        /// The file.
+        path: String,
+        /// Its size.
+        bytes: u64,
+    },
+    /// Not a demonstration document, or one whose contents do not fit its own header.
+    #[error("not a demonstration file: {0}")]
+    Format(String),
+    /// Well formed, but not for this policy.
+    #[error("demonstrations: {0}")]
+    Mismatch(String),
+}
+
+/// Observation–action pairs (row-major), with the layout of the observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Demonstrations {
+    /// The observation layout the rows were recorded under.
+    pub layout: ObsLayout,
+    /// `rows × layout.dim` raw observations.
+    pub observations: Vec<f32>,
+    /// `rows × layout.action_dim` actions, each in [−1, 1].
+    pub actions: Vec<f32>,
+    /// What flew them (free text).
+    pub source: String,
+}
+
+fn format_err(m: impl Into<String>) -> DemonstrationError {
+    DemonstrationError::Format(m.into())
+}
+
+impl Demonstrations {
+    /// No rows yet, for `layout`.
+    pub fn new(layout: ObsLayout, source: &str) -> Self {
+        Self {
+            layout,
+            observations: Vec::new(),
+            actions: Vec::new(),
+            source: source.to_owned(),
+        }
+    }
+
+    /// Rows held.
+    pub fn rows(&self) -> usize {
+        self.actions.len() / self.layout.action_dim.max(1)
+    }
+
+    /// Appends one row. Refuses a row of the wrong length, a non-finite entry or an action
+    /// outside [−1, 1], so a file this writes always reads back.
+    pub fn push(&mut self, obs: &[f32], action: &[f32]) -> Result<(), DemonstrationError> {
+        self.check_row(obs, action, self.rows())
+            .map_err(DemonstrationError::Mismatch)?;
+        self.observations.extend_from_slice(obs);
+        self.actions.extend_from_slice(action);
+        Ok(())
+    }
+
+    fn check_row(&self, obs: &[f32], action: &[f32], row: usize) -> Result<(), String> {
+        let (d, a) = (self.layout.dim, self.layout.action_dim);
+        if obs.len() != d || action.len() != a {
+            return Err(format!(
+                "row {row}: {} observation and {} action entries, the layout has {d} and {a}",
+                obs.len(),
+                action.len()
+            ));
+        }
+        if let Some(j) = obs.iter().position(|x| !x.is_finite()) {
+            return Err(format!("row {row}: observation entry {j} is not finite"));
+        }
+        if let Some(j) = action
+            .iter()
+            .position(|x| !(x.is_finite() && (-1.0..=1.0).contains(x)))
+        {
+            return Err(format!(
+                "row {row}: action entry {j} = {} is outside [-1, 1]",
+                action[j]
+            ));
+        }
+        Ok(())
+    }
+
+    /// The safetensors document.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, DemonstrationError> {
+        let n = self.rows();
+        let mut m = HashMap::new();
+        m.insert("format".to_owned(), DEMONSTRATIONS_FORMAT.to_owned());
+        m.insert(
+            "format_version".to_owned(),
+            DEMONSTRATIONS_FORMAT_VERSION.to_string(),
+        );
+        m.insert(
+            "obs_layout".to_owned(),
+            serde_json::to_string(&self.layout).map_err(|e| format_err(e.to_string()))?,
+        );
+        m.insert("rows".to_owned(), n.to_string());
+        m.insert("source".to_owned(), self.source.clone());
+        let views = vec![
+            (
+                "observations".to_owned(),
+                Raw {
+                    dtype: Dtype::F32,
+                    shape: vec![n, self.layout.dim],
+                    bytes: Cow::Owned(f32_bytes(&self.observations)),
+                },
+            ),
+            (
+                "actions".to_owned(),
+                Raw {
+                    dtype: Dtype::F32,
+                    shape: vec![n, self.layout.action_dim],
+                    bytes: Cow::Owned(f32_bytes(&self.actions)),
+                },
+            ),
+        ];
+        let bytes =
+            safetensors::serialize(views, Some(m)).map_err(|e| format_err(e.to_string()))?;
+        canonical_safetensors(&bytes).map_err(format_err)
+    }
+
+    /// Parses and checks a document: format and version, the layout (a consistent one), both
+    /// tensors' dtype and shape against it and the declared row count, and every row (finite,
+    /// actions in [−1, 1]). Never panics on garbage.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, DemonstrationError> {
+        let (_, header) =
+            SafeTensors::read_metadata(bytes).map_err(|e| format_err(e.to_string()))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| format_err(e.to_string()))?;
+        let m = header.metadata().clone().unwrap_or_default();
+        let get = |k: &str| {
+            m.get(k)
+                .map(String::as_str)
+                .ok_or_else(|| format_err(format!("metadata `{k}` is missing")))
+        };
+        let format = get("format")?;
+        if format != DEMONSTRATIONS_FORMAT {
+            return Err(format_err(format!(
+                "metadata `format` is `{format}`, expected `{DEMONSTRATIONS_FORMAT}`"
+            )));
+        }
+        let fv = get("format_version")?;
+        if fv != DEMONSTRATIONS_FORMAT_VERSION.to_string() {
+            return Err(format_err(format!(
+                "metadata `format_version` is {fv}; this build reads \
+                 {DEMONSTRATIONS_FORMAT_VERSION}"
+            )));
+        }
+        let layout: ObsLayout = serde_json::from_str(get("obs_layout")?)
+            .map_err(|e| format_err(format!("metadata `obs_layout`: {e}")))?;
+        if layout != ObsLayout::new(layout.history, layout.preview, layout.action_dim)
+            || layout.action_dim == 0
+        {
+            return Err(format_err(
+                "metadata `obs_layout`: its blocks do not match the layout of its (history, \
+                 preview, action_dim)",
+            ));
+        }
+        let rows: usize = get("rows")?
+            .parse()
+            .map_err(|_| format_err("metadata `rows` is not a count"))?;
+        let source = get("source")?.to_owned();
+        let read = |name: &str, width: usize| -> Result<Vec<f32>, DemonstrationError> {
+            let t = st
+                .tensor(name)
+                .map_err(|_| format_err(format!("tensor `{name}` is missing")))?;
+            if t.dtype() != Dtype::F32 || t.shape() != [rows, width] {
+                return Err(format_err(format!(
+                    "tensor `{name}` is {:?} {:?}, expected F32 [{rows}, {width}]",
+                    t.dtype(),
+                    t.shape()
+                )));
+            }
+            Ok(t.data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect())
+        };
+        let d = Self {
+            observations: read("observations", layout.dim)?,
+            actions: read("actions", layout.action_dim)?,
+            layout,
+            source,
+        };
+        let (od, ad) = (d.layout.dim, d.layout.action_dim);
+        for r in 0..rows {
+            d.check_row(
+                &d.observations[r * od..(r + 1) * od],
+                &d.actions[r * ad..(r + 1) * ad],
+                r,
+            )
+            .map_err(DemonstrationError::Format)?;
+        }
+        Ok(d)
+    }
+
+    /// Whether `path` names a gzip-compressed file (`.gz`).
+    fn gzipped(path: &Path) -> bool {
+        path.extension().is_some_and(|e| e == "gz")
+    }
+
+    /// Writes the document to `path`, gzip-compressed if it ends in `.gz` (the observations
+    /// compress about 8:1), through a temporary file renamed into place.
+    pub fn write(&self, path: &Path) -> Result<(), DemonstrationError> {
+        let io = |source| DemonstrationError::Io {
+            path: path.display().to_string(),
+            source,
+        };
+        let mut bytes = self.to_bytes()?;
+        if Self::gzipped(path) {
+            use std::io::Write as _;
+            let mut z = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+            z.write_all(&bytes).map_err(io)?;
+            bytes = z.finish().map_err(io)?;
+        }
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".tmp");
+        let tmp = std::path::PathBuf::from(tmp);
+        std::fs::write(&tmp, &bytes).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Reads and checks the file at `path` (gzip-compressed if it ends in `.gz`), refusing one
+    /// larger than [`MAX_DEMONSTRATION_BYTES`], on disk or decompressed, before reading past
+    /// the bound.
+    pub fn read(path: &Path) -> Result<Self, DemonstrationError> {
+        let io = |source| DemonstrationError::Io {
+            path: path.display().to_string(),
+            source,
+        };
+        let f = std::fs::File::open(path).map_err(io)?;
+        let bytes = f.metadata().map_err(io)?.len();
+        if bytes > MAX_DEMONSTRATION_BYTES {
+            return Err(DemonstrationError::TooLarge {
+                path: path.display().to_string(),
+                bytes,
+            });
+        }
+        let mut buf = Vec::with_capacity(usize::try_from(bytes).unwrap_or(0));
+        // The bound holds even if the file grows while it is read, or inflates.
+        let reader: Box<dyn Read> = if Self::gzipped(path) {
+            Box::new(flate2::read::GzDecoder::new(f))
+        } else {
+            Box::new(f)
+        };
+        reader
+            .take(MAX_DEMONSTRATION_BYTES + 1)
+            .read_to_end(&mut buf)
+            .map_err(io)?;
+        if buf.len() as u64 > MAX_DEMONSTRATION_BYTES {
+            return Err(DemonstrationError::TooLarge {
+                path: path.display().to_string(),
+                bytes: buf.len() as u64,
+            });
+        }
+        Self::from_bytes(&buf).map_err(|e| match e {
+            DemonstrationError::Format(m) => {
+                DemonstrationError::Format(format!("{}: {m}", path.display()))
+            }
+            other => other,
+        })
+    }
+
+    /// Refuses demonstrations recorded under another observation layout than `layout`.
+    pub fn check_layout(&self, layout: &ObsLayout) -> Result<(), DemonstrationError> {
+        if self.layout != *layout {
+            return Err(DemonstrationError::Mismatch(format!(
+                "recorded under the observation layout {}, the policy reads {}",
+                self.layout, layout
+            )));
+        }
+        Ok(())
+    }
+}

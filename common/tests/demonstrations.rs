@@ -1,0 +1,162 @@
+//! Demonstration files (`ppo.demonstrations`): a round trip is exact, and garbage, truncated,
+//! inconsistent or oversized files are refused with a reason, before anything is trained on
+//! them.
+
+use std::sync::Arc;
+
+use roverfly_common::env::{Env, EnvConfig, ObsLayout};
+use roverfly_common::policy::{DemonstrationError, Demonstrations, MAX_DEMONSTRATION_BYTES};
+
+/// Three rows of real observations of the paper profile, with actions inside [−1, 1].
+fn demos() -> Demonstrations {
+    let mut env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    env.reset(&mut obs).expect("reset");
+    let mut d = Demonstrations::new(env.layout().clone(), "test rows");
+    for k in 0..3 {
+        let a = [-1.0, 0.25 * k as f32, 1.0, -0.5];
+        d.push(&obs, &a).expect("row");
+        env.step(&a, &mut obs).expect("step");
+    }
+    d
+}
+
+fn refused(bytes: &[u8]) -> String {
+    match Demonstrations::from_bytes(bytes) {
+        Ok(_) => panic!("accepted"),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// Replaces the JSON header of a safetensors document (keeping its tensor data).
+fn with_header(bytes: &[u8], edit: impl Fn(&str) -> String) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("len")) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + n]).expect("utf8");
+    let mut h = edit(header).into_bytes();
+    while !h.len().is_multiple_of(8) {
+        h.push(b' ');
+    }
+    let mut out = (h.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
+#[test]
+fn a_round_trip_is_exact() {
+    let d = demos();
+    assert_eq!(d.rows(), 3);
+    let bytes = d.to_bytes().expect("bytes");
+    let back = Demonstrations::from_bytes(&bytes).expect("parse");
+    assert_eq!(back, d);
+    // The same rows make the same file.
+    assert_eq!(back.to_bytes().expect("bytes"), bytes);
+    let dir = std::env::temp_dir().join(format!("roverfly-demos-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let file = dir.join("d.safetensors");
+    std::fs::write(&file, &bytes).expect("write");
+    assert_eq!(Demonstrations::read(&file).expect("read"), d);
+    // Compressed: the same rows, in a smaller file.
+    let gz = dir.join("d.safetensors.gz");
+    d.write(&gz).expect("write gz");
+    assert!(std::fs::metadata(&gz).expect("gz").len() < bytes.len() as u64);
+    assert_eq!(Demonstrations::read(&gz).expect("read gz"), d);
+    // An uncompressed document under a .gz name is not gzip.
+    std::fs::write(&gz, &bytes).expect("write");
+    let e = Demonstrations::read(&gz).expect_err("not gzip");
+    assert!(e.to_string().contains("d.safetensors.gz"), "{e}");
+    d.check_layout(&EnvConfig::paper().layout())
+        .expect("paper layout");
+    let other = ObsLayout::new(1, 10, 4);
+    let e = d.check_layout(&other).expect_err("another layout");
+    assert!(e.to_string().contains("layout"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn rows_that_could_not_be_read_back_are_refused_when_pushed() {
+    let mut d = demos();
+    let obs = d.observations[..d.layout.dim].to_vec();
+    for (o, a, what) in [
+        (obs.clone(), vec![0.0; 3], "action entries"),
+        (obs[1..].to_vec(), vec![0.0; 4], "observation"),
+        (obs.clone(), vec![0.0, 1.5, 0.0, 0.0], "outside [-1, 1]"),
+        (
+            obs.clone(),
+            vec![0.0, f32::NAN, 0.0, 0.0],
+            "outside [-1, 1]",
+        ),
+    ] {
+        let e = d.push(&o, &a).expect_err(what);
+        assert!(e.to_string().contains(what), "{what}: {e}");
+    }
+    let mut bad = obs;
+    bad[7] = f32::INFINITY;
+    let e = d.push(&bad, &[0.0; 4]).expect_err("inf");
+    assert!(e.to_string().contains("entry 7 is not finite"), "{e}");
+    assert_eq!(d.rows(), 3, "nothing refused was kept");
+}
+
+#[test]
+fn garbage_truncated_and_inconsistent_documents_are_refused_by_name() {
+    let d = demos();
+    let bytes = d.to_bytes().expect("bytes");
+    assert!(refused(b"not a safetensors file at all").contains("not a demonstration file"));
+    assert!(refused(&bytes[..bytes.len() - 5]).contains("not a demonstration file"));
+    // A policy snapshot is a safetensors document too, but not this one.
+    let e = refused(&with_header(&bytes, |h| {
+        h.replace("roverfly-demonstrations", "roverfly-policy")
+    }));
+    assert!(e.contains("`format`"), "{e}");
+    let e = refused(&with_header(&bytes, |h| {
+        h.replace("\"format_version\":\"1\"", "\"format_version\":\"9\"")
+    }));
+    assert!(e.contains("format_version"), "{e}");
+    // The declared row count must be the tensors'.
+    let e = refused(&with_header(&bytes, |h| {
+        h.replace("\"rows\":\"3\"", "\"rows\":\"4\"")
+    }));
+    assert!(e.contains("`observations`"), "{e}");
+    // A layout whose blocks do not add up.
+    let e = refused(&with_header(&bytes, |h| {
+        h.replacen("\\\"dim\\\":", "\\\"dim\\\":1", 1)
+    }));
+    assert!(e.contains("obs_layout"), "{e}");
+    // A non-finite observation or an action out of range in the data itself.
+    let (n, header) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
+    let data = 8 + n;
+    let at = |name: &str, entry: usize| data + header.tensors()[name].data_offsets.0 + 4 * entry;
+    let mut nan = bytes.clone();
+    let k = at("observations", d.layout.dim + 5);
+    nan[k..k + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let e = refused(&nan);
+    assert!(
+        e.contains("row 1: observation entry 5 is not finite"),
+        "{e}"
+    );
+    let mut wide = bytes.clone();
+    let k = at("actions", 2 * 4 + 3);
+    wide[k..k + 4].copy_from_slice(&1.5f32.to_le_bytes());
+    let e = refused(&wide);
+    assert!(e.contains("row 2: action entry 3 = 1.5"), "{e}");
+}
+
+#[test]
+fn an_oversized_file_is_refused_before_it_is_read() {
+    let dir = std::env::temp_dir().join(format!("roverfly-demos-big-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let file = dir.join("big.safetensors");
+    // A sparse file: no disk, and no read, as the size alone refuses it.
+    let f = std::fs::File::create(&file).expect("create");
+    f.set_len(MAX_DEMONSTRATION_BYTES + 1).expect("set_len");
+    match Demonstrations::read(&file) {
+        Err(DemonstrationError::TooLarge { bytes, .. }) => {
+            assert_eq!(bytes, MAX_DEMONSTRATION_BYTES + 1);
+        }
+        other => panic!("{other:?}"),
+    }
+    let missing = dir.join("missing.safetensors");
+    let e = Demonstrations::read(&missing).expect_err("missing");
+    assert!(e.to_string().contains("missing.safetensors"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
