@@ -12,7 +12,7 @@ fn demos() -> Demonstrations {
     let mut env = Env::new(Arc::new(EnvConfig::paper()), 1, 0).expect("env");
     let mut obs = vec![0.0f32; env.obs_dim()];
     env.reset(&mut obs).expect("reset");
-    let mut d = Demonstrations::new(env.layout().clone(), "test rows");
+    let mut d = Demonstrations::new(&EnvConfig::paper(), "test rows");
     for k in 0..3 {
         let a = [-1.0, 0.25 * k as f32, 1.0, -0.5];
         d.push(&obs, &a).expect("row");
@@ -67,6 +67,29 @@ fn a_round_trip_is_exact() {
     assert!(e.to_string().contains("d.safetensors.gz"), "{e}");
     d.check_layout(&EnvConfig::paper().layout())
         .expect("paper layout");
+    d.check_env(&EnvConfig::paper()).expect("paper environment");
+    // The same layout, but the action means something else there.
+    let mut other_action = EnvConfig::paper();
+    other_action.action.filter_cutoff_hz = Some(10.0);
+    assert_eq!(other_action.layout(), d.layout().clone());
+    let e = d.check_env(&other_action).expect_err("another action");
+    assert!(e.to_string().contains("[env.action]"), "{e}");
+    // Rows of another environment do not join these.
+    let mut mixed = d.clone();
+    let e = mixed
+        .extend(&Demonstrations::new(&other_action, "other"))
+        .expect_err("another environment");
+    assert!(e.to_string().contains("another environment"), "{e}");
+    mixed.extend(&d).expect("the same environment");
+    assert_eq!(mixed.rows(), 6);
+    assert_eq!(mixed.row(5), d.row(2));
+    assert_eq!(mixed.row(6), None);
+    assert_ne!(mixed.digest().expect("digest"), d.digest().expect("digest"));
+    assert_eq!(back.digest().expect("digest"), d.digest().expect("digest"));
+    // Rows from no environment match only by layout.
+    let bare = Demonstrations::with_layout(d.layout().clone(), "bare");
+    bare.check_layout(d.layout()).expect("layout");
+    assert!(bare.check_env(&EnvConfig::paper()).is_err());
     let other = ObsLayout::new(1, 10, 4);
     let e = d.check_layout(&other).expect_err("another layout");
     assert!(e.to_string().contains("layout"), "{e}");
@@ -76,7 +99,7 @@ fn a_round_trip_is_exact() {
 #[test]
 fn rows_that_could_not_be_read_back_are_refused_when_pushed() {
     let mut d = demos();
-    let obs = d.observations[..d.layout.dim].to_vec();
+    let obs = d.observations()[..d.layout().dim].to_vec();
     for (o, a, what) in [
         (obs.clone(), vec![0.0; 3], "action entries"),
         (obs[1..].to_vec(), vec![0.0; 4], "observation"),
@@ -117,6 +140,20 @@ fn garbage_truncated_and_inconsistent_documents_are_refused_by_name() {
         h.replace("\"rows\":\"3\"", "\"rows\":\"4\"")
     }));
     assert!(e.contains("`observations`"), "{e}");
+    // A layout whose sizes overflow the block arithmetic is refused, not a panic.
+    let e = refused(&with_header(&bytes, |h| {
+        h.replacen(
+            "\"obs_layout\":\"{\\\"history\\\":5",
+            "\"obs_layout\":\"{\\\"history\\\":18446744073709551615",
+            1,
+        )
+    }));
+    assert!(e.contains("obs_layout"), "{e}");
+    // A row count written otherwise than as a plain count.
+    let e = refused(&with_header(&bytes, |h| {
+        h.replace("\"rows\":\"3\"", "\"rows\":\"03\"")
+    }));
+    assert!(e.contains("`rows`"), "{e}");
     // A layout whose blocks do not add up.
     let e = refused(&with_header(&bytes, |h| {
         h.replacen("\\\"dim\\\":", "\\\"dim\\\":1", 1)
@@ -127,7 +164,7 @@ fn garbage_truncated_and_inconsistent_documents_are_refused_by_name() {
     let data = 8 + n;
     let at = |name: &str, entry: usize| data + header.tensors()[name].data_offsets.0 + 4 * entry;
     let mut nan = bytes.clone();
-    let k = at("observations", d.layout.dim + 5);
+    let k = at("observations", d.layout().dim + 5);
     nan[k..k + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     let e = refused(&nan);
     assert!(
@@ -151,7 +188,7 @@ fn an_oversized_file_is_refused_before_it_is_read() {
     f.set_len(MAX_DEMONSTRATION_BYTES + 1).expect("set_len");
     match Demonstrations::read(&file) {
         Err(DemonstrationError::TooLarge { bytes, .. }) => {
-            assert_eq!(bytes, MAX_DEMONSTRATION_BYTES + 1);
+            assert_eq!(bytes, Some(MAX_DEMONSTRATION_BYTES + 1));
         }
         other => panic!("{other:?}"),
     }

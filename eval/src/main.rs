@@ -409,6 +409,7 @@ fn run(cli: Cli) -> Result<()> {
                 iterations,
                 margin_seconds,
                 threads: p.threads,
+                demonstrations: demonstrations.is_some(),
                 ..Default::default()
             };
             let b = bar(0, protocol.quiet);

@@ -54,6 +54,8 @@ pub struct OracleConfig {
     pub seed: u64,
     /// Worker threads (failures are searched in parallel).
     pub threads: usize,
+    /// Record each recovered episode's corrected flight ([`Recovery::demonstration`]).
+    pub demonstrations: bool,
 }
 
 impl Default for OracleConfig {
@@ -69,6 +71,7 @@ impl Default for OracleConfig {
             sigma: 0.5,
             seed: 1,
             threads: std::thread::available_parallelism().map_or(1, usize::from),
+            demonstrations: false,
         }
     }
 }
@@ -164,9 +167,10 @@ pub struct Recovery {
     pub correction: Vec<f32>,
     /// Search iterations run.
     pub iterations: usize,
-    /// For a recovered episode, the corrected flight over the correction window: each step's
-    /// observation and the corrected action flown there (for `ppo.demonstrations`; written by
-    /// `recover --demonstrations`, not part of the report).
+    /// For a recovered episode, when [`OracleConfig::demonstrations`] asks, the corrected
+    /// flight over the correction window: each step's observation and the corrected action
+    /// flown there (for `ppo.demonstrations`; written by `recover --demonstrations`, not part
+    /// of the report).
     #[serde(skip)]
     pub demonstration: Option<Demonstrations>,
 }
@@ -564,11 +568,11 @@ fn search(
         .clone()
         .context("the corrected episode did not finish")?;
     let recovered = matches!(corrected.end, EpisodeEnd::Truncated);
-    let demonstration = if recovered {
+    let demonstration = if recovered && cfg.demonstrations {
         // The same flight again (the episode is deterministic given its draws), recording the
         // window.
         let mut d = Demonstrations::new(
-            env.layout().clone(),
+            &spec.env,
             &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
         );
         fly(
@@ -613,10 +617,10 @@ fn search(
 pub fn demonstrations(recoveries: &[Recovery], source: &str) -> Result<Option<Demonstrations>> {
     let mut all: Option<Demonstrations> = None;
     for d in recoveries.iter().filter_map(|r| r.demonstration.as_ref()) {
-        let out = all.get_or_insert_with(|| Demonstrations::new(d.layout.clone(), source));
-        d.check_layout(&out.layout)?;
-        out.observations.extend_from_slice(&d.observations);
-        out.actions.extend_from_slice(&d.actions);
+        match &mut all {
+            None => all = Some(d.clone().renamed(source)),
+            Some(out) => out.extend(d)?,
+        }
     }
     Ok(all)
 }

@@ -89,26 +89,28 @@ fn every_failure_is_searched_and_the_split_figures_add_up_for_any_thread_count()
         let end = (r.end_time + 0.5).min(1.5);
         let rows = ((end - r.correction_from) / dt).round() as usize;
         assert_eq!(d.rows(), rows, "{} stream {}", r.suite, r.stream);
-        assert!(d.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+        assert!(d.actions().iter().all(|a| (-1.0..=1.0).contains(a)));
+        let spec = roverfly_eval::protocol::episode(&p.env, &protocol(2), &r.suite, r.stream)
+            .expect("the episode's spec");
+        d.check_env(&spec.env)
+            .expect("recorded in the episode's environment");
         if r.correction_from > 0.0 {
             continue;
         }
-        let spec = roverfly_eval::protocol::episode(&p.env, &protocol(2), &r.suite, r.stream)
-            .expect("the episode's spec");
         let mut env =
             roverfly_common::env::Env::new(spec.env.clone(), spec.seed, spec.stream).expect("env");
-        let (od, ad) = (d.layout.dim, d.layout.action_dim);
+        let (od, ad) = (d.layout().dim, d.layout().action_dim);
         let mut obs = vec![0.0f32; od];
         env.reset_with(&spec.overrides, &mut obs).expect("reset");
         for k in 0..d.rows() {
             assert_eq!(
                 obs.as_slice(),
-                &d.observations[k * od..(k + 1) * od],
+                &d.observations()[k * od..(k + 1) * od],
                 "stream {} row {k}",
                 r.stream
             );
             let step = env
-                .step(&d.actions[k * ad..(k + 1) * ad], &mut obs)
+                .step(&d.actions()[k * ad..(k + 1) * ad], &mut obs)
                 .expect("step");
             assert!(step.finished.is_none() || k + 1 == d.rows(), "row {k}");
         }

@@ -123,6 +123,10 @@ pub struct TrainState {
     /// Chunks dropped by the learner over every earlier session.
     #[serde(default)]
     pub dropped_chunks: u64,
+    /// SHA-256 of the demonstrations (`ppo.demonstrations`) the run trains with, from the
+    /// session that first used them: a resume refuses a file that no longer holds those rows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demonstrations_digest: Option<String>,
 }
 
 impl TrainState {
@@ -140,6 +144,7 @@ impl TrainState {
             config_hash: config_hash.to_owned(),
             wire_counters: std::collections::BTreeMap::new(),
             dropped_chunks: 0,
+            demonstrations_digest: None,
         }
     }
 }

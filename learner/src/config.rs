@@ -532,6 +532,31 @@ mod tests {
         );
     }
 
+    /// `[ppo.demonstrations]` survives the written configuration (a resume reads it back), and
+    /// a configuration without it writes, and so hashes, exactly as before the option.
+    #[test]
+    fn the_demonstrations_table_round_trips_and_is_absent_when_off() {
+        let plain = TrainConfig::from_toml_str("", &[]).expect("config");
+        let text = plain.to_toml().expect("toml");
+        assert!(!text.contains("demonstrations"), "{text}");
+        let cfg = TrainConfig::from_toml_str(
+            "[ppo.demonstrations]\nfile = \"d.safetensors.gz\"\ncoef = 0.25\n",
+            &[],
+        )
+        .expect("config");
+        let dc = cfg.ppo.demonstrations.clone().expect("the table");
+        assert_eq!(dc.coef, 0.25);
+        assert_eq!(dc.minibatch_size, 256);
+        assert_eq!(dc.schedule, crate::ppo::Schedule::Constant);
+        let back = TrainConfig::from_toml_str(&cfg.to_toml().expect("toml"), &[]).expect("back");
+        assert_eq!(back, cfg);
+        assert_ne!(cfg.hash(), plain.hash());
+        let e = TrainConfig::from_toml_str("[ppo.demonstrations]\ncoef = 1.0\n", &[])
+            .expect_err("no file")
+            .to_string();
+        assert!(e.contains("file"), "{e}");
+    }
+
     #[test]
     fn chunks_and_snapshots_that_would_not_fit_a_message_are_refused_by_name() {
         let cfg = |sets: &[&str]| {

@@ -586,7 +586,8 @@ impl FusedNet {
     /// Adds to `grads` the gradient of the behaviour-cloning term
     /// `coef · (1/b) Σ_i ‖μ(x_i) − t_i‖²` over `b` rows of normalised observations `x` and
     /// target actions `targets` `[b, a]`, and returns the term's mean squared error (before
-    /// `coef`). A mean beyond the action bound that its target sits at is flown as that bound,
+    /// `coef`; refused unless `x` and `targets` hold the same number of whole rows). A mean
+    /// beyond the action bound that its target sits at is flown as that bound,
     /// so it counts as no error there. Only the actor's mean is reached (f32 arithmetic on
     /// either path: the rows are few next to a PPO minibatch).
     pub fn add_imitation_grads(
@@ -596,11 +597,20 @@ impl FusedNet {
         x: &[f32],
         targets: &[f32],
         coef: f64,
-    ) -> f64 {
+    ) -> Result<f64, String> {
         let a = self.a;
         let b = targets.len() / a.max(1);
+        if targets.len() != b * a || x.len() != b * self.d {
+            return Err(format!(
+                "imitation rows: {} observation and {} target entries, not whole rows of {} and {}",
+                x.len(),
+                targets.len(),
+                self.d,
+                a
+            ));
+        }
         if b == 0 {
-            return 0.0;
+            return Ok(0.0);
         }
         let (mean, cache) = self.head_forward(p, &self.actor, x, b);
         let scale = 2.0 * coef / b as f64;
@@ -620,7 +630,7 @@ impl FusedNet {
             })
             .collect();
         self.head_backward(p, grads, &self.actor, &cache, x, b, dmean);
-        sq / b as f64
+        Ok(sq / b as f64)
     }
 
     /// The loss terms and gradients of rows `x` of a minibatch of `norm` rows, without the

@@ -132,12 +132,15 @@ pub struct PpoConfig {
 }
 
 /// `[ppo.demonstrations]`: every minibatch step adds
-/// `coef · mean over a demonstration minibatch of ‖clip(μ(o)) − a‖²` to the PPO loss, where
+/// `coef · mean over a demonstration minibatch of ‖μ(o) − a‖²` to the PPO loss, where
 /// `(o, a)` are rows of `file` (written by `roverfly-eval recover --demonstrations`), `o`
-/// normalised with the learner's running normaliser, and μ the actor's mean (the clip: a
-/// mean past a bound the demonstration sits at is already flown as that bound). The critic and
-/// the log-std are untouched, so PPO alone decides how far to explore around the imitated
-/// mean.
+/// normalised with the learner's running normaliser (and not folded into it), and μ the
+/// actor's mean; an entry whose demonstrated action sits at a bound (±1) counts as no error
+/// where μ is past that bound, since it is flown as the bound. The critic and the log-std are
+/// untouched, so PPO alone decides how far to explore around the imitated mean. The file must
+/// be recorded under the configuration's observation layout, `[env.action]` and
+/// `[env.observation]`; a resumed run checks that it still holds the rows the run started
+/// with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DemoConfig {
@@ -318,8 +321,8 @@ pub struct UpdateStats {
     pub first_ratio_dev: (f64, f64),
     /// Minibatches whose gradient was not finite: their optimiser step was skipped.
     pub skipped_steps: usize,
-    /// Mean squared error of the behaviour-cloning term over the minibatch steps (0 without
-    /// `ppo.demonstrations`), before its coefficient.
+    /// Mean squared error of the behaviour-cloning term over the minibatch steps, before its
+    /// coefficient (measured at coef 0 too; 0 without `ppo.demonstrations`).
     #[serde(default)]
     pub imitation_error: f64,
     /// The behaviour-cloning coefficient used (after its schedule).
@@ -582,6 +585,11 @@ impl Ppo {
         chunks: &[TrajectoryChunk],
         progress: f64,
     ) -> candle_core::Result<UpdateStats> {
+        if self.cfg.demonstrations.is_some() && self.demos.is_none() {
+            return Err(candle_core::Error::Msg(
+                "ppo.demonstrations is configured but no demonstrations were set".to_owned(),
+            ));
+        }
         let d = self.layout.dim;
         let a = self.layout.action_dim;
         let cfg = self.cfg.clone();
@@ -619,11 +627,6 @@ impl Ppo {
         let bf16 = cfg.backend == Backend::Fused && self.fused.kernel().is_some();
         obs_b.resize(if bf16 { obs_n.len() } else { 0 }, 0);
         roverfly_kernels::bf16::convert_slice(&obs_n[..obs_b.len()], &mut obs_b);
-        if cfg.demonstrations.is_some() && self.demos.is_none() {
-            return Err(candle_core::Error::Msg(
-                "ppo.demonstrations is configured but no demonstrations were set".to_owned(),
-            ));
-        }
         let imitation = cfg
             .demonstrations
             .as_ref()
@@ -702,26 +705,25 @@ impl Ppo {
                             st.first_ratio_dev = (fs.ratio_dev_mean, fs.ratio_dev_max);
                         }
                         if let (Some((coef, rows)), Some(demos)) = (imitation, &self.demos) {
-                            if coef > 0.0 {
-                                use rand::Rng;
-                                demo_x.clear();
-                                demo_t.clear();
-                                for _ in 0..rows {
-                                    let i = self.rng.random_range(0..demos.rows());
-                                    demo_x
-                                        .extend_from_slice(&demos.observations[i * d..(i + 1) * d]);
-                                    demo_t.extend_from_slice(&demos.actions[i * a..(i + 1) * a]);
-                                }
-                                demo_n.resize(demo_x.len(), 0.0);
-                                self.normalizer.normalize_into(&demo_x, &mut demo_n);
-                                st.imitation_error += self.fused.add_imitation_grads(
-                                    &mut g,
-                                    &self.params,
-                                    &demo_n,
-                                    &demo_t,
-                                    coef,
-                                );
+                            // At coef 0 (a linear schedule's end) the error is still measured;
+                            // its gradient adds nothing.
+                            use rand::Rng;
+                            demo_x.clear();
+                            demo_t.clear();
+                            for _ in 0..rows {
+                                let i = self.rng.random_range(0..demos.rows());
+                                let (o, t) = demos.row(i).ok_or_else(|| {
+                                    candle_core::Error::Msg(format!("demonstration row {i}"))
+                                })?;
+                                demo_x.extend_from_slice(o);
+                                demo_t.extend_from_slice(t);
                             }
+                            demo_n.resize(demo_x.len(), 0.0);
+                            self.normalizer.normalize_into(&demo_x, &mut demo_n);
+                            st.imitation_error += self
+                                .fused
+                                .add_imitation_grads(&mut g, &self.params, &demo_n, &demo_t, coef)
+                                .map_err(candle_core::Error::Msg)?;
                         }
                         // Clipping is a factor on the gradients inside the Adam step.
                         let norm = grad_norm(&g);

@@ -506,13 +506,13 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
         .expect("smoke config")
         .env;
     // Rows from a real episode of the smoke run's environment: cut the collective thrust.
-    let record = |env_cfg: roverfly_common::env::EnvConfig| {
+    let record = |env_cfg: roverfly_common::env::EnvConfig, thrust: f32| {
+        let mut d = Demonstrations::new(&env_cfg, "cli test");
         let mut env = Env::new(std::sync::Arc::new(env_cfg), 5, 0).expect("env");
         let mut obs = vec![0.0f32; env.obs_dim()];
         env.reset(&mut obs).expect("reset");
-        let mut d = Demonstrations::new(env.layout().clone(), "cli test");
         for _ in 0..64 {
-            let a = [-1.0, 0.0, 0.0, 0.0];
+            let a = [thrust, 0.0, 0.0, 0.0];
             d.push(&obs, &a).expect("row");
             if env.step(&a, &mut obs).expect("step").finished.is_some() {
                 env.reset(&mut obs).expect("reset");
@@ -521,7 +521,7 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
         d
     };
     let good = tmp.join("demos.safetensors.gz");
-    record(env_cfg.clone()).write(&good).expect("write");
+    record(env_cfg.clone(), -1.0).write(&good).expect("write");
     let cfg = cfg.to_str().expect("utf-8 path");
     let train = |name: &str, file: &Path| {
         run(&[
@@ -534,6 +534,8 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
             &format!("run_name=\"{name}\""),
             "--set",
             "total_env_steps=10240",
+            "--set",
+            "checkpoint.every_updates=5",
             "--set",
             &format!("ppo.demonstrations.file=\"{}\"", file.display()),
             "--set",
@@ -554,9 +556,42 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     assert!(series(&csv, "losses/imitation_coef")
         .iter()
         .all(|p| (p.1 - 2.0).abs() < 1e-12));
-    // The section is part of the run's written configuration, which a resume reads.
+    // The section is part of the run's written configuration, which a resume reads: the
+    // resumed run goes on imitating the same rows.
     let written = std::fs::read_to_string(tmp.join("demos/config.toml")).expect("config");
     assert!(written.contains("[ppo.demonstrations]"), "{written}");
+    let resume = |extra: &[&str]| {
+        let dir = tmp.join("demos");
+        let mut args = vec![
+            "--local",
+            "--resume",
+            dir.to_str().expect("utf-8 path"),
+            "--set",
+            "total_env_steps=14336",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let o = resume(&[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = std::fs::read_to_string(tmp.join("demos/metrics.csv")).expect("metrics");
+    let again = series(&csv, "losses/imitation_error");
+    assert_eq!(again.len(), 14, "four more updates: {again:?}");
+    // Other rows under the same name: the resume refuses them rather than train on them.
+    record(
+        roverfly_learner::config::TrainConfig::from_file(&smoke(), &[])
+            .expect("smoke config")
+            .env,
+        0.5,
+    )
+    .write(&good)
+    .expect("write");
+    let o = resume(&["--set", "total_env_steps=18432"]);
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(t.contains("changed since the run started"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
 
     let missing = tmp.join("missing.safetensors");
     let garbage = tmp.join("garbage.safetensors");
@@ -566,13 +601,18 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     )
     .expect("w");
     let other = tmp.join("other-layout.safetensors");
-    let mut h1 = env_cfg;
+    let mut h1 = env_cfg.clone();
     h1.observation.history = 1;
-    record(h1).write(&other).expect("write");
+    record(h1, -1.0).write(&other).expect("write");
+    let filtered = tmp.join("filtered-action.safetensors");
+    let mut f = env_cfg;
+    f.action.filter_cutoff_hz = Some(10.0);
+    record(f, -1.0).write(&filtered).expect("write");
     for (name, file, want) in [
         ("missing", &missing, "missing.safetensors"),
         ("garbage", &garbage, "not a demonstration file"),
         ("other", &other, "layout"),
+        ("filtered", &filtered, "[env.action]"),
     ] {
         let o = train(name, file);
         assert!(!o.status.success(), "{name}");

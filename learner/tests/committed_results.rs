@@ -39,7 +39,7 @@ fn every_committed_run_configuration_reads_for_evaluation() {
 
 /// A committed run that imitated demonstrations names a committed file (relative to the
 /// repository root, where its training command ran), and the file reads under the run's
-/// observation layout: the run can be trained again, or resumed.
+/// observation layout and environment contract: the run can be trained again.
 #[test]
 fn every_committed_demonstration_file_reads_under_its_runs_layout() {
     let mut found = Vec::new();
@@ -59,11 +59,13 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
         );
         let d = roverfly_common::policy::Demonstrations::read(&root.join(&dc.file))
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-        d.check_layout(&cfg.env.layout())
+        d.check_env(&cfg.env)
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert!(d.rows() > 0, "{}: no rows", p.display());
         imitating += 1;
     }
-    eprintln!("{imitating} committed runs imitate demonstrations");
+    // The study's behaviour-cloning rows (STUDY.md rows 28–29), run and last checkpoint each.
+    assert!(imitating >= 4, "{imitating} committed runs imitate demonstrations");
 }
 
 #[test]

@@ -760,7 +760,9 @@ fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is
     let want_error = f64::from(sq.to_scalar::<f32>().expect("scalar")) / b as f64;
     let fused = FusedNet::new(&cfg, &layout);
     let mut g: Vec<Vec<f32>> = params.iter().map(|p| vec![0.0; p.len()]).collect();
-    let error = fused.add_imitation_grads(&mut g, &params, &x, &t, coef);
+    let error = fused
+        .add_imitation_grads(&mut g, &params, &x, &t, coef)
+        .expect("whole rows");
     assert!(
         (error - want_error).abs() < 1e-5 * (1.0 + want_error),
         "error {error} vs {want_error}"
@@ -782,7 +784,13 @@ fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is
     }
     // Adding is adding: a second call doubles the gradient.
     let once = g.clone();
-    fused.add_imitation_grads(&mut g, &params, &x, &t, coef);
+    fused
+        .add_imitation_grads(&mut g, &params, &x, &t, coef)
+        .expect("whole rows");
+    // Rows that do not match are refused, not a panic.
+    assert!(fused
+        .add_imitation_grads(&mut g, &params, &x[1..], &t, coef)
+        .is_err());
     for (a, b) in g.iter().flatten().zip(once.iter().flatten()) {
         assert!((a - 2.0 * b).abs() <= 1e-6 + 1e-5 * b.abs());
     }
@@ -807,7 +815,7 @@ fn the_imitation_term_teaches_the_demonstrated_action() {
     };
     // The demonstration: at x > 0.5 (whatever the speed), full thrust away from the origin,
     // against what the task's own reward teaches.
-    let mut demos = Demonstrations::new(layout.clone(), "test");
+    let mut demos = Demonstrations::with_layout(layout.clone(), "test");
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let d = layout.dim;
     for _ in 0..200 {
@@ -816,7 +824,7 @@ fn the_imitation_term_teaches_the_demonstrated_action() {
         o[1] = rng.random::<f32>() * 0.4 - 0.2;
         demos.push(&o, &[1.0]).expect("row");
     }
-    let probe: Vec<f32> = demos.observations[..20 * d].to_vec();
+    let probe: Vec<f32> = demos.observations()[..20 * d].to_vec();
     let run = |with: bool| -> (f64, Vec<f64>) {
         let cfg = PpoConfig {
             lr: 3e-3,
@@ -929,12 +937,12 @@ fn demonstrations_are_refused_where_they_cannot_apply() {
     let mut ppo = Ppo::new(cfg, &tiny_cfg(), &layout, 1, "test").expect("ppo");
     // Rows of another observation layout mean nothing to this policy.
     let other = ObsLayout::new(2, 1, 2);
-    let mut d = Demonstrations::new(other.clone(), "test");
+    let mut d = Demonstrations::with_layout(other.clone(), "test");
     d.push(&vec![0.0; other.dim], &[0.0, 0.0]).expect("row");
     let e = ppo.set_demonstrations(d).expect_err("layout");
     assert!(e.contains("layout"), "{e}");
     let e = ppo
-        .set_demonstrations(Demonstrations::new(layout.clone(), "empty"))
+        .set_demonstrations(Demonstrations::with_layout(layout.clone(), "empty"))
         .expect_err("empty");
     assert!(e.contains("no rows"), "{e}");
     // Configured but never given: the update says so rather than training without it.
@@ -959,7 +967,7 @@ fn demonstrations_are_refused_where_they_cannot_apply() {
     assert!(format!("{e}").contains("ppo.demonstrations"), "{e}");
     // And a learner without the section refuses rows it would not use.
     let mut plain = Ppo::new(PpoConfig::default(), &tiny_cfg(), &layout, 1, "test").expect("ppo");
-    let mut d = Demonstrations::new(layout.clone(), "test");
+    let mut d = Demonstrations::with_layout(layout.clone(), "test");
     d.push(&vec![0.0; layout.dim], &[0.0, 0.0]).expect("row");
     assert!(plain.set_demonstrations(d).is_err());
 }

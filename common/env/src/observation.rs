@@ -87,6 +87,17 @@ impl std::fmt::Display for ObsLayout {
 }
 
 impl ObsLayout {
+    /// [`Self::new`] for sizes read from outside (a file, the network): `None` past the
+    /// configuration's bounds (history ≤ [`crate::MAX_HISTORY`], preview ≤
+    /// [`crate::MAX_PREVIEW`], 1 ≤ action_dim ≤ [`crate::MAX_ACTION_DIM`]), where the block
+    /// arithmetic could overflow.
+    pub fn checked(h: usize, f: usize, action_dim: usize) -> Option<Self> {
+        (h <= crate::MAX_HISTORY
+            && f <= crate::MAX_PREVIEW
+            && (1..=crate::MAX_ACTION_DIM).contains(&action_dim))
+        .then(|| Self::new(h, f, action_dim))
+    }
+
     /// The layout for history `h`, preview `f` and `action_dim` entries per action.
     pub fn new(h: usize, f: usize, action_dim: usize) -> Self {
         let spec: [(&str, usize, usize); 20] = [

@@ -9,7 +9,9 @@
 //!
 //! Metadata (strings): `format` = `roverfly-demonstrations`, `format_version` = `1`,
 //! `obs_layout` (JSON of [`ObsLayout`]: a demonstration only means something to a policy that
-//! reads the same observation), `rows`, and `source` (free text: what flew them).
+//! reads the same observation), `env_contract` (JSON of the recording environment's `action`
+//! and `observation` tables: what an action entry does and what an observation entry means),
+//! `rows`, and `source` (free text: what flew them). Exactly the two tensors above.
 
 use std::borrow::Cow;
 use std::collections::HashMap;
@@ -20,13 +22,15 @@ use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 
 use crate::snapshot::{canonical_safetensors, f32_bytes, Raw};
-use roverfly_env::ObsLayout;
+use roverfly_env::{EnvConfig, ObsLayout};
+use sha2::{Digest, Sha256};
 
 /// The `format` metadata value.
 pub const DEMONSTRATIONS_FORMAT: &str = "roverfly-demonstrations";
 /// The `format_version` this code writes and reads.
 pub const DEMONSTRATIONS_FORMAT_VERSION: u32 = 1;
-/// The largest demonstration file read (bytes): about 2 M rows of the paper's observation.
+/// The largest demonstration file read (bytes), on disk and decompressed: about 700 k rows of
+/// the paper's 372-entry observation.
 pub const MAX_DEMONSTRATION_BYTES: u64 = 1 << 30;
 
 /// A demonstration file that cannot be used.
@@ -41,13 +45,15 @@ pub enum DemonstrationError {
         /// Why.
         source: std::io::Error,
     },
-    /// The file is larger than [`MAX_DEMONSTRATION_BYTES`].
-    #[error("demonstrations {path}: {bytes} bytes, more than the {MAX_DEMONSTRATION_BYTES} read")]
+    /// The file, or what it decompresses to, is larger than [`MAX_DEMONSTRATION_BYTES`].
+    #[error("demonstrations {path}: {what} more than the {MAX_DEMONSTRATION_BYTES} bytes read")]
     TooLarge {
         /// The file.
         path: String,
-        /// Its size.
-        bytes: u64,
+        /// Its size on disk (`None`: it decompresses past the bound).
+        bytes: Option<u64>,
+        /// What was too large, in words.
+        what: String,
     },
     /// Not a demonstration document, or one whose contents do not fit its own header.
     #[error("not a demonstration file: {0}")]
@@ -57,17 +63,21 @@ pub enum DemonstrationError {
     Mismatch(String),
 }
 
-/// Observation–action pairs (row-major), with the layout of the observation.
+/// Observation–action pairs (row-major), with the layout of the observation and the contract
+/// of the environment they were recorded in. Rows only come in checked ([`Self::push`],
+/// [`Self::extend`], [`Self::from_bytes`]), so every value holds a whole number of valid rows.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Demonstrations {
-    /// The observation layout the rows were recorded under.
-    pub layout: ObsLayout,
-    /// `rows × layout.dim` raw observations.
-    pub observations: Vec<f32>,
-    /// `rows × layout.action_dim` actions, each in [−1, 1].
-    pub actions: Vec<f32>,
-    /// What flew them (free text).
-    pub source: String,
+    layout: ObsLayout,
+    contract: String,
+    observations: Vec<f32>,
+    actions: Vec<f32>,
+    source: String,
+}
+
+/// The recording environment's contract: its `action` and `observation` tables as JSON.
+fn contract_of(env: &EnvConfig) -> String {
+    serde_json::json!({ "action": &env.action, "observation": &env.observation }).to_string()
 }
 
 fn format_err(m: impl Into<String>) -> DemonstrationError {
@@ -75,14 +85,34 @@ fn format_err(m: impl Into<String>) -> DemonstrationError {
 }
 
 impl Demonstrations {
-    /// No rows yet, for `layout`.
-    pub fn new(layout: ObsLayout, source: &str) -> Self {
+    /// No rows yet, recorded in `env` (its observation layout and contract).
+    pub fn new(env: &EnvConfig, source: &str) -> Self {
         Self {
-            layout,
+            layout: env.layout(),
+            contract: contract_of(env),
             observations: Vec::new(),
             actions: Vec::new(),
             source: source.to_owned(),
         }
+    }
+
+    /// No rows yet, for observations laid out as `layout` that come from no [`EnvConfig`]
+    /// (another simulator, a test): their contract is empty, so [`Self::check_env`] refuses
+    /// them for any environment, and only [`Self::check_layout`] applies.
+    pub fn with_layout(layout: ObsLayout, source: &str) -> Self {
+        Self {
+            layout,
+            contract: String::new(),
+            observations: Vec::new(),
+            actions: Vec::new(),
+            source: source.to_owned(),
+        }
+    }
+
+    /// The same rows under another `source`.
+    pub fn renamed(mut self, source: &str) -> Self {
+        self.source = source.to_owned();
+        self
     }
 
     /// Rows held.
@@ -90,8 +120,58 @@ impl Demonstrations {
         self.actions.len() / self.layout.action_dim.max(1)
     }
 
+    /// The observation layout the rows were recorded under.
+    pub fn layout(&self) -> &ObsLayout {
+        &self.layout
+    }
+
+    /// The `rows × layout.dim` raw observations, row-major.
+    pub fn observations(&self) -> &[f32] {
+        &self.observations
+    }
+
+    /// The `rows × layout.action_dim` actions, each in [−1, 1], row-major.
+    pub fn actions(&self) -> &[f32] {
+        &self.actions
+    }
+
+    /// Row `i`'s observation and action (`None` past the last row).
+    pub fn row(&self, i: usize) -> Option<(&[f32], &[f32])> {
+        let (d, a) = (self.layout.dim, self.layout.action_dim);
+        Some((
+            self.observations.get(i * d..(i + 1) * d)?,
+            self.actions.get(i * a..(i + 1) * a)?,
+        ))
+    }
+
+    /// What flew them (free text).
+    pub fn source(&self) -> &str {
+        &self.source
+    }
+
+    /// SHA-256 of the document ([`Self::to_bytes`]), hex: names these exact rows (a resumed
+    /// run checks it).
+    pub fn digest(&self) -> Result<String, DemonstrationError> {
+        let h = Sha256::digest(self.to_bytes()?);
+        Ok(h.iter().map(|b| format!("{b:02x}")).collect())
+    }
+
+    /// Appends `other`'s rows; refused unless it was recorded under the same layout and
+    /// contract.
+    pub fn extend(&mut self, other: &Demonstrations) -> Result<(), DemonstrationError> {
+        if other.layout != self.layout || other.contract != self.contract {
+            return Err(DemonstrationError::Mismatch(format!(
+                "rows of `{}` were recorded in another environment than `{}`'s",
+                other.source, self.source
+            )));
+        }
+        self.observations.extend_from_slice(&other.observations);
+        self.actions.extend_from_slice(&other.actions);
+        Ok(())
+    }
+
     /// Appends one row. Refuses a row of the wrong length, a non-finite entry or an action
-    /// outside [−1, 1], so a file this writes always reads back.
+    /// outside [−1, 1], so every value (and the file it writes) holds valid rows only.
     pub fn push(&mut self, obs: &[f32], action: &[f32]) -> Result<(), DemonstrationError> {
         self.check_row(obs, action, self.rows())
             .map_err(DemonstrationError::Mismatch)?;
@@ -137,6 +217,7 @@ impl Demonstrations {
             "obs_layout".to_owned(),
             serde_json::to_string(&self.layout).map_err(|e| format_err(e.to_string()))?,
         );
+        m.insert("env_contract".to_owned(), self.contract.clone());
         m.insert("rows".to_owned(), n.to_string());
         m.insert("source".to_owned(), self.source.clone());
         let views = vec![
@@ -190,18 +271,33 @@ impl Demonstrations {
         }
         let layout: ObsLayout = serde_json::from_str(get("obs_layout")?)
             .map_err(|e| format_err(format!("metadata `obs_layout`: {e}")))?;
-        if layout != ObsLayout::new(layout.history, layout.preview, layout.action_dim)
-            || layout.action_dim == 0
+        if ObsLayout::checked(layout.history, layout.preview, layout.action_dim).as_ref()
+            != Some(&layout)
         {
             return Err(format_err(
-                "metadata `obs_layout`: its blocks do not match the layout of its (history, \
-                 preview, action_dim)",
+                "metadata `obs_layout`: sizes out of bounds, or blocks that do not match the \
+                 layout of its (history, preview, action_dim)",
             ));
         }
-        let rows: usize = get("rows")?
+        let contract = get("env_contract")?.to_owned();
+        if !contract.is_empty() {
+            serde_json::from_str::<serde_json::Value>(&contract)
+                .map_err(|e| format_err(format!("metadata `env_contract`: {e}")))?;
+        }
+        let rows_text = get("rows")?;
+        let rows: usize = rows_text
             .parse()
-            .map_err(|_| format_err("metadata `rows` is not a count"))?;
+            .ok()
+            .filter(|n: &usize| n.to_string() == rows_text)
+            .ok_or_else(|| format_err(format!("metadata `rows` is `{rows_text}`, not a count")))?;
         let source = get("source")?.to_owned();
+        let mut names: Vec<String> = st.names().into_iter().map(str::to_owned).collect();
+        names.sort();
+        if names != ["actions", "observations"] {
+            return Err(format_err(format!(
+                "tensors {names:?}, expected exactly `actions` and `observations`"
+            )));
+        }
         let read = |name: &str, width: usize| -> Result<Vec<f32>, DemonstrationError> {
             let t = st
                 .tensor(name)
@@ -222,6 +318,7 @@ impl Demonstrations {
             observations: read("observations", layout.dim)?,
             actions: read("actions", layout.action_dim)?,
             layout,
+            contract,
             source,
         };
         let (od, ad) = (d.layout.dim, d.layout.action_dim);
@@ -258,8 +355,18 @@ impl Demonstrations {
         let mut tmp = path.as_os_str().to_owned();
         tmp.push(".tmp");
         let tmp = std::path::PathBuf::from(tmp);
-        std::fs::write(&tmp, &bytes).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        let written = (|| {
+            use std::io::Write as _;
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&bytes)?;
+            f.sync_all()?;
+            std::fs::rename(&tmp, path)
+        })();
+        if written.is_err() {
+            // Nothing half-written is left under either name.
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written.map_err(io)
     }
 
     /// Reads and checks the file at `path` (gzip-compressed if it ends in `.gz`), refusing one
@@ -275,7 +382,8 @@ impl Demonstrations {
         if bytes > MAX_DEMONSTRATION_BYTES {
             return Err(DemonstrationError::TooLarge {
                 path: path.display().to_string(),
-                bytes,
+                bytes: Some(bytes),
+                what: format!("{bytes} bytes on disk,"),
             });
         }
         let mut buf = Vec::with_capacity(usize::try_from(bytes).unwrap_or(0));
@@ -292,7 +400,12 @@ impl Demonstrations {
         if buf.len() as u64 > MAX_DEMONSTRATION_BYTES {
             return Err(DemonstrationError::TooLarge {
                 path: path.display().to_string(),
-                bytes: buf.len() as u64,
+                bytes: None,
+                what: if Self::gzipped(path) {
+                    "it decompresses to".to_owned()
+                } else {
+                    "it grew while read to".to_owned()
+                },
             });
         }
         Self::from_bytes(&buf).map_err(|e| match e {
@@ -309,6 +422,21 @@ impl Demonstrations {
             return Err(DemonstrationError::Mismatch(format!(
                 "recorded under the observation layout {}, the policy reads {}",
                 self.layout, layout
+            )));
+        }
+        Ok(())
+    }
+
+    /// Refuses demonstrations recorded in an environment whose observation layout, action
+    /// table or observation table differs from `env`'s: their actions would do something
+    /// else there, or their observations mean something else.
+    pub fn check_env(&self, env: &EnvConfig) -> Result<(), DemonstrationError> {
+        self.check_layout(&env.layout())?;
+        let here = contract_of(env);
+        if self.contract != here {
+            return Err(DemonstrationError::Mismatch(format!(
+                "recorded under [env.action] and [env.observation] {}, the configuration has {here}",
+                self.contract
             )));
         }
         Ok(())

@@ -291,7 +291,9 @@ impl PolicySnapshot {
                 field: "obs_layout",
                 message: e.to_string(),
             })?;
-        if layout != ObsLayout::new(layout.history, layout.preview, layout.action_dim) {
+        if ObsLayout::checked(layout.history, layout.preview, layout.action_dim).as_ref()
+            != Some(&layout)
+        {
             return Err(SnapshotError::Metadata {
                 field: "obs_layout",
                 message: "blocks do not match the layout of its (history, preview, action_dim)"

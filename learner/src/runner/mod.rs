@@ -157,21 +157,40 @@ fn build_learner(
     }
     let mut ppo = Ppo::new(ppo_cfg, &cfg.policy, layout, cfg.seed, hash)
         .map_err(|e| anyhow!("cannot build the network: {e}"))?;
+    let mut demo_digest = None;
     if let Some(dc) = &cfg.ppo.demonstrations {
+        let file = dc.file.display();
         let d = roverfly_common::policy::Demonstrations::read(&dc.file)
             .with_context(|| "ppo.demonstrations.file")?;
+        d.check_env(&cfg.env)
+            .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
+        let digest = d
+            .digest()
+            .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
+        if let Some(held) = resume
+            .as_ref()
+            .and_then(|ck| ck.state.demonstrations_digest.as_ref())
+        {
+            if *held != digest {
+                bail!(
+                    "ppo.demonstrations.file {file} changed since the run started: it held \
+                     demonstrations with SHA-256 {held}, it now holds {digest}"
+                );
+            }
+        }
         let rows = d.rows();
         ppo.set_demonstrations(d)
-            .map_err(|e| anyhow!("ppo.demonstrations.file {}: {e}", dc.file.display()))?;
+            .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
         info!(
-            "behaviour cloning toward {rows} demonstration rows from {} (coef {}, {:?})",
-            dc.file.display(),
-            dc.coef,
-            dc.schedule
+            "behaviour cloning toward {rows} demonstration rows from {file} (coef {}, {:?}, \
+             SHA-256 {digest})",
+            dc.coef, dc.schedule
         );
+        demo_digest = Some(digest);
     }
     let Some(ck) = resume else {
-        let state = TrainState::fresh(RngState::of(ppo.rng()), hash);
+        let mut state = TrainState::fresh(RngState::of(ppo.rng()), hash);
+        state.demonstrations_digest = demo_digest;
         return Ok((ppo, state));
     };
     if ck.snapshot.layout != *layout {
@@ -218,6 +237,9 @@ fn build_learner(
     );
     let mut state = ck.state;
     state.resumes += 1;
+    if demo_digest.is_some() {
+        state.demonstrations_digest = demo_digest;
+    }
     Ok((ppo, state))
 }
 

@@ -4,7 +4,8 @@
 //! Targets: `chunk` (trajectory messages), `weights-header` (weights attachments), `snapshot`
 //! (safetensors snapshots, on the wire and on disk), `run-info` (the run-info reply),
 //! `progress` (the learner's progress record, which evaluators follow), `checkpoint` (a
-//! checkpoint folder's four files) and `onnx` (an exported policy). Each
+//! checkpoint folder's four files), `onnx` (an exported policy) and `demonstrations` (a
+//! behaviour-cloning file, `ppo.demonstrations`). Each
 //! starts from valid encodings made here, then applies seeded mutations: bit flips, byte
 //! writes, insertions, deletions, truncations, integers overwritten with boundary values
 //! (lengths, counts, shapes), splices of two seeds, and random bytes. It is a mutation fuzzer
@@ -79,7 +80,7 @@ fn oversized(size: usize) -> ! {
     std::process::abort()
 }
 
-const TARGETS: [&str; 7] = [
+const TARGETS: [&str; 8] = [
     "chunk",
     "weights-header",
     "snapshot",
@@ -87,6 +88,7 @@ const TARGETS: [&str; 7] = [
     "progress",
     "checkpoint",
     "onnx",
+    "demonstrations",
 ];
 
 /// A small network (the decoders' work does not depend on its size).
@@ -106,6 +108,19 @@ fn snapshot(hidden: usize, version: u64) -> PolicySnapshot {
     let (net, _) = ActorCritic::init(&policy, &layout, 7).expect("network");
     let norm = Normalizer::new(layout.dim, 10.0);
     PolicySnapshot::capture(&net, &layout, &norm, version, "fuzz").expect("snapshot")
+}
+
+fn demonstration_seeds() -> Vec<Vec<u8>> {
+    let env = EnvConfig::paper();
+    let mut d = roverfly_common::policy::Demonstrations::new(&env, "fuzz");
+    let dim = env.layout().dim;
+    let mut out = vec![d.to_bytes().expect("empty")];
+    for k in 0..3 {
+        let obs: Vec<f32> = (0..dim).map(|i| (i + k) as f32 * 0.01).collect();
+        d.push(&obs, &[-1.0, 0.5, 0.0, 1.0]).expect("row");
+        out.push(d.to_bytes().expect("bytes"));
+    }
+    out
 }
 
 fn chunk_seeds() -> Vec<Vec<u8>> {
@@ -292,6 +307,14 @@ fn decode(target: usize, b: &[u8]) {
                 let _ = m.metadata_value("obs_layout");
             }
         }
+        "demonstrations" => {
+            if let Ok(d) = roverfly_common::policy::Demonstrations::from_bytes(b) {
+                // What the learner does next with accepted rows.
+                let _ = d.check_env(&EnvConfig::paper());
+                let _ = d.row(d.rows().saturating_sub(1));
+                let _ = d.digest();
+            }
+        }
         _ => {}
     }
 }
@@ -417,6 +440,7 @@ fn main() -> std::process::ExitCode {
             "run-info" => run_info_seeds(),
             "progress" => progress_seeds(),
             "checkpoint" => checkpoint_seeds(),
+            "demonstrations" => demonstration_seeds(),
             _ => onnx_seeds(),
         };
         // The seeds themselves decode (else the target tests nothing).
