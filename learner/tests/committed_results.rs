@@ -65,7 +65,10 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
         imitating += 1;
     }
     // The study's behaviour-cloning rows (STUDY.md rows 28–29), run and last checkpoint each.
-    assert!(imitating >= 4, "{imitating} committed runs imitate demonstrations");
+    assert!(
+        imitating >= 4,
+        "{imitating} committed runs imitate demonstrations"
+    );
 }
 
 #[test]
