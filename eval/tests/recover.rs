@@ -31,6 +31,7 @@ fn oracle(threads: usize) -> OracleConfig {
         margin_seconds: 0.5,
         settle_seconds: 0.5,
         threads,
+        demonstrations: true,
         ..OracleConfig::default()
     }
 }
@@ -130,6 +131,20 @@ fn every_failure_is_searched_and_the_split_figures_add_up_for_any_thread_count()
     // The search's draws are its own: one thread finds exactly the same.
     let (_, again) = recover_failures(&p, &protocol(1), &oracle(1), &|_, _| {}).expect("search");
     assert_eq!(format!("{recs:?}"), format!("{again:?}"));
+    // Without the option nothing is recorded; the search is the same.
+    let quiet = OracleConfig {
+        demonstrations: false,
+        ..oracle(1)
+    };
+    let (_, bare) = recover_failures(&p, &protocol(1), &quiet, &|_, _| {}).expect("search");
+    assert_eq!(bare.len(), recs.len());
+    for (b, r) in bare.iter().zip(&recs) {
+        assert!(b.demonstration.is_none());
+        assert_eq!(
+            (b.stream, b.recovered, &b.correction),
+            (r.stream, r.recovered, &r.correction)
+        );
+    }
 }
 
 #[test]

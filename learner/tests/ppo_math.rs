@@ -228,10 +228,9 @@ fn point_mass_rollout(
     (c, total / envs as f64)
 }
 
-#[test]
-fn ppo_solves_a_point_mass_in_seconds() {
-    let layout = ObsLayout::new(0, 1, 1);
-    let policy = PolicyConfig {
+/// The point mass's network: a flat 2 × 32 MLP for each head.
+fn point_mass_policy() -> PolicyConfig {
+    PolicyConfig {
         history_encoder: vec![],
         preview_encoder: vec![],
         actor_hidden: vec![32, 32],
@@ -240,7 +239,13 @@ fn ppo_solves_a_point_mass_in_seconds() {
         obs_clip: 10.0,
         exploration_correlation: 0.0,
         observe_mean_action: false,
-    };
+    }
+}
+
+#[test]
+fn ppo_solves_a_point_mass_in_seconds() {
+    let layout = ObsLayout::new(0, 1, 1);
+    let policy = point_mass_policy();
     let cfg = PpoConfig {
         lr: 3e-3,
         clip: 0.2,
@@ -803,16 +808,7 @@ fn the_imitation_term_teaches_the_demonstrated_action() {
     use roverfly_common::policy::Demonstrations;
     use roverfly_learner::ppo::DemoConfig;
     let layout = ObsLayout::new(0, 1, 1);
-    let policy = PolicyConfig {
-        history_encoder: vec![],
-        preview_encoder: vec![],
-        actor_hidden: vec![32, 32],
-        critic_hidden: vec![32, 32],
-        log_std_init: -0.5,
-        obs_clip: 10.0,
-        exploration_correlation: 0.0,
-        observe_mean_action: false,
-    };
+    let policy = point_mass_policy();
     // The demonstration: at x > 0.5 (whatever the speed), full thrust away from the origin,
     // against what the task's own reward teaches.
     let mut demos = Demonstrations::with_layout(layout.clone(), "test");
