@@ -144,8 +144,9 @@ pub struct PpoConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DemoConfig {
-    /// The demonstration file (relative to the working directory); it must be recorded
-    /// under the policy's observation layout.
+    /// The demonstration file (relative to the working directory; `.gz`: gzip-compressed),
+    /// recorded under the configuration's observation layout, `[env.action]` and
+    /// `[env.observation]`.
     pub file: std::path::PathBuf,
     /// The term's weight.
     #[serde(default = "DemoConfig::default_coef")]

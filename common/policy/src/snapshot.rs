@@ -296,7 +296,8 @@ impl PolicySnapshot {
         {
             return Err(SnapshotError::Metadata {
                 field: "obs_layout",
-                message: "blocks do not match the layout of its (history, preview, action_dim)"
+                message: "sizes out of bounds, or blocks that do not match the layout of its \
+                          (history, preview, action_dim)"
                     .to_owned(),
             });
         }
