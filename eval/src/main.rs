@@ -225,6 +225,11 @@ enum Cmd {
         /// Search iterations at most.
         #[arg(long, default_value_t = 40)]
         iterations: usize,
+        /// Go on for this many iterations after the first corrected episode that completes,
+        /// keeping the lowest-cost correction whose episode completes (a wider margin to the
+        /// bounds; recorded demonstrations are then less of a narrow escape).
+        #[arg(long, default_value_t = 0)]
+        refine: usize,
         /// The correction window ends this long after the policy's failure, s.
         #[arg(long, default_value_t = 1.0)]
         margin_seconds: f64,
@@ -397,6 +402,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             population,
             iterations,
+            refine,
             margin_seconds,
             demonstrations,
             protocol,
@@ -407,6 +413,7 @@ fn run(cli: Cli) -> Result<()> {
                 population,
                 elites: (population / 8).max(1),
                 iterations,
+                refine_iterations: refine,
                 margin_seconds,
                 threads: p.threads,
                 demonstrations: demonstrations.is_some(),

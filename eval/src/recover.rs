@@ -45,8 +45,12 @@ pub struct OracleConfig {
     /// Best candidates the next distribution is fitted to.
     pub elites: usize,
     /// Iterations at most (the search stops early once a candidate's corrected episode
-    /// completes).
+    /// completes, or [`Self::refine_iterations`] later).
     pub iterations: usize,
+    /// Iterations the search goes on for after its first completed episode, to lower the
+    /// cost further (a wider margin to the bounds, a smaller error); a later best replaces
+    /// the completed one only if its own episode completes too. 0 stops at the first.
+    pub refine_iterations: usize,
     /// Initial standard deviation of each knot's correction (action units; the action spans
     /// [−1, 1]).
     pub sigma: f64,
@@ -68,6 +72,7 @@ impl Default for OracleConfig {
             population: 64,
             elites: 8,
             iterations: 40,
+            refine_iterations: 0,
             sigma: 0.5,
             seed: 1,
             threads: std::thread::available_parallelism().map_or(1, usize::from),
@@ -167,6 +172,10 @@ pub struct Recovery {
     pub correction: Vec<f32>,
     /// Search iterations run.
     pub iterations: usize,
+    /// The search's cost of the best candidate (lower is better; below 1000 it survives the
+    /// scoring horizon): the mean payload error plus half the window margin plus the errors
+    /// at the horizon.
+    pub cost: f64,
     /// For a recovered episode, when [`OracleConfig::demonstrations`] asks, the corrected
     /// flight over the correction window: each step's observation and the corrected action
     /// flown there (for `ppo.demonstrations`; written by `recover --demonstrations`, not part
@@ -494,6 +503,10 @@ fn search(
     let mut best: Option<(f64, Vec<f32>, Flight)> = None;
     let mut iterations = 0;
     let mut full: Option<Flight> = None;
+    // The best candidate whose whole episode completes: (cost, correction, window flight,
+    // episode).
+    let mut completed: Option<(f64, Vec<f32>, Flight, Flight)> = None;
+    let mut refine_left: Option<usize> = None;
     for it in 0..cfg.iterations {
         iterations = it + 1;
         let mut cands: Vec<Vec<f32>> = Vec::with_capacity(cfg.population);
@@ -546,22 +559,35 @@ fn search(
             sigma[j] = v.sqrt().max(0.02);
         }
         // A new best that survives the scoring horizon: fly it to the episode's end.
-        if let (true, Some((_, b, f))) = (improved, &best) {
+        if let (true, Some((c, b, f))) = (improved, &best) {
             if !f.failed() {
                 let whole = fly_whole(policy, b)?;
-                let completed = !whole.failed();
-                full = Some(whole);
-                if completed {
-                    break;
+                if whole.failed() {
+                    full = Some(whole);
+                } else {
+                    completed = Some((*c, b.clone(), f.clone(), whole));
+                    refine_left.get_or_insert(cfg.refine_iterations);
                 }
             }
         }
+        match refine_left {
+            Some(0) => break,
+            Some(n) => refine_left = Some(n - 1),
+            None => {}
+        }
     }
-    let (_, correction, window_flight) = best.context("no candidate was flown")?;
-    // `full`, when set, is the final best's (it is flown whenever a surviving best appears).
-    let whole = match full {
-        Some(f) => f,
-        None => fly_whole(policy, &correction)?,
+    let (cost, correction, window_flight, whole) = match completed {
+        Some(c) => c,
+        None => {
+            let (cost, correction, window_flight) = best.context("no candidate was flown")?;
+            // `full`, when set, is the final best's (it is flown whenever a surviving best
+            // appears).
+            let whole = match full {
+                Some(f) => f,
+                None => fly_whole(policy, &correction)?,
+            };
+            (cost, correction, window_flight, whole)
+        }
     };
     let corrected = whole
         .finished
@@ -608,6 +634,7 @@ fn search(
             .fold(0.0f64, |m, &x| m.max(f64::from(x).abs())),
         correction,
         iterations,
+        cost,
         demonstration,
     })
 }
@@ -758,7 +785,7 @@ pub fn write_report(
          action, piecewise constant over {:.0} ms knots, from the start (or {:.1} s before a later \
          failure) to {:.1} s past the failure, scored over a further {:.1} s with the policy \
          alone; {} candidates × up to {} \
-         iterations, stopping once a corrected episode completes. *Recovered*: the corrected \
+         iterations, stopping {} a corrected episode completes. *Recovered*: the corrected \
          episode completes, so a controller that saves the start exists. *Not recovered*: the \
          search found none (evidence, not proof).\n",
         oracle.knot_seconds * 1000.0,
@@ -766,7 +793,15 @@ pub fn write_report(
         oracle.margin_seconds,
         oracle.settle_seconds,
         oracle.population,
-        oracle.iterations
+        oracle.iterations,
+        if oracle.refine_iterations == 0 {
+            "once".to_owned()
+        } else {
+            format!(
+                "{} iterations after (refining the best whose episode completes)",
+                oracle.refine_iterations
+            )
+        }
     );
     let _ = writeln!(
         md,

@@ -148,6 +148,40 @@ fn every_failure_is_searched_and_the_split_figures_add_up_for_any_thread_count()
 }
 
 #[test]
+fn refining_goes_on_past_the_first_completed_episode_and_keeps_only_completed_ones() {
+    let p = reference_policy();
+    let first = OracleConfig {
+        iterations: 12,
+        demonstrations: false,
+        ..oracle(2)
+    };
+    let refined = OracleConfig {
+        refine_iterations: 3,
+        ..first.clone()
+    };
+    let (_, a) = recover_failures(&p, &protocol(2), &first, &|_, _| {}).expect("search");
+    let (_, b) = recover_failures(&p, &protocol(2), &refined, &|_, _| {}).expect("search");
+    assert_eq!(a.len(), b.len());
+    let mut went_on = 0;
+    for (a, b) in a.iter().zip(&b) {
+        assert_eq!(a.stream, b.stream);
+        if a.recovered {
+            // The same search up to the first completion, then exactly 3 iterations more
+            // (or the cap); the kept correction completes and costs no more.
+            assert!(b.recovered, "{b:?}");
+            assert_eq!(b.iterations, (a.iterations + 3).min(12), "{b:?}");
+            assert!(b.cost <= a.cost, "{} > {}", b.cost, a.cost);
+            assert!(b.corrected_window_margin < 1.0, "{b:?}");
+            went_on += 1;
+        } else {
+            // Nothing completed: the refinement never started.
+            assert_eq!(format!("{a:?}"), format!("{b:?}"));
+        }
+    }
+    assert!(went_on > 0, "some start is recovered and refined");
+}
+
+#[test]
 fn a_start_already_outside_the_bounds_is_not_recovered() {
     let mut p = reference_policy();
     // The payload starts up to 17 cm from its reference: a 1 mm bound is broken before any
