@@ -33,14 +33,15 @@ def main(argv):
         rest = argv[i + 1 :]
         pairs = list(zip(rest[::2], rest[1::2]))
         argv = argv[:i]
-    failed, total = {}, {}
+    failed = {}
     print(f"| policy | {suite}: failed | rate ± binomial s.e. |")
     print("|---|---|---|")
     for spec in argv:
         name, d = spec.split("=", 1)
         rows = [r for r in episodes(d) if r["suite"] == suite]
+        if not rows:
+            sys.exit(f"{d}: no episodes of suite {suite}")
         failed[name] = {int(r["stream"]) for r in rows if r["end"] != "truncated"}
-        total[name] = len(rows)
         q = len(failed[name]) / len(rows)
         se = math.sqrt(q * (1 - q) / len(rows))
         print(f"| {name} | {len(failed[name])} of {len(rows)} | {100 * q:.1f} ± {100 * se:.1f} % |")
