@@ -197,3 +197,54 @@ fn an_oversized_file_is_refused_before_it_is_read() {
     assert!(e.to_string().contains("missing.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn merged_files_hold_every_row_in_order_and_foreign_or_clobbering_merges_are_refused() {
+    let dir = std::env::temp_dir().join(format!("roverfly-demos-merge-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let a = demos();
+    let mut b = Demonstrations::new(&EnvConfig::paper(), "other rows");
+    let (o, _) = a.row(1).expect("row");
+    b.push(o, &[0.5, 0.5, -0.5, -0.5]).expect("row");
+    let (fa, fb) = (dir.join("a.safetensors.gz"), dir.join("b.safetensors"));
+    a.write(&fa).expect("write a");
+    b.write(&fb).expect("write b");
+    let out = dir.join("ab.safetensors.gz");
+    let m =
+        Demonstrations::merge_files(&[fa.clone(), fb.clone(), fa.clone()], &out).expect("merge");
+    assert_eq!(m.rows(), 7);
+    assert_eq!(Demonstrations::read(&out).expect("read back"), m);
+    for i in 0..3 {
+        assert_eq!(m.row(i), a.row(i));
+        assert_eq!(m.row(4 + i), a.row(i));
+    }
+    assert_eq!(m.row(3), b.row(0));
+    assert!(m.source().contains("a.safetensors.gz"), "{}", m.source());
+
+    // Recorded under another contract: refused by the file's name, nothing written.
+    let mut env = Env::new(Arc::new(EnvConfig::reference()), 1, 0).expect("env");
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    env.reset(&mut obs).expect("reset");
+    let mut r = Demonstrations::new(&EnvConfig::reference(), "reference rows");
+    r.push(&obs, &vec![0.0; env.action_dim()]).expect("row");
+    let fr = dir.join("r.safetensors");
+    r.write(&fr).expect("write r");
+    let bad = dir.join("bad.safetensors");
+    let e = Demonstrations::merge_files(&[fa.clone(), fr.clone()], &bad).expect_err("foreign");
+    assert!(e.to_string().contains("r.safetensors"), "{e}");
+    assert!(!bad.exists());
+
+    // The output may not be an input (spelled another way too); the input is unchanged.
+    let before = std::fs::read(&fa).expect("read a");
+    let alias = dir.join(".").join("a.safetensors.gz");
+    let e = Demonstrations::merge_files(&[fb.clone(), fa.clone()], &alias).expect_err("clobber");
+    assert!(e.to_string().contains("also an input"), "{e}");
+    assert_eq!(std::fs::read(&fa).expect("read a"), before);
+    // One file is not a merge; a missing one is named.
+    assert!(Demonstrations::merge_files(std::slice::from_ref(&fa), &bad).is_err());
+    let e = Demonstrations::merge_files(&[fa, dir.join("missing.safetensors")], &bad)
+        .expect_err("missing");
+    assert!(e.to_string().contains("missing.safetensors"), "{e}");
+    assert!(!bad.exists());
+    std::fs::remove_dir_all(&dir).ok();
+}

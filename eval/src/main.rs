@@ -260,6 +260,18 @@ enum Cmd {
         #[arg(long)]
         check_data: Option<PathBuf>,
     },
+    /// Merge demonstration files recorded under the same environment (e.g. `recover
+    /// --demonstrations` at several seeds, or of successive policies) into one, for
+    /// `ppo.demonstrations.file`: the rows in the order given, each file checked as it is read.
+    MergeDemonstrations {
+        /// The files to merge, two or more.
+        #[arg(required = true, num_args = 2..)]
+        files: Vec<PathBuf>,
+        /// The file to write (gzip-compressed if it ends in `.gz`); it must not be one of the
+        /// inputs.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// List the evaluation suites.
     Suites,
     /// Follow a live run over Zenoh and evaluate its new versions as they appear.
@@ -454,6 +466,16 @@ fn run(cli: Cli) -> Result<()> {
                     None => println!("demonstrations: none (no failure was recovered)"),
                 }
             }
+        }
+        Cmd::MergeDemonstrations { files, out } => {
+            let d = roverfly_common::policy::Demonstrations::merge_files(&files, &out)?;
+            println!(
+                "{} rows from {} files -> {} (SHA-256 {})",
+                d.rows(),
+                files.len(),
+                out.display(),
+                d.digest()?
+            );
         }
         Cmd::Ablation {
             sources,

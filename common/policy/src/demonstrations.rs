@@ -416,6 +416,56 @@ impl Demonstrations {
         })
     }
 
+    /// Reads `files` in order and writes their rows, concatenated, to `out` (gzip-compressed
+    /// if it ends in `.gz`). Refused, with nothing written: fewer than two files, a file that
+    /// does not read, one recorded under another layout or contract than the first (by
+    /// name), an `out` that is one of the inputs, or a merge larger than
+    /// [`MAX_DEMONSTRATION_BYTES`] (it could not be read back). The inputs are never touched.
+    pub fn merge_files(
+        files: &[std::path::PathBuf],
+        out: &Path,
+    ) -> Result<Self, DemonstrationError> {
+        if files.len() < 2 {
+            return Err(DemonstrationError::Mismatch(format!(
+                "a merge takes two files or more, not {}",
+                files.len()
+            )));
+        }
+        let same = |a: &Path| match (std::fs::canonicalize(a), std::fs::canonicalize(out)) {
+            (Ok(x), Ok(y)) => x == y,
+            _ => a == out,
+        };
+        if let Some(f) = files.iter().find(|f| same(f)) {
+            return Err(DemonstrationError::Mismatch(format!(
+                "the merge's output {} is also an input ({}): write it to a new file",
+                out.display(),
+                f.display()
+            )));
+        }
+        let mut merged: Option<Self> = None;
+        for f in files {
+            let d = Self::read(f)?;
+            match merged.as_mut() {
+                None => merged = Some(d.renamed(&f.display().to_string())),
+                Some(m) => m.extend(&d.renamed(&f.display().to_string()))?,
+            }
+        }
+        let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+        let merged = merged
+            .ok_or_else(|| DemonstrationError::Mismatch("no files to merge".to_owned()))?
+            .renamed(&format!("merge of {}", names.join(", ")));
+        let bytes = merged.to_bytes()?.len() as u64;
+        if bytes > MAX_DEMONSTRATION_BYTES {
+            return Err(DemonstrationError::TooLarge {
+                path: out.display().to_string(),
+                bytes: Some(bytes),
+                what: format!("the merge would be {bytes} bytes,"),
+            });
+        }
+        merged.write(out)?;
+        Ok(merged)
+    }
+
     /// Refuses demonstrations recorded under another observation layout than `layout`.
     pub fn check_layout(&self, layout: &ObsLayout) -> Result<(), DemonstrationError> {
         if self.layout != *layout {
