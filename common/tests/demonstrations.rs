@@ -242,9 +242,38 @@ fn merged_files_hold_every_row_in_order_and_foreign_or_clobbering_merges_are_ref
     assert_eq!(std::fs::read(&fa).expect("read a"), before);
     // One file is not a merge; a missing one is named.
     assert!(Demonstrations::merge_files(std::slice::from_ref(&fa), &bad).is_err());
-    let e = Demonstrations::merge_files(&[fa, dir.join("missing.safetensors")], &bad)
+    let e = Demonstrations::merge_files(&[fa.clone(), dir.join("missing.safetensors")], &bad)
         .expect_err("missing");
     assert!(e.to_string().contains("missing.safetensors"), "{e}");
     assert!(!bad.exists());
+
+    // Too large: refused as soon as the rows read pass the bound, before the next input is
+    // read (a missing third file would otherwise be the error), and when only the whole
+    // document would pass it.
+    let rows_bytes = |d: &Demonstrations| {
+        let (o, a) = d.row(0).expect("row");
+        (4 * (o.len() + a.len()) * d.rows()) as u64
+    };
+    let two = rows_bytes(&a) + rows_bytes(&b);
+    let e = Demonstrations::merge_files_within(
+        &[fa.clone(), fb.clone(), dir.join("missing.safetensors")],
+        &bad,
+        two - 1,
+    )
+    .expect_err("too large");
+    assert!(
+        matches!(e, DemonstrationError::TooLarge { bytes: Some(n), .. } if n == two),
+        "{e}"
+    );
+    let e = Demonstrations::merge_files_within(&[fa.clone(), fb.clone()], &bad, two)
+        .expect_err("the document's header passes the bound");
+    assert!(matches!(e, DemonstrationError::TooLarge { .. }), "{e}");
+    assert!(!bad.exists());
+    assert_eq!(
+        Demonstrations::merge_files_within(&[fa, fb], &out, 1 << 20)
+            .expect("within")
+            .rows(),
+        4
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

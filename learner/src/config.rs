@@ -555,6 +555,25 @@ mod tests {
             .expect_err("no file")
             .to_string();
         assert!(e.contains("file"), "{e}");
+        // Further files join after `file`, in order, and are written back only when present.
+        assert!(!cfg.to_toml().expect("toml").contains("more_files"));
+        let more = TrainConfig::from_toml_str(
+            "[ppo.demonstrations]\nfile = \"a.gz\"\nmore_files = [\"b.gz\", \"a.gz\"]\n",
+            &[],
+        )
+        .expect("config");
+        let dc = more.ppo.demonstrations.clone().expect("the table");
+        let names: Vec<String> = dc.files().iter().map(|f| f.display().to_string()).collect();
+        assert_eq!(names, ["a.gz", "b.gz", "a.gz"]);
+        let back = TrainConfig::from_toml_str(&more.to_toml().expect("toml"), &[]).expect("back");
+        assert_eq!(back, more);
+        let e = TrainConfig::from_toml_str(
+            "[ppo.demonstrations]\nfile = \"a.gz\"\nmore_files = [\"\"]\n",
+            &[],
+        )
+        .expect_err("an empty entry")
+        .to_string();
+        assert!(e.contains("ppo.demonstrations.more_files"), "{e}");
     }
 
     #[test]

@@ -148,6 +148,11 @@ pub struct DemoConfig {
     /// recorded under the configuration's observation layout, `[env.action]` and
     /// `[env.observation]`.
     pub file: std::path::PathBuf,
+    /// Further files, joined after `file` in this order (a file may repeat, which gives its
+    /// rows more weight), each recorded under the same layout and contract: a DAgger round
+    /// adds its file here instead of rewriting the rows before it into a new one.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub more_files: Vec<std::path::PathBuf>,
     /// The term's weight.
     #[serde(default = "DemoConfig::default_coef")]
     pub coef: f64,
@@ -160,6 +165,17 @@ pub struct DemoConfig {
 }
 
 impl DemoConfig {
+    /// The most `more_files`.
+    pub const MAX_MORE_FILES: usize = 64;
+
+    /// `file`, then `more_files`: every file the rows come from, in order.
+    pub fn files(&self) -> Vec<std::path::PathBuf> {
+        std::iter::once(&self.file)
+            .chain(&self.more_files)
+            .cloned()
+            .collect()
+    }
+
     fn default_coef() -> f64 {
         1.0
     }
@@ -273,6 +289,20 @@ impl PpoConfig {
             }
             if dc.file.as_os_str().is_empty() {
                 return Err(E::invalid("ppo.demonstrations.file", "\"\"", "a file"));
+            }
+            if dc.more_files.len() > DemoConfig::MAX_MORE_FILES {
+                return Err(E::invalid(
+                    "ppo.demonstrations.more_files",
+                    format!("{} files", dc.more_files.len()),
+                    "at most 64 files",
+                ));
+            }
+            if dc.more_files.iter().any(|f| f.as_os_str().is_empty()) {
+                return Err(E::invalid(
+                    "ppo.demonstrations.more_files",
+                    "an entry \"\"",
+                    "files",
+                ));
             }
             if self.backend != Backend::Fused {
                 return Err(E::invalid(

@@ -593,6 +593,55 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     assert!(t.contains("changed since the run started"), "{t}");
     assert!(!t.contains("panicked"), "{t}");
 
+    // The same rows again as a second file: one run imitates both (twice the rows), and a
+    // resume refuses a change to either.
+    record(env_cfg.clone(), -1.0).write(&good).expect("write");
+    let second = tmp.join("second.safetensors");
+    record(env_cfg.clone(), -0.5).write(&second).expect("write");
+    let joined = |name: &str, more: &Path, steps: u64| {
+        run(&[
+            "--local",
+            "--config",
+            cfg,
+            "--runs-dir",
+            runs,
+            "--set",
+            &format!("run_name=\"{name}\""),
+            "--set",
+            &format!("total_env_steps={steps}"),
+            "--set",
+            "checkpoint.every_updates=5",
+            "--set",
+            &format!("ppo.demonstrations.file=\"{}\"", good.display()),
+            "--set",
+            &format!("ppo.demonstrations.more_files=[\"{}\"]", more.display()),
+            "--quiet",
+        ])
+    };
+    let o = joined("joined", &second, 10240);
+    assert!(o.status.success(), "{}", text(&o));
+    let written = std::fs::read_to_string(tmp.join("joined/config.toml")).expect("config");
+    assert!(written.contains("more_files"), "{written}");
+    record(env_cfg.clone(), 0.5).write(&second).expect("write");
+    let o = run(&[
+        "--local",
+        "--resume",
+        tmp.join("joined").to_str().expect("utf-8 path"),
+        "--set",
+        "total_env_steps=14336",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("changed since the run started"),
+        "{}",
+        text(&o)
+    );
+    let o = joined("joined-missing", &tmp.join("absent.safetensors"), 10240);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("absent.safetensors"), "{}", text(&o));
+    assert!(!text(&o).contains("panicked"), "{}", text(&o));
+
     let missing = tmp.join("missing.safetensors");
     let garbage = tmp.join("garbage.safetensors");
     std::fs::write(

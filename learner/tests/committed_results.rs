@@ -51,14 +51,20 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
         let Some(dc) = &cfg.ppo.demonstrations else {
             continue;
         };
-        assert!(
-            dc.file.is_relative() && dc.file.starts_with("docs/results"),
-            "{}: {} is not a committed file",
-            p.display(),
-            dc.file.display()
-        );
-        let d = roverfly_common::policy::Demonstrations::read(&root.join(&dc.file))
-            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        for f in dc.files() {
+            assert!(
+                f.is_relative() && f.starts_with("docs/results"),
+                "{}: {} is not a committed file",
+                p.display(),
+                f.display()
+            );
+        }
+        let files: Vec<_> = dc.files().iter().map(|f| root.join(f)).collect();
+        let d = roverfly_common::policy::Demonstrations::read_joined(
+            &files,
+            roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
+        )
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         d.check_env(&cfg.env)
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         assert!(d.rows() > 0, "{}: no rows", p.display());

@@ -828,6 +828,7 @@ fn the_imitation_term_teaches_the_demonstrated_action() {
             epochs: 2,
             demonstrations: with.then(|| DemoConfig {
                 file: "unused-by-this-test.safetensors".into(),
+                more_files: Vec::new(),
                 coef: 2.0,
                 schedule: Schedule::Constant,
                 minibatch_size: 64,
@@ -887,6 +888,7 @@ fn demonstrations_are_refused_where_they_cannot_apply() {
     use roverfly_learner::ppo::{Backend, DemoConfig};
     let demo = DemoConfig {
         file: "d.safetensors".into(),
+        more_files: Vec::new(),
         coef: 1.0,
         schedule: Schedule::Linear,
         minibatch_size: 32,

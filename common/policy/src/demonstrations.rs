@@ -425,6 +425,18 @@ impl Demonstrations {
         files: &[std::path::PathBuf],
         out: &Path,
     ) -> Result<Self, DemonstrationError> {
+        Self::merge_files_within(files, out, MAX_DEMONSTRATION_BYTES)
+    }
+
+    /// [`Self::merge_files`] under a tighter bound: refused once the merged tensors pass
+    /// `max_bytes` (at most [`MAX_DEMONSTRATION_BYTES`]), before the next input is read, or
+    /// when the whole document would.
+    pub fn merge_files_within(
+        files: &[std::path::PathBuf],
+        out: &Path,
+        max_bytes: u64,
+    ) -> Result<Self, DemonstrationError> {
+        let max_bytes = max_bytes.min(MAX_DEMONSTRATION_BYTES);
         if files.len() < 2 {
             return Err(DemonstrationError::Mismatch(format!(
                 "a merge takes two files or more, not {}",
@@ -442,20 +454,17 @@ impl Demonstrations {
                 f.display()
             )));
         }
-        let mut merged: Option<Self> = None;
-        for f in files {
-            let d = Self::read(f)?;
-            match merged.as_mut() {
-                None => merged = Some(d.renamed(&f.display().to_string())),
-                Some(m) => m.extend(&d.renamed(&f.display().to_string()))?,
-            }
-        }
-        let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
-        let merged = merged
-            .ok_or_else(|| DemonstrationError::Mismatch("no files to merge".to_owned()))?
-            .renamed(&format!("merge of {}", names.join(", ")));
+        let mut merged = Self::read_joined(files, max_bytes)?;
+        merged.source = format!(
+            "merge of {}",
+            files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
         let bytes = merged.to_bytes()?.len() as u64;
-        if bytes > MAX_DEMONSTRATION_BYTES {
+        if bytes > max_bytes {
             return Err(DemonstrationError::TooLarge {
                 path: out.display().to_string(),
                 bytes: Some(bytes),
@@ -466,6 +475,48 @@ impl Demonstrations {
         Ok(merged)
     }
 
+    /// Reads `files` in order and joins their rows; the first file's source names the result,
+    /// so one file reads as [`Self::read`] reads it (the same [`Self::digest`]). A file may
+    /// repeat, which gives its rows more weight. Refused: no files, a file that does not read,
+    /// one recorded under another layout or contract than the first (both named), or rows
+    /// whose tensors pass `max_bytes` (at most [`MAX_DEMONSTRATION_BYTES`]), as soon as they
+    /// do and before the next file is read.
+    pub fn read_joined(
+        files: &[std::path::PathBuf],
+        max_bytes: u64,
+    ) -> Result<Self, DemonstrationError> {
+        let max_bytes = max_bytes.min(MAX_DEMONSTRATION_BYTES);
+        let Some((first, rest)) = files.split_first() else {
+            return Err(DemonstrationError::Mismatch(
+                "no demonstration files to read".to_owned(),
+            ));
+        };
+        let bounded = |joined: &Self, f: &Path| {
+            let tensors = 4 * (joined.observations.len() + joined.actions.len()) as u64;
+            if tensors > max_bytes {
+                return Err(DemonstrationError::TooLarge {
+                    path: f.display().to_string(),
+                    bytes: Some(tensors),
+                    what: format!("with this file the rows read hold {tensors} bytes,"),
+                });
+            }
+            Ok(())
+        };
+        let mut joined = Self::read(first)?;
+        bounded(&joined, first)?;
+        for f in rest {
+            joined.extend(&Self::read(f)?).map_err(|_| {
+                DemonstrationError::Mismatch(format!(
+                    "{} was recorded under another observation layout or environment contract \
+                     than {}",
+                    f.display(),
+                    first.display()
+                ))
+            })?;
+            bounded(&joined, f)?;
+        }
+        Ok(joined)
+    }
     /// Refuses demonstrations recorded under another observation layout than `layout`.
     pub fn check_layout(&self, layout: &ObsLayout) -> Result<(), DemonstrationError> {
         if self.layout != *layout {

@@ -159,9 +159,17 @@ fn build_learner(
         .map_err(|e| anyhow!("cannot build the network: {e}"))?;
     let mut demo_digest = None;
     if let Some(dc) = &cfg.ppo.demonstrations {
-        let file = dc.file.display();
-        let d = roverfly_common::policy::Demonstrations::read(&dc.file)
-            .with_context(|| "ppo.demonstrations.file")?;
+        let files = dc.files();
+        let file = files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        let d = roverfly_common::policy::Demonstrations::read_joined(
+            &files,
+            roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
+        )
+        .with_context(|| format!("ppo.demonstrations.file {file}"))?;
         d.check_env(&cfg.env)
             .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
         let digest = d
