@@ -127,6 +127,11 @@ pub struct TrainState {
     /// session that first used them: a resume refuses a file that no longer holds those rows.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demonstrations_digest: Option<String>,
+    /// The files those rows were joined from (`ppo.demonstrations.file`, then `more_files`),
+    /// as the configuration names them: a resume naming the same files refuses other rows, and
+    /// one naming other files trains toward theirs from then on.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub demonstrations_files: Vec<String>,
 }
 
 impl TrainState {
@@ -145,6 +150,7 @@ impl TrainState {
             wire_counters: std::collections::BTreeMap::new(),
             dropped_chunks: 0,
             demonstrations_digest: None,
+            demonstrations_files: Vec::new(),
         }
     }
 }

@@ -637,6 +637,38 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
         "{}",
         text(&o)
     );
+    // Naming other files is a change asked for (a DAgger round adds its file): the resume
+    // trains toward the new rows and says so, and the next resume holds it to them.
+    let o = run(&[
+        "--local",
+        "--resume",
+        tmp.join("joined").to_str().expect("utf-8 path"),
+        "--set",
+        "total_env_steps=14336",
+        "--set",
+        &format!(
+            "ppo.demonstrations.more_files=[\"{}\", \"{}\"]",
+            second.display(),
+            good.display()
+        ),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("from here on it imitates"),
+        "{}",
+        text(&o)
+    );
+    std::fs::write(&second, b"not any more").expect("w");
+    let o = run(&[
+        "--local",
+        "--resume",
+        tmp.join("joined").to_str().expect("utf-8 path"),
+        "--set",
+        "total_env_steps=18432",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("second.safetensors"), "{}", text(&o));
     let o = joined("joined-missing", &tmp.join("absent.safetensors"), 10240);
     assert!(!o.status.success());
     assert!(text(&o).contains("absent.safetensors"), "{}", text(&o));

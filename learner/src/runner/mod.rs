@@ -175,15 +175,30 @@ fn build_learner(
         let digest = d
             .digest()
             .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
-        if let Some(held) = resume
-            .as_ref()
-            .and_then(|ck| ck.state.demonstrations_digest.as_ref())
-        {
-            if *held != digest {
-                bail!(
-                    "ppo.demonstrations.file {file} changed since the run started: it held \
-                     demonstrations with SHA-256 {held}, it now holds {digest}"
-                );
+        let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+        if let Some(ck) = resume.as_ref() {
+            if let Some(held) = ck.state.demonstrations_digest.as_ref() {
+                // A checkpoint from before `more_files` recorded no names: it read `file` alone.
+                let held_names = if ck.state.demonstrations_files.is_empty() {
+                    vec![dc.file.display().to_string()]
+                } else {
+                    ck.state.demonstrations_files.clone()
+                };
+                if *held != digest && held_names == names {
+                    bail!(
+                        "ppo.demonstrations.file {file} changed since the run started: it held \
+                         demonstrations with SHA-256 {held}, it now holds {digest} (to imitate \
+                         other rows from here on, name their files: a new file or \
+                         ppo.demonstrations.more_files)"
+                    );
+                }
+                if *held != digest {
+                    warn!(
+                        "ppo.demonstrations: the resumed run imitated {} (SHA-256 {held}); from \
+                         here on it imitates {file} (SHA-256 {digest})",
+                        held_names.join(", ")
+                    );
+                }
             }
         }
         let rows = d.rows();
@@ -194,11 +209,14 @@ fn build_learner(
              SHA-256 {digest})",
             dc.coef, dc.schedule
         );
-        demo_digest = Some(digest);
+        demo_digest = Some((digest, names));
     }
     let Some(ck) = resume else {
         let mut state = TrainState::fresh(RngState::of(ppo.rng()), hash);
-        state.demonstrations_digest = demo_digest;
+        if let Some((digest, names)) = demo_digest {
+            state.demonstrations_digest = Some(digest);
+            state.demonstrations_files = names;
+        }
         return Ok((ppo, state));
     };
     if ck.snapshot.layout != *layout {
@@ -245,8 +263,9 @@ fn build_learner(
     );
     let mut state = ck.state;
     state.resumes += 1;
-    if demo_digest.is_some() {
-        state.demonstrations_digest = demo_digest;
+    if let Some((digest, names)) = demo_digest {
+        state.demonstrations_digest = Some(digest);
+        state.demonstrations_files = names;
     }
     Ok((ppo, state))
 }
