@@ -466,16 +466,15 @@ fn search(
     let Some(stats) = plain.finished.clone() else {
         bail!("the episode did not finish");
     };
-    let EpisodeEnd::Terminated(_) = stats.end else {
-        bail!("the policy completes this episode; nothing to recover");
+    // The search flies the policy alone and in batches of candidates, and a policy's matmuls
+    // round differently at different batch sizes: over a long flight a marginal failure can
+    // come a few steps earlier or later than in the batched evaluation, or not at all. The
+    // window is placed at the failure flown alone, or at the evaluation's where alone the
+    // policy completes (its δ = 0 candidate then saves it at once).
+    let fail_step = match stats.end {
+        EpisodeEnd::Terminated(_) => stats.length as usize,
+        EpisodeEnd::Truncated => evaluated_steps as usize,
     };
-    ensure!(
-        stats.length == evaluated_steps,
-        "flown alone, the policy fails after {} steps, but after {evaluated_steps} in the \
-         batched evaluation: its action depends on the batch",
-        stats.length
-    );
-    let fail_step = stats.length as usize;
     let end = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
     let window = fail_step.saturating_sub(steps_of(cfg.lookback_seconds))..end;
     let horizon = (end + steps_of(cfg.settle_seconds)).min(episode_steps);

@@ -226,3 +226,38 @@ fn nonsense_search_settings_are_refused_by_name() {
         assert!(format!("{e:#}").contains(name), "{e:#}");
     }
 }
+
+/// The published policy, with its actions nudged whenever it acts for more than one
+/// observation at once: a policy whose arithmetic depends on the batch, as a matmul's rounding
+/// does at different batch sizes.
+struct BatchDependent(Box<dyn policy::EvalPolicy>);
+
+impl policy::EvalPolicy for BatchDependent {
+    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> anyhow::Result<()> {
+        self.0.act(obs, n, out)?;
+        if n > 1 {
+            for a in out.iter_mut() {
+                *a = (*a + 0.02).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A failure that comes at another step, or not at all, when the policy flies alone than in
+/// the batched evaluation is searched where it fails alone, instead of stopping the search.
+#[test]
+fn a_failure_that_moves_when_flown_alone_is_still_searched() {
+    let mut p = reference_policy();
+    let inner = p.factory.clone();
+    p.factory = std::sync::Arc::new(move || {
+        Ok(Box::new(BatchDependent(inner()?)) as Box<dyn policy::EvalPolicy>)
+    });
+    let (ev, recs) = recover_failures(&p, &protocol(1), &oracle(1), &|_, _| {}).expect("search");
+    let failed = ev.episodes.iter().filter(|r| r.end != "truncated").count();
+    assert!(failed > 0);
+    assert_eq!(recs.len(), failed);
+    for r in &recs {
+        assert_eq!(r.recovered, r.corrected_end == "truncated", "{r:?}");
+    }
+}
