@@ -523,26 +523,30 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     let good = tmp.join("demos.safetensors.gz");
     record(env_cfg.clone(), -1.0).write(&good).expect("write");
     let cfg = cfg.to_str().expect("utf-8 path");
-    let train = |name: &str, file: &Path| {
-        run(&[
+    let train_with = |name: &str, file: &Path, extra: &[&str]| {
+        let run_name = format!("run_name=\"{name}\"");
+        let demos = format!("ppo.demonstrations.file=\"{}\"", file.display());
+        let mut args = vec![
             "--local",
             "--config",
             cfg,
             "--runs-dir",
             runs,
             "--set",
-            &format!("run_name=\"{name}\""),
+            &run_name,
             "--set",
             "total_env_steps=10240",
             "--set",
             "checkpoint.every_updates=5",
             "--set",
-            &format!("ppo.demonstrations.file=\"{}\"", file.display()),
-            "--set",
-            "ppo.demonstrations.coef=2.0",
+            &demos,
             "--quiet",
-        ])
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
     };
+    let train =
+        |name: &str, file: &Path| train_with(name, file, &["--set", "ppo.demonstrations.coef=2.0"]);
     let o = train("demos", &good);
     assert!(o.status.success(), "{}", text(&o));
     let csv = std::fs::read_to_string(tmp.join("demos/metrics.csv")).expect("metrics");
@@ -560,18 +564,22 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     // resumed run goes on imitating the same rows.
     let written = std::fs::read_to_string(tmp.join("demos/config.toml")).expect("config");
     assert!(written.contains("[ppo.demonstrations]"), "{written}");
-    let resume = |extra: &[&str]| {
-        let dir = tmp.join("demos");
+    let resume_run = |name: &str, steps: &str, extra: &[&str]| {
+        let dir = tmp.join(name);
         let mut args = vec![
             "--local",
             "--resume",
             dir.to_str().expect("utf-8 path"),
             "--set",
-            "total_env_steps=14336",
-            "--quiet",
+            steps,
         ];
         args.extend_from_slice(extra);
         run(&args)
+    };
+    let resume = |extra: &[&str]| {
+        let mut args = vec!["--quiet"];
+        args.extend_from_slice(extra);
+        resume_run("demos", "total_env_steps=14336", &args)
     };
     let o = resume(&[]);
     assert!(o.status.success(), "{}", text(&o));
@@ -598,39 +606,16 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     record(env_cfg.clone(), -1.0).write(&good).expect("write");
     let second = tmp.join("second.safetensors");
     record(env_cfg.clone(), -0.5).write(&second).expect("write");
-    let joined = |name: &str, more: &Path, steps: u64| {
-        run(&[
-            "--local",
-            "--config",
-            cfg,
-            "--runs-dir",
-            runs,
-            "--set",
-            &format!("run_name=\"{name}\""),
-            "--set",
-            &format!("total_env_steps={steps}"),
-            "--set",
-            "checkpoint.every_updates=5",
-            "--set",
-            &format!("ppo.demonstrations.file=\"{}\"", good.display()),
-            "--set",
-            &format!("ppo.demonstrations.more_files=[\"{}\"]", more.display()),
-            "--quiet",
-        ])
+    let joined = |name: &str, more: &Path| {
+        let more = format!("ppo.demonstrations.more_files=[\"{}\"]", more.display());
+        train_with(name, &good, &["--set", &more])
     };
-    let o = joined("joined", &second, 10240);
+    let o = joined("joined", &second);
     assert!(o.status.success(), "{}", text(&o));
     let written = std::fs::read_to_string(tmp.join("joined/config.toml")).expect("config");
     assert!(written.contains("more_files"), "{written}");
     record(env_cfg.clone(), 0.5).write(&second).expect("write");
-    let o = run(&[
-        "--local",
-        "--resume",
-        tmp.join("joined").to_str().expect("utf-8 path"),
-        "--set",
-        "total_env_steps=14336",
-        "--quiet",
-    ]);
+    let o = resume_run("joined", "total_env_steps=14336", &["--quiet"]);
     assert!(!o.status.success());
     assert!(
         text(&o).contains("changed since the run started"),
@@ -639,19 +624,12 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     );
     // Naming other files is a change asked for (a DAgger round adds its file): the resume
     // trains toward the new rows and says so, and the next resume holds it to them.
-    let o = run(&[
-        "--local",
-        "--resume",
-        tmp.join("joined").to_str().expect("utf-8 path"),
-        "--set",
-        "total_env_steps=14336",
-        "--set",
-        &format!(
-            "ppo.demonstrations.more_files=[\"{}\", \"{}\"]",
-            second.display(),
-            good.display()
-        ),
-    ]);
+    let more = format!(
+        "ppo.demonstrations.more_files=[\"{}\", \"{}\"]",
+        second.display(),
+        good.display()
+    );
+    let o = resume_run("joined", "total_env_steps=14336", &["--set", &more]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(
         text(&o).contains("from here on it imitates"),
@@ -659,17 +637,10 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
         text(&o)
     );
     std::fs::write(&second, b"not any more").expect("w");
-    let o = run(&[
-        "--local",
-        "--resume",
-        tmp.join("joined").to_str().expect("utf-8 path"),
-        "--set",
-        "total_env_steps=18432",
-        "--quiet",
-    ]);
+    let o = resume_run("joined", "total_env_steps=18432", &["--quiet"]);
     assert!(!o.status.success());
     assert!(text(&o).contains("second.safetensors"), "{}", text(&o));
-    let o = joined("joined-missing", &tmp.join("absent.safetensors"), 10240);
+    let o = joined("joined-missing", &tmp.join("absent.safetensors"));
     assert!(!o.status.success());
     assert!(text(&o).contains("absent.safetensors"), "{}", text(&o));
     assert!(!text(&o).contains("panicked"), "{}", text(&o));
