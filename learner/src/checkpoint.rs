@@ -135,6 +135,16 @@ pub struct TrainState {
 }
 
 impl TrainState {
+    /// Records the demonstrations this session trains toward (their SHA-256 and the files
+    /// they were joined from); `None` (a session without them) keeps what earlier sessions
+    /// recorded.
+    pub fn record_demonstrations(&mut self, demos: Option<(String, Vec<String>)>) {
+        if let Some((digest, files)) = demos {
+            self.demonstrations_digest = Some(digest);
+            self.demonstrations_files = files;
+        }
+    }
+
     /// The state of a run that has not trained yet: every counter 0, the shuffling generator
     /// at `shuffle_rng`, started with the configuration whose hash is `config_hash`.
     pub fn fresh(shuffle_rng: RngState, config_hash: &str) -> Self {

@@ -294,7 +294,7 @@ impl PpoConfig {
                 return Err(E::invalid(
                     "ppo.demonstrations.more_files",
                     format!("{} files", dc.more_files.len()),
-                    "at most 64 files",
+                    format!("at most {} files", DemoConfig::MAX_MORE_FILES),
                 ));
             }
             if dc.more_files.iter().any(|f| f.as_os_str().is_empty()) {

@@ -455,14 +455,8 @@ impl Demonstrations {
             )));
         }
         let mut merged = Self::read_joined(files, max_bytes)?;
-        merged.source = format!(
-            "merge of {}",
-            files
-                .iter()
-                .map(|f| f.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
+        let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+        merged.source = format!("merge of {}", names.join(", "));
         let bytes = merged.to_bytes()?.len() as u64;
         if bytes > max_bytes {
             return Err(DemonstrationError::TooLarge {

@@ -160,11 +160,8 @@ fn build_learner(
     let mut demo_digest = None;
     if let Some(dc) = &cfg.ppo.demonstrations {
         let files = dc.files();
-        let file = files
-            .iter()
-            .map(|f| f.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ");
+        let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+        let file = names.join(", ");
         let d = roverfly_common::policy::Demonstrations::read_joined(
             &files,
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
@@ -175,31 +172,30 @@ fn build_learner(
         let digest = d
             .digest()
             .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
-        let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
-        if let Some(ck) = resume.as_ref() {
-            if let Some(held) = ck.state.demonstrations_digest.as_ref() {
-                // A checkpoint from before `more_files` recorded no names: it read `file` alone.
-                let held_names = if ck.state.demonstrations_files.is_empty() {
-                    vec![dc.file.display().to_string()]
-                } else {
-                    ck.state.demonstrations_files.clone()
-                };
-                if *held != digest && held_names == names {
-                    bail!(
-                        "ppo.demonstrations.file {file} changed since the run started: it held \
-                         demonstrations with SHA-256 {held}, it now holds {digest} (to imitate \
-                         other rows from here on, name their files: a new file or \
-                         ppo.demonstrations.more_files)"
-                    );
-                }
-                if *held != digest {
-                    warn!(
-                        "ppo.demonstrations: the resumed run imitated {} (SHA-256 {held}); from \
-                         here on it imitates {file} (SHA-256 {digest})",
-                        held_names.join(", ")
-                    );
-                }
+        let held = resume.as_ref().and_then(|ck| {
+            let digest = ck.state.demonstrations_digest.as_ref()?;
+            // A checkpoint from before `more_files` recorded no names: it read `file` alone.
+            let names = if ck.state.demonstrations_files.is_empty() {
+                vec![dc.file.display().to_string()]
+            } else {
+                ck.state.demonstrations_files.clone()
+            };
+            Some((digest, names))
+        });
+        if let Some((held, held_names)) = held.filter(|(held, _)| **held != digest) {
+            if held_names == names {
+                bail!(
+                    "ppo.demonstrations.file {file} changed since the run started: it held \
+                     demonstrations with SHA-256 {held}, it now holds {digest} (to imitate \
+                     other rows from here on, name their files: a new file or \
+                     ppo.demonstrations.more_files)"
+                );
             }
+            warn!(
+                "ppo.demonstrations: the resumed run imitated {} (SHA-256 {held}); from here on \
+                 it imitates {file} (SHA-256 {digest})",
+                held_names.join(", ")
+            );
         }
         let rows = d.rows();
         ppo.set_demonstrations(d)
@@ -213,10 +209,7 @@ fn build_learner(
     }
     let Some(ck) = resume else {
         let mut state = TrainState::fresh(RngState::of(ppo.rng()), hash);
-        if let Some((digest, names)) = demo_digest {
-            state.demonstrations_digest = Some(digest);
-            state.demonstrations_files = names;
-        }
+        state.record_demonstrations(demo_digest);
         return Ok((ppo, state));
     };
     if ck.snapshot.layout != *layout {
@@ -263,10 +256,7 @@ fn build_learner(
     );
     let mut state = ck.state;
     state.resumes += 1;
-    if let Some((digest, names)) = demo_digest {
-        state.demonstrations_digest = Some(digest);
-        state.demonstrations_files = names;
-    }
+    state.record_demonstrations(demo_digest);
     Ok((ppo, state))
 }
 
