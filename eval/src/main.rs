@@ -216,9 +216,15 @@ enum Cmd {
         /// Take the run's `checkpoints/best/` instead of its latest checkpoint.
         #[arg(long)]
         best: bool,
-        /// Output folder (default: `<run>/eval/<name>/recover` for runs).
+        /// Output folder (default: `<run>/eval/<name>/recover` for runs). Each searched
+        /// failure is appended to its `recoveries.journal.jsonl` as soon as it is found; the
+        /// same command run again (after a crash or Ctrl-C) takes those from the journal and
+        /// searches only the rest.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Discard the output folder's journal and search every failure afresh.
+        #[arg(long)]
+        fresh: bool,
         /// Candidates per search iteration.
         #[arg(long, default_value_t = 64)]
         population: usize,
@@ -412,6 +418,7 @@ fn run(cli: Cli) -> Result<()> {
             source,
             best,
             out,
+            fresh,
             population,
             iterations,
             refine,
@@ -431,14 +438,39 @@ fn run(cli: Cli) -> Result<()> {
                 demonstrations: demonstrations.is_some(),
                 ..Default::default()
             };
+            let out = out.unwrap_or_else(|| default_out(&source, best).join("recover"));
+            let journal = out.join(roverfly_eval::recover::JOURNAL_FILE);
+            if fresh && journal.exists() {
+                std::fs::remove_file(&journal)
+                    .with_context(|| format!("cannot remove {}", journal.display()))?;
+            }
             let b = bar(0, protocol.quiet);
-            let (ev, recs) =
-                roverfly_eval::recover::recover_failures(&policy, &p, &oracle, &|d, n| {
+            let (ev, recs, resume) = roverfly_eval::recover::recover_failures_journaled(
+                &policy,
+                &p,
+                &oracle,
+                &journal,
+                &|d, n| {
                     b.set_length(n as u64);
                     b.set_position(d as u64);
-                })?;
+                },
+            )?;
             b.finish_and_clear();
-            let out = out.unwrap_or_else(|| default_out(&source, best).join("recover"));
+            if resume.dropped_partial_line {
+                println!(
+                    "journal: dropped a partial last line (a stopped search's) from {}",
+                    journal.display()
+                );
+            }
+            if resume.resumed > 0 {
+                println!(
+                    "journal: {} of {} failures taken from {}, {} searched now",
+                    resume.resumed,
+                    recs.len(),
+                    journal.display(),
+                    recs.len() - resume.resumed
+                );
+            }
             let md =
                 roverfly_eval::recover::write_report(&out, &ev, &recs, &oracle, &command_line())?;
             let saved = recs.iter().filter(|r| r.recovered).count();

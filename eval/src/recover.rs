@@ -14,15 +14,18 @@
 //! controller that saves it exists (this one). "Not recovered" is evidence, not proof, that none
 //! does: the search is finite.
 
+use std::io::{BufRead as _, Read as _, Seek as _, Write as _};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use anyhow::{bail, ensure, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats};
 use roverfly_common::policy::Demonstrations;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::policy::{EvalPolicy, LoadedPolicy};
 use crate::protocol::{self, Evaluation, ProtocolConfig};
@@ -117,7 +120,7 @@ impl OracleConfig {
 }
 
 /// The quantities of a start that decide whether it can be saved.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StartFacts {
     /// ‖x_P − x_P^d‖ at the start, m.
     pub payload_error: f64,
@@ -132,7 +135,7 @@ pub struct StartFacts {
 }
 
 /// One failed episode, and what the search found.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Recovery {
     /// Suite.
     pub suite: String,
@@ -192,6 +195,46 @@ pub fn recover_failures(
     oracle: &OracleConfig,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<(Evaluation, Vec<Recovery>)> {
+    let (ev, recoveries, _) = recover(policy, p, oracle, None, progress)?;
+    Ok((ev, recoveries))
+}
+
+/// [`recover_failures`], keeping a journal at `journal`: each searched failure is appended to
+/// it as soon as its search ends, and the failures a journal of the same search already holds
+/// are taken from it instead of searched again, so a stopped search (a crash, Ctrl-C, a lost
+/// machine) goes on where it stopped. The result is the one an unbroken search gives. A
+/// journal of another search (another policy, protocol, environment or search setting, or an
+/// evaluation whose failures differ) is refused by name, as is a damaged one; a partial last
+/// line, which a stopped search leaves, is dropped and searched again.
+pub fn recover_failures_journaled(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+    journal: &Path,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(Evaluation, Vec<Recovery>, JournalResume)> {
+    recover(policy, p, oracle, Some(journal), progress)
+}
+
+/// What a journaled search found in its journal.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct JournalResume {
+    /// Failures taken from the journal instead of searched.
+    pub resumed: usize,
+    /// A partial last line (a stopped search's) was dropped.
+    pub dropped_partial_line: bool,
+}
+
+/// A failed episode to search: its suite, spec and the evaluation's length in steps.
+type Failure = (String, EpisodeSpec, u32);
+
+fn recover(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+    journal: Option<&Path>,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(Evaluation, Vec<Recovery>, JournalResume)> {
     oracle.validate()?;
     let ev = protocol::evaluate(
         policy,
@@ -204,7 +247,7 @@ pub fn recover_failures(
     let specs = batches
         .iter()
         .flat_map(|b| b.specs.iter().map(move |s| (&b.group.name, s)));
-    let mut failed: Vec<(String, EpisodeSpec, u32)> = Vec::new();
+    let mut failed: Vec<Failure> = Vec::new();
     for ((suite, spec), row) in specs.zip(&ev.episodes) {
         ensure!(
             row.suite == *suite && row.stream == spec.stream,
@@ -217,6 +260,14 @@ pub fn recover_failures(
             failed.push((suite.clone(), spec.clone(), row.steps));
         }
     }
+    let (journal, earlier, resume) = match journal {
+        Some(path) => {
+            let header = journal_header(policy, p, oracle, &failed)?;
+            let (j, earlier, resume) = Journal::open(path, &header, &failed, oracle)?;
+            (Some(j), earlier, resume)
+        }
+        None => (None, vec![None; failed.len()], JournalResume::default()),
+    };
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let threads = oracle.threads.clamp(1, failed.len().max(1));
@@ -232,8 +283,31 @@ pub fn recover_failures(
                         let Some((suite, spec, steps)) = failed.get(i) else {
                             return Ok(mine);
                         };
-                        let r = search(pol.as_mut(), suite, spec, *steps, oracle)
-                            .with_context(|| format!("{suite} stream {}", spec.stream))?;
+                        let context = || format!("{suite} stream {}", spec.stream);
+                        let (mut r, window) = match &earlier[i] {
+                            Some(e) => e.clone(),
+                            None => {
+                                let found = search(pol.as_mut(), suite, spec, *steps, oracle)
+                                    .with_context(context)?;
+                                if let Some(j) = &journal {
+                                    j.append(i, &found.0, &found.1).with_context(context)?;
+                                }
+                                found
+                            }
+                        };
+                        if r.recovered && oracle.demonstrations {
+                            r.demonstration = Some(
+                                record_flight(
+                                    pol.as_mut(),
+                                    suite,
+                                    spec,
+                                    &r.correction,
+                                    oracle,
+                                    window,
+                                )
+                                .with_context(context)?,
+                            );
+                        }
                         mine.push((i, r));
                         progress(done.fetch_add(1, Ordering::Relaxed) + 1, failed.len());
                     }
@@ -258,7 +332,329 @@ pub fn recover_failures(
         .enumerate()
         .map(|(i, r)| r.with_context(|| format!("failure {i} was not searched")))
         .collect::<Result<Vec<_>>>()?;
-    Ok((ev, recoveries))
+    Ok((ev, recoveries, resume))
+}
+
+/// The journal's name in `recover`'s output folder.
+pub const JOURNAL_FILE: &str = "recoveries.journal.jsonl";
+/// The first line's `format`.
+const JOURNAL_FORMAT: &str = "roverfly-eval recover journal, version 1";
+/// No journal line is longer: a correction is a few thousand numbers at most.
+const MAX_JOURNAL_LINE: u64 = 4 << 20;
+
+/// One searched failure in the journal: its index among the evaluation's failures, the
+/// correction window in policy steps, and the search's result (without the demonstration,
+/// which a resumed search records again by flying the correction).
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JournalEntry {
+    index: usize,
+    window: [usize; 2],
+    recovery: Recovery,
+}
+
+/// An open journal, appended to under a lock (one whole line at a time).
+struct Journal {
+    path: PathBuf,
+    file: Mutex<std::fs::File>,
+}
+
+/// What identifies a search: the policy, the environment, the protocol and the search's
+/// settings (not the thread counts, which change nothing) and the evaluation's failures.
+fn journal_header(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+    failed: &[Failure],
+) -> Result<serde_json::Value> {
+    let mut protocol = serde_json::to_value(p).context("cannot encode the protocol")?;
+    let mut search = serde_json::to_value(oracle).context("cannot encode the search")?;
+    for (v, keys) in [
+        (&mut protocol, ["threads", "traces"]),
+        (&mut search, ["threads", "demonstrations"]),
+    ] {
+        if let Some(m) = v.as_object_mut() {
+            for k in keys {
+                m.remove(k);
+            }
+        }
+    }
+    let pv = &policy.provenance;
+    Ok(serde_json::json!({
+        "format": JOURNAL_FORMAT,
+        "policy": {
+            "kind": pv.kind,
+            "version": pv.version,
+            "env_steps": pv.env_steps,
+            "config_hash": pv.config_hash,
+            "obs_dim": pv.obs_dim,
+            "history": pv.history,
+        },
+        "env": serde_json::to_value(&policy.env).context("cannot encode the environment")?,
+        "protocol": protocol,
+        "oracle": search,
+        "failures": failed
+            .iter()
+            .map(|(suite, spec, steps)| serde_json::json!([suite, spec.stream, steps]))
+            .collect::<Vec<_>>(),
+    }))
+}
+
+/// The journal's lines: each whole line (without its newline), and whether a partial last
+/// line followed. Refuses a line longer than [`MAX_JOURNAL_LINE`] before reading it all.
+fn journal_lines(path: &Path) -> Result<(Vec<Vec<u8>>, bool)> {
+    let file =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut reader = std::io::BufReader::new(file);
+    let mut lines = Vec::new();
+    loop {
+        let mut line = Vec::new();
+        let n = (&mut reader)
+            .take(MAX_JOURNAL_LINE + 1)
+            .read_until(b'\n', &mut line)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        if n == 0 {
+            return Ok((lines, false));
+        }
+        if line.last() != Some(&b'\n') {
+            ensure!(
+                n as u64 <= MAX_JOURNAL_LINE,
+                "{} line {}: longer than {MAX_JOURNAL_LINE} bytes; not a recover journal",
+                path.display(),
+                lines.len() + 1
+            );
+            return Ok((lines, true));
+        }
+        line.pop();
+        lines.push(line);
+    }
+}
+
+impl Journal {
+    /// Opens (or starts) the journal at `path` for the search `header`, and returns what it
+    /// already holds, by failure index.
+    #[allow(clippy::type_complexity)]
+    fn open(
+        path: &Path,
+        header: &serde_json::Value,
+        failed: &[Failure],
+        oracle: &OracleConfig,
+    ) -> Result<(Self, Vec<Option<(Recovery, Range<usize>)>>, JournalResume)> {
+        let mut earlier: Vec<Option<(Recovery, Range<usize>)>> = vec![None; failed.len()];
+        let mut resume = JournalResume::default();
+        let (lines, partial) = if path.exists() {
+            journal_lines(path)?
+        } else {
+            (Vec::new(), false)
+        };
+        resume.dropped_partial_line = partial;
+        let mut keep = 0u64;
+        if let Some(first) = lines.first() {
+            let found: serde_json::Value = serde_json::from_slice(first).with_context(|| {
+                format!("{} line 1: not a recover journal's header", path.display())
+            })?;
+            check_header(path, &found, header)?;
+            keep += first.len() as u64 + 1;
+            for (n, line) in lines.iter().enumerate().skip(1) {
+                let at = || format!("{} line {}", path.display(), n + 1);
+                let e: JournalEntry = serde_json::from_slice(line)
+                    .with_context(|| format!("{}: not a journal entry", at()))?;
+                let i = e.index;
+                let window = check_entry(&e, failed, oracle).with_context(at)?;
+                ensure!(
+                    earlier[i].is_none(),
+                    "{}: failure {i} ({} stream {}) appears twice",
+                    at(),
+                    e.recovery.suite,
+                    e.recovery.stream
+                );
+                earlier[i] = Some((e.recovery, window));
+                resume.resumed += 1;
+                keep += line.len() as u64 + 1;
+            }
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(path)
+            .with_context(|| format!("cannot open {} for writing", path.display()))?;
+        // Drop a partial last line, then go on at the end.
+        file.set_len(keep)
+            .and_then(|()| file.seek(std::io::SeekFrom::End(0)).map(|_| ()))
+            .with_context(|| format!("cannot truncate {}", path.display()))?;
+        if keep == 0 {
+            let mut line = serde_json::to_string(header).context("cannot encode the header")?;
+            line.push('\n');
+            file.write_all(line.as_bytes())
+                .and_then(|()| file.flush())
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        Ok((
+            Self {
+                path: path.to_owned(),
+                file: Mutex::new(file),
+            },
+            earlier,
+            resume,
+        ))
+    }
+
+    /// Appends one searched failure as one line, and flushes it.
+    fn append(&self, index: usize, recovery: &Recovery, window: &Range<usize>) -> Result<()> {
+        let entry = JournalEntry {
+            index,
+            window: [window.start, window.end],
+            recovery: Recovery {
+                demonstration: None,
+                ..recovery.clone()
+            },
+        };
+        let mut line = serde_json::to_string(&entry).context("cannot encode a journal entry")?;
+        line.push('\n');
+        let mut file = self
+            .file
+            .lock()
+            .map_err(|_| anyhow::anyhow!("the journal's lock is poisoned"))?;
+        file.write_all(line.as_bytes())
+            .and_then(|()| file.flush())
+            .with_context(|| format!("cannot append to {}", self.path.display()))
+    }
+}
+
+/// Refuses a journal written by another search, naming what differs.
+fn check_header(path: &Path, found: &serde_json::Value, want: &serde_json::Value) -> Result<()> {
+    ensure!(
+        found.get("format") == want.get("format"),
+        "{}: not a recover journal of this version (format {}, expected {})",
+        path.display(),
+        found.get("format").unwrap_or(&serde_json::Value::Null),
+        JOURNAL_FORMAT
+    );
+    for key in ["policy", "env", "protocol", "oracle", "failures"] {
+        let (a, b) = (found.get(key), want.get(key));
+        if a == b {
+            continue;
+        }
+        let detail = match key {
+            "policy" | "protocol" | "oracle" => format!(
+                ": {} there, {} here",
+                a.unwrap_or(&serde_json::Value::Null),
+                b.unwrap_or(&serde_json::Value::Null)
+            ),
+            "failures" => format!(
+                ": {} failures there, {} in this evaluation",
+                a.and_then(serde_json::Value::as_array).map_or(0, Vec::len),
+                b.and_then(serde_json::Value::as_array).map_or(0, Vec::len)
+            ),
+            _ => String::new(),
+        };
+        bail!(
+            "{} is the journal of another search: its {key} differs{detail}; remove it (or pass \
+             --fresh) to search afresh, or choose another --out",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Checks one journal entry against the failure it names; returns its window.
+fn check_entry(
+    e: &JournalEntry,
+    failed: &[Failure],
+    oracle: &OracleConfig,
+) -> Result<Range<usize>> {
+    let r = &e.recovery;
+    let (suite, spec, _) = failed.get(e.index).with_context(|| {
+        format!(
+            "failure index {} past the evaluation's {} failures",
+            e.index,
+            failed.len()
+        )
+    })?;
+    ensure!(
+        r.suite == *suite && r.stream == spec.stream && r.seed == spec.seed,
+        "failure {} is {suite} seed {} stream {}, but the entry is {} seed {} stream {}",
+        e.index,
+        spec.seed,
+        spec.stream,
+        r.suite,
+        r.seed,
+        r.stream
+    );
+    let episode_steps = spec.env.episode_steps as usize;
+    let [from, to] = e.window;
+    ensure!(
+        from < to && to <= episode_steps,
+        "window {from}..{to} outside the episode's {episode_steps} steps"
+    );
+    let dt = spec.env.policy_dt();
+    ensure!(
+        (r.correction_from - from as f64 * dt).abs() < 1e-9,
+        "correction_from {} s is not the window's start at step {from}",
+        r.correction_from
+    );
+    let mut obs = Vec::new();
+    let act_dim = new_env(spec, &mut obs)?.action_dim();
+    let knots = (to - from).div_ceil(knot_steps(spec, oracle));
+    ensure!(
+        r.correction.len() == knots * act_dim,
+        "a correction of {} values, but the window has {knots} knots of {act_dim}",
+        r.correction.len()
+    );
+    ensure!(
+        r.correction.iter().all(|x| x.is_finite())
+            && [
+                r.mass,
+                r.length,
+                r.end_time,
+                r.corrected_end_time,
+                r.corrected_rmse,
+                r.corrected_window_margin,
+                r.correction_max,
+                r.cost,
+            ]
+            .iter()
+            .all(|x| x.is_finite()),
+        "a value that is not a finite number"
+    );
+    Ok(from..to)
+}
+
+/// Policy steps per correction knot.
+fn knot_steps(spec: &EpisodeSpec, oracle: &OracleConfig) -> usize {
+    ((oracle.knot_seconds / spec.env.policy_dt()).round() as usize).max(1)
+}
+
+/// The corrected flight over `window` (each step's observation and the action flown there),
+/// flown again from the episode's start: the episode is deterministic given its draws.
+fn record_flight(
+    policy: &mut dyn EvalPolicy,
+    suite: &str,
+    spec: &EpisodeSpec,
+    correction: &[f32],
+    oracle: &OracleConfig,
+    window: Range<usize>,
+) -> Result<Demonstrations> {
+    let mut d = Demonstrations::new(
+        &spec.env,
+        &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
+    );
+    fly(
+        policy,
+        spec,
+        &[correction.to_vec()],
+        knot_steps(spec, oracle),
+        window.clone(),
+        window.end,
+        Some(&mut d),
+    )?;
+    Ok(d)
 }
 
 /// What a flown candidate did.
@@ -442,7 +838,7 @@ fn search(
     spec: &EpisodeSpec,
     evaluated_steps: u32,
     cfg: &OracleConfig,
-) -> Result<Recovery> {
+) -> Result<(Recovery, Range<usize>)> {
     let mut obs = Vec::new();
     let env = new_env(spec, &mut obs)?;
     let start = start_facts(&env);
@@ -450,7 +846,7 @@ fn search(
     let dt = spec.env.policy_dt();
     let episode_steps = spec.env.episode_steps as usize;
     let steps_of = |s: f64| (s / dt).round() as usize;
-    let knot_steps = steps_of(cfg.knot_seconds).max(1);
+    let knot_steps = knot_steps(spec, cfg);
 
     // The policy alone: where and how it fails.
     let plain = fly(
@@ -593,27 +989,7 @@ fn search(
         .clone()
         .context("the corrected episode did not finish")?;
     let recovered = matches!(corrected.end, EpisodeEnd::Truncated);
-    let demonstration = if recovered && cfg.demonstrations {
-        // The same flight again (the episode is deterministic given its draws), recording the
-        // window.
-        let mut d = Demonstrations::new(
-            &spec.env,
-            &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
-        );
-        fly(
-            policy,
-            spec,
-            std::slice::from_ref(&correction),
-            knot_steps,
-            window.clone(),
-            window.end,
-            Some(&mut d),
-        )?;
-        Some(d)
-    } else {
-        None
-    };
-    Ok(Recovery {
+    let recovery = Recovery {
         suite: suite.to_owned(),
         seed: spec.seed,
         stream: spec.stream,
@@ -634,8 +1010,9 @@ fn search(
         correction,
         iterations,
         cost,
-        demonstration,
-    })
+        demonstration: None,
+    };
+    Ok((recovery, window))
 }
 
 /// The corrected flights of every recovered episode, in the recoveries' order, as one set of
@@ -832,11 +1209,11 @@ pub fn write_report(
     }
     let _ = writeln!(
         md,
-        "\n| suite | stream | m_P | l | end | t [s] | e₀ [cm] | ‖v_P − v_P^d‖₀ [m/s] | cable tilt [°] | quad offset [cm] | delay [ms] | recovered | corrected end | t [s] | window margin | max δ |"
+        "\n| suite | stream | m_P | l | end | t [s] | e₀ [cm] | ‖v_P − v_P^d‖₀ [m/s] | cable tilt [°] | quad offset [cm] | delay [ms] | window from [s] | recovered | corrected end | t [s] | window margin | max δ |"
     );
     let _ = writeln!(
         md,
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for r in recoveries {
         let s = &r.start;

@@ -5,7 +5,10 @@ use std::path::PathBuf;
 
 use roverfly_eval::policy;
 use roverfly_eval::protocol::ProtocolConfig;
-use roverfly_eval::recover::{recover_failures, split_by_suite, OracleConfig};
+use roverfly_eval::recover::{
+    recover_failures, recover_failures_journaled, split_by_suite, JournalResume, OracleConfig,
+    JOURNAL_FILE,
+};
 
 fn reference_policy() -> policy::LoadedPolicy {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -260,4 +263,152 @@ fn a_failure_that_moves_when_flown_alone_is_still_searched() {
     for r in &recs {
         assert_eq!(r.recovered, r.corrected_end == "truncated", "{r:?}");
     }
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("roverfly-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch folder");
+    dir
+}
+
+fn lines_of(path: &std::path::Path) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .expect("journal")
+        .lines()
+        .map(str::to_owned)
+        .collect()
+}
+
+/// A search stopped part way (a crash leaves whole lines and perhaps a partial one) goes on
+/// from its journal: the journaled failures are not searched again, the partial line is
+/// searched again, and the result, demonstrations included, is the unbroken search's.
+#[test]
+fn a_stopped_search_goes_on_from_its_journal() {
+    let p = reference_policy();
+    let dir = scratch("journal");
+    let journal = dir.join(JOURNAL_FILE);
+    let (_, full, first) =
+        recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
+            .expect("search");
+    assert_eq!(first, JournalResume::default());
+    let (_, plain) = recover_failures(&p, &protocol(2), &oracle(2), &|_, _| {}).expect("search");
+    assert_eq!(format!("{full:?}"), format!("{plain:?}"));
+    let lines = lines_of(&journal);
+    assert_eq!(
+        lines.len(),
+        full.len() + 1,
+        "a header and one line per failure"
+    );
+    assert!(full.len() >= 2 && full.iter().any(|r| r.recovered));
+
+    // Stopped after one failure, half way through writing the next. The kept entry is
+    // marked (99 iterations, which the search never runs) to show it is not searched again.
+    let mut kept: serde_json::Value = serde_json::from_str(&lines[1]).expect("entry");
+    let k = kept["index"].as_u64().expect("index") as usize;
+    kept["recovery"]["iterations"] = 99.into();
+    let half = &lines[2][..lines[2].len() / 2];
+    std::fs::write(&journal, format!("{}\n{kept}\n{half}", lines[0])).expect("write");
+    let (_, again, resumed) =
+        recover_failures_journaled(&p, &protocol(1), &oracle(1), &journal, &|_, _| {})
+            .expect("resumed search");
+    assert_eq!(
+        resumed,
+        JournalResume {
+            resumed: 1,
+            dropped_partial_line: true
+        }
+    );
+    let mut want = full.clone();
+    want[k].iterations = 99;
+    assert_eq!(format!("{again:?}"), format!("{want:?}"));
+    assert_eq!(
+        lines_of(&journal).len(),
+        full.len() + 1,
+        "the partial line is gone"
+    );
+
+    // Once complete, the same command searches nothing and gives the same result.
+    let (_, third, all) =
+        recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
+            .expect("resumed search");
+    assert_eq!(all.resumed, full.len());
+    assert!(!all.dropped_partial_line);
+    assert_eq!(format!("{third:?}"), format!("{want:?}"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A journal of another search, or a damaged one, is refused by name, and left as it was.
+#[test]
+fn a_journal_of_another_search_or_a_damaged_one_is_refused_by_name() {
+    let p = reference_policy();
+    let dir = scratch("journal-bad");
+    let journal = dir.join(JOURNAL_FILE);
+    let search = oracle(2);
+    let (_, full, _) = recover_failures_journaled(&p, &protocol(2), &search, &journal, &|_, _| {})
+        .expect("search");
+    let lines = lines_of(&journal);
+    let refused = |text: String, o: &OracleConfig, pr: &ProtocolConfig| -> String {
+        std::fs::write(&journal, &text).expect("write");
+        let e = recover_failures_journaled(&p, pr, o, &journal, &|_, _| {}).expect_err("refused");
+        assert_eq!(
+            std::fs::read_to_string(&journal).expect("journal"),
+            text,
+            "a refused journal is left as it was"
+        );
+        format!("{e:#}")
+    };
+    let whole = lines.join("\n") + "\n";
+    let other = OracleConfig {
+        population: 16,
+        ..search.clone()
+    };
+    let e = refused(whole.clone(), &other, &protocol(2));
+    assert!(
+        e.contains("another search") && e.contains("oracle differs"),
+        "{e}"
+    );
+    let moved = ProtocolConfig {
+        seed: 9_000_003,
+        ..protocol(2)
+    };
+    let e = refused(whole.clone(), &search, &moved);
+    assert!(e.contains("protocol differs"), "{e}");
+
+    let with = |n: usize, line: String| -> String {
+        let mut l = lines.clone();
+        l[n] = line;
+        l.join("\n") + "\n"
+    };
+    let entry: serde_json::Value = serde_json::from_str(&lines[1]).expect("entry");
+    let e = refused(with(1, "not json".to_owned()), &search, &protocol(2));
+    assert!(
+        e.contains("line 2") && e.contains("not a journal entry"),
+        "{e}"
+    );
+    let e = refused(with(0, "{}".to_owned()), &search, &protocol(2));
+    assert!(e.contains("not a recover journal of this version"), "{e}");
+    let mut far = entry.clone();
+    far["index"] = 999.into();
+    let e = refused(with(1, far.to_string()), &search, &protocol(2));
+    assert!(
+        e.contains("line 2") && e.contains("past the evaluation's"),
+        "{e}"
+    );
+    let mut short = entry.clone();
+    if let Some(c) = short["recovery"]["correction"].as_array_mut() {
+        c.pop();
+    }
+    let e = refused(with(1, short.to_string()), &search, &protocol(2));
+    assert!(e.contains("knots"), "{e}");
+    let e = refused(with(2, lines[1].clone()), &search, &protocol(2));
+    assert!(e.contains("line 3") && e.contains("appears twice"), "{e}");
+    let e = refused(
+        format!("{}\n{}", lines[0], "x".repeat(5 << 20)),
+        &search,
+        &protocol(2),
+    );
+    assert!(e.contains("line 2") && e.contains("longer than"), "{e}");
+    assert!(!full.is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
 }

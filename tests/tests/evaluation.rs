@@ -317,6 +317,73 @@ fn refuses_bad_sources_and_training_seeds_by_name() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `recover` keeps a journal in its output folder: run again, it searches nothing and writes
+/// the same report; `--fresh` searches afresh; a damaged journal is refused by name.
+#[test]
+fn recover_goes_on_from_its_journal_and_refuses_a_damaged_one() {
+    let dir = scratch("eval-recover");
+    let out = dir.join("recover");
+    let o = out.to_str().expect("utf-8");
+    let args = [
+        "recover",
+        "eval/tests/fixtures/payload_tvec_filter_11.onnx",
+        "--suites",
+        "tracking",
+        "--episodes",
+        "6",
+        "--tracking-seconds",
+        "1.5",
+        "--population",
+        "12",
+        "--iterations",
+        "4",
+        "--margin-seconds",
+        "0.5",
+        "--threads",
+        "2",
+        "--quiet",
+        "--out",
+        o,
+    ];
+    let first = ok(&eval(&args));
+    assert!(
+        first.contains("failures:") && !first.contains("journal:"),
+        "{first}"
+    );
+    let report = std::fs::read(out.join("recoveries.csv")).expect("report");
+    let journal = out.join("recoveries.journal.jsonl");
+    let lines = std::fs::read_to_string(&journal)
+        .expect("journal")
+        .lines()
+        .count();
+    assert!(lines >= 2, "a header and the searched failures");
+    let again = ok(&eval(&args));
+    let n = lines - 1;
+    assert!(
+        again.contains(&format!("journal: {n} of {n} failures taken from")),
+        "{again}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("recoveries.csv")).expect("report"),
+        report
+    );
+    let mut fresh = args.to_vec();
+    fresh.push("--fresh");
+    let afresh = ok(&eval(&fresh));
+    assert!(!afresh.contains("journal:"), "{afresh}");
+    assert_eq!(
+        std::fs::read(out.join("recoveries.csv")).expect("report"),
+        report
+    );
+    std::fs::write(&journal, b"\x00garbage\n").expect("write");
+    let e = failed(&eval(&args));
+    assert!(
+        e.contains("recoveries.journal.jsonl line 1") && e.contains("not a recover journal"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// A `--local --publish` learner on a free port, with a key prefix of its own.
 fn publishing_learner(dir: &Path, name: &str) -> (Proc, String, String) {
     let port = free_port();
