@@ -339,6 +339,10 @@ fn recover(
 pub const JOURNAL_FILE: &str = "recoveries.journal.jsonl";
 /// The first line's `format`.
 const JOURNAL_FORMAT: &str = "roverfly-eval recover journal, version 1";
+/// The search's own version, in every journal header: raise it whenever a change to the
+/// search (or to what it records) gives other results from the same inputs, so that journals
+/// of the older search are refused instead of mixed with the new one's results.
+const SEARCH_VERSION: u32 = 1;
 /// No journal line is longer: a correction is a few thousand numbers at most.
 const MAX_JOURNAL_LINE: u64 = 4 << 20;
 
@@ -359,8 +363,27 @@ struct Journal {
     file: Mutex<std::fs::File>,
 }
 
-/// What identifies a search: the policy, the environment, the protocol and the search's
-/// settings (not the thread counts, which change nothing) and the evaluation's failures.
+/// The policy's deterministic actions on a batch of two observations: a fixed start of its
+/// environment (seed 0, stream 0, whatever the protocol) and the same halved. Two policies that
+/// agree here to the bit are taken as the same (this tells apart ONNX files and snapshots,
+/// whose provenance carries no version).
+fn policy_probe(policy: &LoadedPolicy) -> Result<Vec<f64>> {
+    let mut env =
+        Env::new(Arc::new(policy.env.clone()), 0, 0).context("invalid evaluation environment")?;
+    let mut obs = vec![0.0; env.obs_dim()];
+    env.reset(&mut obs)?;
+    let half: Vec<f32> = obs.iter().map(|v| 0.5 * v).collect();
+    obs.extend_from_slice(&half);
+    let mut out = Vec::new();
+    (policy.factory)()?
+        .act(&obs, 2, &mut out)
+        .context("the policy does not run on its environment's observation")?;
+    Ok(out.into_iter().map(f64::from).collect())
+}
+
+/// What identifies a search: the search's version, the policy (its provenance and its actions
+/// on two observations), the environment, the protocol and the search's settings (not the
+/// thread counts, which change nothing) and the evaluation's failures.
 fn journal_header(
     policy: &LoadedPolicy,
     p: &ProtocolConfig,
@@ -382,7 +405,9 @@ fn journal_header(
     let pv = &policy.provenance;
     Ok(serde_json::json!({
         "format": JOURNAL_FORMAT,
+        "search_version": SEARCH_VERSION,
         "policy": {
+            "probe": policy_probe(policy)?,
             "kind": pv.kind,
             "version": pv.version,
             "env_steps": pv.env_steps,
@@ -400,9 +425,13 @@ fn journal_header(
     }))
 }
 
-/// The journal's lines: each whole line (without its newline), and whether a partial last
-/// line followed. Refuses a line longer than [`MAX_JOURNAL_LINE`] before reading it all.
-fn journal_lines(path: &Path) -> Result<(Vec<Vec<u8>>, bool)> {
+/// One journal line's bytes.
+type Line = Vec<u8>;
+
+/// The journal's lines: each whole line (without its newline), and the partial last line that
+/// followed, if any. Refuses a line longer than [`MAX_JOURNAL_LINE`] before reading it all,
+/// and more than `max_lines` whole lines.
+fn journal_lines(path: &Path, max_lines: usize) -> Result<(Vec<Line>, Option<Line>)> {
     let file =
         std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let mut reader = std::io::BufReader::new(file);
@@ -414,7 +443,7 @@ fn journal_lines(path: &Path) -> Result<(Vec<Vec<u8>>, bool)> {
             .read_until(b'\n', &mut line)
             .with_context(|| format!("cannot read {}", path.display()))?;
         if n == 0 {
-            return Ok((lines, false));
+            return Ok((lines, None));
         }
         if line.last() != Some(&b'\n') {
             ensure!(
@@ -423,8 +452,14 @@ fn journal_lines(path: &Path) -> Result<(Vec<Vec<u8>>, bool)> {
                 path.display(),
                 lines.len() + 1
             );
-            return Ok((lines, true));
+            return Ok((lines, Some(line)));
         }
+        ensure!(
+            lines.len() < max_lines,
+            "{}: more than {max_lines} lines (a header and one line per failure); not this \
+             search's journal",
+            path.display()
+        );
         line.pop();
         lines.push(line);
     }
@@ -443,11 +478,24 @@ impl Journal {
         let mut earlier: Vec<Option<(Recovery, Range<usize>)>> = vec![None; failed.len()];
         let mut resume = JournalResume::default();
         let (lines, partial) = if path.exists() {
-            journal_lines(path)?
+            journal_lines(path, failed.len() + 1)?
         } else {
-            (Vec::new(), false)
+            (Vec::new(), None)
         };
-        resume.dropped_partial_line = partial;
+        let mut header_line = serde_json::to_string(header).context("cannot encode the header")?;
+        header_line.push('\n');
+        if let Some(bytes) = &partial {
+            // A file without one whole line is a stopped search's only if it is the start of
+            // the header this search writes; anything else is refused and left as it is.
+            ensure!(
+                !lines.is_empty() || header_line.as_bytes().starts_with(bytes),
+                "{} line 1: not a recover journal's header (no whole line, and not the start \
+                 of this search's header); remove it (or pass --fresh) to search afresh, or \
+                 choose another --out",
+                path.display()
+            );
+        }
+        resume.dropped_partial_line = partial.is_some();
         let mut keep = 0u64;
         if let Some(first) = lines.first() {
             let found: serde_json::Value = serde_json::from_slice(first).with_context(|| {
@@ -477,6 +525,7 @@ impl Journal {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("cannot create {}", dir.display()))?;
         }
+        let created = !path.exists();
         let mut file = std::fs::OpenOptions::new()
             .create(true)
             .truncate(false)
@@ -484,16 +533,42 @@ impl Journal {
             .write(true)
             .open(path)
             .with_context(|| format!("cannot open {} for writing", path.display()))?;
+        // One search at a time: a second one would interleave its lines with this one's.
+        file.try_lock().map_err(|e| match e {
+            std::fs::TryLockError::WouldBlock => anyhow::anyhow!(
+                "{} is in use by another recover search; wait for it, or choose another --out",
+                path.display()
+            ),
+            std::fs::TryLockError::Error(e) => {
+                anyhow::Error::new(e).context(format!("cannot lock {}", path.display()))
+            }
+        })?;
+        // The file may have grown between the read above and the lock: read under the lock.
+        let len = file
+            .metadata()
+            .with_context(|| format!("cannot read {}", path.display()))?
+            .len();
+        ensure!(
+            len == keep + partial.as_ref().map_or(0, |p| p.len() as u64),
+            "{} changed while it was read (another recover search?); run again",
+            path.display()
+        );
         // Drop a partial last line, then go on at the end.
         file.set_len(keep)
             .and_then(|()| file.seek(std::io::SeekFrom::End(0)).map(|_| ()))
             .with_context(|| format!("cannot truncate {}", path.display()))?;
         if keep == 0 {
-            let mut line = serde_json::to_string(header).context("cannot encode the header")?;
-            line.push('\n');
-            file.write_all(line.as_bytes())
-                .and_then(|()| file.flush())
+            file.write_all(header_line.as_bytes())
+                .and_then(|()| file.sync_data())
                 .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        if created {
+            // The new file's name, on disk too (best effort: not every platform syncs folders).
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                if let Ok(d) = std::fs::File::open(dir) {
+                    let _ = d.sync_all();
+                }
+            }
         }
         Ok((
             Self {
@@ -505,7 +580,7 @@ impl Journal {
         ))
     }
 
-    /// Appends one searched failure as one line, and flushes it.
+    /// Appends one searched failure as one line, and syncs it to disk.
     fn append(&self, index: usize, recovery: &Recovery, window: &Range<usize>) -> Result<()> {
         let entry = JournalEntry {
             index,
@@ -522,7 +597,7 @@ impl Journal {
             .lock()
             .map_err(|_| anyhow::anyhow!("the journal's lock is poisoned"))?;
         file.write_all(line.as_bytes())
-            .and_then(|()| file.flush())
+            .and_then(|()| file.sync_data())
             .with_context(|| format!("cannot append to {}", self.path.display()))
     }
 }
@@ -536,22 +611,45 @@ fn check_header(path: &Path, found: &serde_json::Value, want: &serde_json::Value
         found.get("format").unwrap_or(&serde_json::Value::Null),
         JOURNAL_FORMAT
     );
-    for key in ["policy", "env", "protocol", "oracle", "failures"] {
+    for key in [
+        "search_version",
+        "policy",
+        "env",
+        "protocol",
+        "oracle",
+        "failures",
+    ] {
         let (a, b) = (found.get(key), want.get(key));
         if a == b {
             continue;
         }
         let detail = match key {
-            "policy" | "protocol" | "oracle" => format!(
+            "search_version" | "policy" | "protocol" | "oracle" => format!(
                 ": {} there, {} here",
                 a.unwrap_or(&serde_json::Value::Null),
                 b.unwrap_or(&serde_json::Value::Null)
             ),
-            "failures" => format!(
-                ": {} failures there, {} in this evaluation",
-                a.and_then(serde_json::Value::as_array).map_or(0, Vec::len),
-                b.and_then(serde_json::Value::as_array).map_or(0, Vec::len)
-            ),
+            "failures" => {
+                let (x, y) = (
+                    a.and_then(serde_json::Value::as_array),
+                    b.and_then(serde_json::Value::as_array),
+                );
+                let (x, y) = (
+                    x.map_or(&[][..], Vec::as_slice),
+                    y.map_or(&[][..], Vec::as_slice),
+                );
+                match x.iter().zip(y).position(|(u, v)| u != v) {
+                    Some(i) => format!(
+                        ": failure {i} is {} there, {} in this evaluation ([suite, stream, steps])",
+                        x[i], y[i]
+                    ),
+                    None => format!(
+                        ": {} failures there, {} in this evaluation",
+                        x.len(),
+                        y.len()
+                    ),
+                }
+            }
             _ => String::new(),
         };
         bail!(

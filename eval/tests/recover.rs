@@ -265,6 +265,19 @@ fn a_failure_that_moves_when_flown_alone_is_still_searched() {
     }
 }
 
+/// The published policy with every action moved by 1e-6: another policy, flying the same.
+struct Nudged(Box<dyn policy::EvalPolicy>);
+
+impl policy::EvalPolicy for Nudged {
+    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> anyhow::Result<()> {
+        self.0.act(obs, n, out)?;
+        for a in out.iter_mut() {
+            *a = (*a + 1e-6).clamp(-1.0, 1.0);
+        }
+        Ok(())
+    }
+}
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("roverfly-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -335,6 +348,21 @@ fn a_stopped_search_goes_on_from_its_journal() {
     assert_eq!(all.resumed, full.len());
     assert!(!all.dropped_partial_line);
     assert_eq!(format!("{third:?}"), format!("{want:?}"));
+
+    // Stopped while writing its header: the start of this search's header is dropped and
+    // everything searched.
+    std::fs::write(&journal, &lines[0][..lines[0].len() / 2]).expect("write");
+    let (_, fourth, header_only) =
+        recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
+            .expect("search after a partial header");
+    assert_eq!(
+        header_only,
+        JournalResume {
+            resumed: 0,
+            dropped_partial_line: true
+        }
+    );
+    assert_eq!(format!("{fourth:?}"), format!("{plain:?}"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -374,6 +402,31 @@ fn a_journal_of_another_search_or_a_damaged_one_is_refused_by_name() {
     };
     let e = refused(whole.clone(), &search, &moved);
     assert!(e.contains("protocol differs"), "{e}");
+    // Another policy with no version to tell it by (an ONNX file, as this one): told apart by
+    // its actions.
+    let mut nudged = reference_policy();
+    let inner = nudged.factory.clone();
+    nudged.factory =
+        std::sync::Arc::new(move || Ok(Box::new(Nudged(inner()?)) as Box<dyn policy::EvalPolicy>));
+    std::fs::write(&journal, &whole).expect("write");
+    let e = recover_failures_journaled(&nudged, &protocol(2), &search, &journal, &|_, _| {})
+        .expect_err("another policy");
+    let e = format!("{e:#}");
+    assert!(e.contains("policy differs"), "{e}");
+    assert_eq!(std::fs::read_to_string(&journal).expect("journal"), whole);
+    // More lines than a header and one per failure.
+    let e = refused(
+        format!("{whole}{}\n", lines[1..].join("\n")),
+        &search,
+        &protocol(2),
+    );
+    assert!(e.contains("more than") && e.contains("lines"), "{e}");
+    // A file without one whole line that is not the start of this search's header.
+    let e = refused("garbage, no newline".to_owned(), &search, &protocol(2));
+    assert!(
+        e.contains("line 1") && e.contains("not a recover journal's header"),
+        "{e}"
+    );
 
     let with = |n: usize, line: String| -> String {
         let mut l = lines.clone();
@@ -409,6 +462,16 @@ fn a_journal_of_another_search_or_a_damaged_one_is_refused_by_name() {
         &protocol(2),
     );
     assert!(e.contains("line 2") && e.contains("longer than"), "{e}");
+    // A journal another search holds (locked) is not written to.
+    std::fs::write(&journal, &whole).expect("write");
+    let holder = std::fs::File::open(&journal).expect("open");
+    holder.try_lock().expect("lock");
+    let e = recover_failures_journaled(&p, &protocol(2), &search, &journal, &|_, _| {})
+        .expect_err("locked");
+    let e = format!("{e:#}");
+    assert!(e.contains("in use by another recover search"), "{e}");
+    drop(holder);
+    assert_eq!(std::fs::read_to_string(&journal).expect("journal"), whole);
     assert!(!full.is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
