@@ -228,6 +228,9 @@ pub struct JournalResume {
 /// A failed episode to search: its suite, spec and the evaluation's length in steps.
 type Failure = (String, EpisodeSpec, u32);
 
+/// What the search found for one failure, and its correction window in policy steps.
+type Searched = (Recovery, Range<usize>);
+
 fn recover(
     policy: &LoadedPolicy,
     p: &ProtocolConfig,
@@ -468,14 +471,13 @@ fn journal_lines(path: &Path, max_lines: usize) -> Result<(Vec<Line>, Option<Lin
 impl Journal {
     /// Opens (or starts) the journal at `path` for the search `header`, and returns what it
     /// already holds, by failure index.
-    #[allow(clippy::type_complexity)]
     fn open(
         path: &Path,
         header: &serde_json::Value,
         failed: &[Failure],
         oracle: &OracleConfig,
-    ) -> Result<(Self, Vec<Option<(Recovery, Range<usize>)>>, JournalResume)> {
-        let mut earlier: Vec<Option<(Recovery, Range<usize>)>> = vec![None; failed.len()];
+    ) -> Result<(Self, Vec<Option<Searched>>, JournalResume)> {
+        let mut earlier: Vec<Option<Searched>> = vec![None; failed.len()];
         let mut resume = JournalResume::default();
         let (lines, partial) = if path.exists() {
             journal_lines(path, failed.len() + 1)?
@@ -521,7 +523,8 @@ impl Journal {
                 keep += line.len() as u64 + 1;
             }
         }
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
+        if let Some(dir) = dir {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("cannot create {}", dir.display()))?;
         }
@@ -562,12 +565,10 @@ impl Journal {
                 .and_then(|()| file.sync_data())
                 .with_context(|| format!("cannot write {}", path.display()))?;
         }
-        if created {
+        if let (true, Some(dir)) = (created, dir) {
             // The new file's name, on disk too (best effort: not every platform syncs folders).
-            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                if let Ok(d) = std::fs::File::open(dir) {
-                    let _ = d.sync_all();
-                }
+            if let Ok(d) = std::fs::File::open(dir) {
+                let _ = d.sync_all();
             }
         }
         Ok((
@@ -936,7 +937,7 @@ fn search(
     spec: &EpisodeSpec,
     evaluated_steps: u32,
     cfg: &OracleConfig,
-) -> Result<(Recovery, Range<usize>)> {
+) -> Result<Searched> {
     let mut obs = Vec::new();
     let env = new_env(spec, &mut obs)?;
     let start = start_facts(&env);

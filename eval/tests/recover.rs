@@ -293,6 +293,18 @@ fn lines_of(path: &std::path::Path) -> Vec<String> {
         .collect()
 }
 
+/// The journaled search of `p` (the test protocol and search) on `threads` threads.
+fn journaled(
+    p: &policy::LoadedPolicy,
+    threads: usize,
+    journal: &std::path::Path,
+) -> (Vec<roverfly_eval::recover::Recovery>, JournalResume) {
+    let (_, recs, resume) =
+        recover_failures_journaled(p, &protocol(threads), &oracle(threads), journal, &|_, _| {})
+            .expect("journaled search");
+    (recs, resume)
+}
+
 /// A search stopped part way (a crash leaves whole lines and perhaps a partial one) goes on
 /// from its journal: the journaled failures are not searched again, the partial line is
 /// searched again, and the result, demonstrations included, is the unbroken search's.
@@ -301,9 +313,7 @@ fn a_stopped_search_goes_on_from_its_journal() {
     let p = reference_policy();
     let dir = scratch("journal");
     let journal = dir.join(JOURNAL_FILE);
-    let (_, full, first) =
-        recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
-            .expect("search");
+    let (full, first) = journaled(&p, 2, &journal);
     assert_eq!(first, JournalResume::default());
     let (_, plain) = recover_failures(&p, &protocol(2), &oracle(2), &|_, _| {}).expect("search");
     assert_eq!(format!("{full:?}"), format!("{plain:?}"));
@@ -322,9 +332,7 @@ fn a_stopped_search_goes_on_from_its_journal() {
     kept["recovery"]["iterations"] = 99.into();
     let half = &lines[2][..lines[2].len() / 2];
     std::fs::write(&journal, format!("{}\n{kept}\n{half}", lines[0])).expect("write");
-    let (_, again, resumed) =
-        recover_failures_journaled(&p, &protocol(1), &oracle(1), &journal, &|_, _| {})
-            .expect("resumed search");
+    let (again, resumed) = journaled(&p, 1, &journal);
     assert_eq!(
         resumed,
         JournalResume {
@@ -342,9 +350,7 @@ fn a_stopped_search_goes_on_from_its_journal() {
     );
 
     // Once complete, the same command searches nothing and gives the same result.
-    let (_, third, all) =
-        recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
-            .expect("resumed search");
+    let (third, all) = journaled(&p, 2, &journal);
     assert_eq!(all.resumed, full.len());
     assert!(!all.dropped_partial_line);
     assert_eq!(format!("{third:?}"), format!("{want:?}"));
@@ -352,9 +358,7 @@ fn a_stopped_search_goes_on_from_its_journal() {
     // Stopped while writing its header: the start of this search's header is dropped and
     // everything searched.
     std::fs::write(&journal, &lines[0][..lines[0].len() / 2]).expect("write");
-    let (_, fourth, header_only) =
-        recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
-            .expect("search after a partial header");
+    let (fourth, header_only) = journaled(&p, 2, &journal);
     assert_eq!(
         header_only,
         JournalResume {
