@@ -315,6 +315,83 @@ fn the_corner_emphasis_draws_that_share_of_heavy_long_payloads_and_nothing_else_
     assert!(draw(&cfg, 6).iter().all(in_corner));
 }
 
+#[test]
+fn the_no_payload_emphasis_draws_that_share_of_payload_free_episodes_and_nothing_else_moves() {
+    // The reference profile, whose parity keeps the inertial masses fixed: a no-payload
+    // episode here is the evaluation's no-payload condition exactly.
+    let mut cfg = EnvConfig::reference();
+    let draw = |cfg: &EnvConfig, seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..2000)
+            .map(|_| sample_episode(cfg, &EpisodeOverrides::default(), &mut rng))
+            .collect::<Vec<_>>()
+    };
+    let payload_free = |e: &roverfly_common::env::Episode| {
+        e.payload_mass == 0.0
+            && e.cable_length == 0.0
+            && e.params.payload.mass == 0.0
+            && e.params.payload.cable_length == 0.0
+            && !e.params.has_free_payload()
+    };
+    let share = |eps: &[roverfly_common::env::Episode]| {
+        eps.iter().filter(|e| payload_free(e)).count() as f64 / eps.len() as f64
+    };
+    // Off, the uniform draw never lands on m_P = 0, l = 0 exactly.
+    let plain = draw(&cfg, 7);
+    assert_eq!(share(&plain), 0.0);
+    cfg.randomization.no_payload_fraction = 0.3;
+    cfg.validate().expect("valid");
+    let emphasised = draw(&cfg, 7);
+    // Binomial(2000, 0.3): the standard deviation of the share is 0.010.
+    assert!(
+        (share(&emphasised) - 0.3).abs() < 0.04,
+        "{}",
+        share(&emphasised)
+    );
+    // The first episode's draws before the payload are the same: the option only adds a draw
+    // after them. The episodes with a payload draw it from the configured ranges.
+    assert_eq!(plain[0].params.quad.mass, emphasised[0].params.quad.mass);
+    assert_eq!(plain[0].delay, emphasised[0].delay);
+    for e in emphasised.iter().filter(|e| !payload_free(e)) {
+        assert!(cfg.randomization.payload_mass.contains(e.payload_mass));
+        assert!(cfg.randomization.cable_length.contains(e.cable_length));
+    }
+    // A payload-free episode flies as the evaluation's no-payload condition does: the same
+    // plant and start as the one drawn with the payload overridden to nothing.
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    cfg.randomization.no_payload_fraction = 1.0;
+    let forced = sample_episode(&cfg, &EpisodeOverrides::default(), &mut rng);
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    cfg.randomization.no_payload_fraction = 0.0;
+    let overridden = sample_episode(
+        &cfg,
+        &EpisodeOverrides {
+            payload_mass: Some(0.0),
+            cable_length: Some(0.0),
+            ..EpisodeOverrides::default()
+        },
+        &mut rng,
+    );
+    assert!(payload_free(&forced));
+    assert_eq!(forced.params.quad.mass, overridden.params.quad.mass);
+    assert_eq!(
+        forced.params.quad.inertial_mass,
+        overridden.params.quad.inertial_mass
+    );
+    // Every draw after the extra one is offset by one number, so the starts differ; the
+    // payload the start is placed for does not.
+    assert_eq!(forced.payload_mass, overridden.payload_mass);
+    assert_eq!(forced.cable_length, overridden.cable_length);
+    // Evaluations fly without it.
+    cfg.randomization.no_payload_fraction = 0.5;
+    assert_eq!(
+        cfg.without_training_emphasis()
+            .randomization
+            .no_payload_fraction,
+        0.0
+    );
+}
+
 /// Mean total rotor thrust while a calm episode hovers under the env's hover action for the
 /// given quadrotor mass scale.
 fn hover_thrust(mass_scale: f64, payload: f64) -> f64 {
@@ -560,10 +637,14 @@ fn overrides_pin_payload_and_trajectory() {
 
 #[test]
 fn bad_configurations_are_refused_with_the_field_and_range() {
-    let cases: [(&str, &str); 10] = [
+    let cases: [(&str, &str); 11] = [
         (
             "[randomization]\npayload_corner_fraction = 1.5\n",
             "randomization.payload_corner_fraction",
+        ),
+        (
+            "[randomization]\nno_payload_fraction = -0.1\n",
+            "randomization.no_payload_fraction",
         ),
         (
             "[randomization]\npayload_mass = [0.3, 0.2]\n",

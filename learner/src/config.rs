@@ -280,18 +280,24 @@ impl TrainConfig {
     }
 
     /// The evaluation environment: the training environment without its training emphasis
-    /// (`randomization.payload_corner_fraction` and the `[env.training]` table), with
+    /// (`randomization.payload_corner_fraction`, `randomization.no_payload_fraction` and the
+    /// `[env.training]` table), with
     /// `eval.env` applied; `eval.env` may not set training-only settings.
     pub fn eval_env(&self) -> Result<EnvConfig, ConfigError> {
         let table = config::to_table(&self.env.without_training_emphasis())?;
         let env = EnvConfig::from_table_with_overrides(table, &self.eval.env)
             .map_err(|e| located(e, "eval.env: "))?;
-        if !env.training.is_empty() {
+        let r = &env.randomization;
+        if !env.training.is_empty()
+            || r.payload_corner_fraction != 0.0
+            || r.no_payload_fraction != 0.0
+        {
             return Err(ConfigError::invalid(
                 "eval.env",
                 format!("{:?}", self.eval.env),
-                "changes of the evaluation environment, not of training.* (training-only \
-                 settings never act in an evaluation)",
+                "changes of the evaluation environment, not of training.* or the \
+                 randomisation's corner and no-payload fractions (training-only settings never \
+                 act in an evaluation)",
             ));
         }
         Ok(env)
@@ -530,6 +536,35 @@ mod tests {
             cfg.hash(),
             TrainConfig::from_toml_str("", &[]).expect("config").hash()
         );
+    }
+
+    #[test]
+    fn the_no_payload_fraction_trains_only_and_leaves_earlier_configurations_alone() {
+        let set = ["env.randomization.no_payload_fraction=0.25".to_owned()];
+        let cfg = TrainConfig::from_toml_str("", &set).expect("config");
+        assert_eq!(cfg.env.randomization.no_payload_fraction, 0.25);
+        let eval = cfg.eval_env().expect("eval env");
+        assert_eq!(eval.randomization.no_payload_fraction, 0.0);
+        // Written and read back (a resume), it stays; it is part of the hash.
+        let text = cfg.to_toml().expect("write");
+        assert!(text.contains("no_payload_fraction = 0.25"), "{text}");
+        let back = TrainConfig::from_toml_str(&text, &[]).expect("read back");
+        assert_eq!(back.env.randomization.no_payload_fraction, 0.25);
+        let plain = TrainConfig::from_toml_str("", &[]).expect("config");
+        assert_ne!(cfg.hash(), plain.hash());
+        // At 0 it is not written, so a configuration from before the option hashes as before.
+        let text = plain.to_toml().expect("write");
+        assert!(!text.contains("no_payload_fraction"), "{text}");
+        // An evaluation may not set it, nor the corner emphasis.
+        for sets in [
+            "eval.env=[\"randomization.no_payload_fraction=0.5\"]",
+            "eval.env=[\"randomization.payload_corner_fraction=0.5\"]",
+        ] {
+            let e = TrainConfig::from_toml_str("", &[sets.to_owned()])
+                .expect_err("eval.env may not set training emphasis")
+                .to_string();
+            assert!(e.contains("eval.env") && e.contains("fractions"), "{e}");
+        }
     }
 
     /// `[ppo.demonstrations]` survives the written configuration (a resume reads it back), and

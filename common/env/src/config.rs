@@ -567,6 +567,14 @@ pub struct RandomizationConfig {
     /// ([`EnvConfig::without_training_emphasis`]). At 0 (the default)
     /// no extra number is drawn, so every episode is the same as without the option.
     pub payload_corner_fraction: f64,
+    /// Fraction of episodes flown without a payload (m_P = 0, l = 0: the evaluation's
+    /// no-payload condition, which the uniform (m_P, l) draw reaches with probability zero):
+    /// a training emphasis, set to 0 by every evaluation
+    /// ([`EnvConfig::without_training_emphasis`]). It acts after the corner emphasis, on every
+    /// episode alike. At 0 (the default) no extra number is drawn and the field is not written,
+    /// so every episode, and every earlier run's configuration, is the same as without it.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub no_payload_fraction: f64,
     /// Re-draw the near-ground push direction from the upper hemisphere every policy step
     /// (the push itself is `sim.aero.ground_effect`).
     pub ground_push_direction: bool,
@@ -588,6 +596,7 @@ impl Default for RandomizationConfig {
             payload_mass: Range::new(0.0, 0.2),
             cable_length: Range::new(0.0, 1.0),
             payload_corner_fraction: 0.0,
+            no_payload_fraction: 0.0,
             ground_push_direction: true,
         }
     }
@@ -611,6 +620,7 @@ impl RandomizationConfig {
             payload_mass: Range::fixed(sim.payload.mass),
             cable_length: Range::fixed(sim.payload.cable_length),
             payload_corner_fraction: 0.0,
+            no_payload_fraction: 0.0,
             ground_push_direction: false,
         }
     }
@@ -795,10 +805,12 @@ impl EnvConfig {
     }
 
     /// This environment as evaluations fly it: the paper's distribution, without the
-    /// training emphasis (`randomization.payload_corner_fraction` and the `training` table).
+    /// training emphasis (`randomization.payload_corner_fraction`, `randomization.no_payload_fraction`
+    /// and the `training` table).
     pub fn without_training_emphasis(&self) -> Self {
         let mut env = self.clone();
         env.randomization.payload_corner_fraction = 0.0;
+        env.randomization.no_payload_fraction = 0.0;
         env.training = TrainingConfig::default();
         env
     }
@@ -985,6 +997,13 @@ impl EnvConfig {
                 "a fraction in [0, 1]",
             ));
         }
+        if !(0.0..=1.0).contains(&d.no_payload_fraction) {
+            return Err(ConfigError::invalid(
+                "randomization.no_payload_fraction",
+                d.no_payload_fraction,
+                "a fraction in [0, 1]",
+            ));
+        }
         if d.mujoco_parity {
             // The nominal masses are the compiled, fixed inertial masses under parity.
             if self.sim.payload.mass.is_nan() || self.sim.payload.mass <= 0.0 {
@@ -1167,4 +1186,10 @@ pub(super) fn non_negative(field: &str, v: f64) -> Result<(), ConfigError> {
     } else {
         Err(ConfigError::invalid(field, v, "a finite value >= 0"))
     }
+}
+
+/// Whether a fraction is exactly 0 (serde's `skip_serializing_if` for fields that a later
+/// version added at 0).
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }

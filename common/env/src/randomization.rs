@@ -118,8 +118,13 @@ pub fn sample_episode<R: Rng + ?Sized>(
         u_mass = 0.75 + 0.25 * u_mass;
         u_length = 0.75 + 0.25 * u_length;
     }
-    let mass = d.payload_mass.at(u_mass);
-    let length = d.cable_length.at(u_length);
+    let mut mass = d.payload_mass.at(u_mass);
+    let mut length = d.cable_length.at(u_length);
+    // So does the no-payload emphasis.
+    if d.no_payload_fraction > 0.0 && rng.random::<f64>() < d.no_payload_fraction {
+        mass = 0.0;
+        length = 0.0;
+    }
     p.payload.mass = overrides.payload_mass.unwrap_or(mass);
     p.payload.cable_length = overrides.cable_length.unwrap_or(length);
     if parity {
