@@ -265,20 +265,22 @@ fn a_complete_observation_table_from_before_quad_point_keeps_the_centre_of_mass(
     assert_eq!(named.observation.quad_point, QuadPoint::BodyOrigin);
 }
 
+/// 2 000 episodes drawn in a row from one seeded generator.
+fn draw_2000(cfg: &EnvConfig, seed: u64) -> Vec<roverfly_common::env::Episode> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..2000)
+        .map(|_| sample_episode(cfg, &EpisodeOverrides::default(), &mut rng))
+        .collect()
+}
+
 #[test]
 fn the_corner_emphasis_draws_that_share_of_heavy_long_payloads_and_nothing_else_moves() {
     let mut cfg = EnvConfig::paper();
-    let draw = |cfg: &EnvConfig, seed: u64| {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        (0..2000)
-            .map(|_| sample_episode(cfg, &EpisodeOverrides::default(), &mut rng))
-            .collect::<Vec<_>>()
-    };
     let in_corner = |e: &roverfly_common::env::Episode| {
         e.params.payload.mass >= 0.15 && e.params.payload.cable_length >= 0.75
     };
     // Off: 1/16 of the uniform (m_P, l) square is the corner.
-    let plain = draw(&cfg, 5);
+    let plain = draw_2000(&cfg, 5);
     let share = |eps: &[roverfly_common::env::Episode]| {
         eps.iter().filter(|e| in_corner(e)).count() as f64 / eps.len() as f64
     };
@@ -289,7 +291,7 @@ fn the_corner_emphasis_draws_that_share_of_heavy_long_payloads_and_nothing_else_
     );
     cfg.randomization.payload_corner_fraction = 0.4;
     cfg.validate().expect("valid");
-    let emphasised = draw(&cfg, 5);
+    let emphasised = draw_2000(&cfg, 5);
     // 0.4 in the corner for sure, plus the corner's 1/16 of the other 0.6.
     let want = 0.4 + 0.6 / 16.0;
     assert!(
@@ -312,7 +314,7 @@ fn the_corner_emphasis_draws_that_share_of_heavy_long_payloads_and_nothing_else_
     assert_eq!(plain[0].params.quad.mass, emphasised[0].params.quad.mass);
     assert_eq!(plain[0].delay, emphasised[0].delay);
     cfg.randomization.payload_corner_fraction = 1.0;
-    assert!(draw(&cfg, 6).iter().all(in_corner));
+    assert!(draw_2000(&cfg, 6).iter().all(in_corner));
 }
 
 #[test]
@@ -320,12 +322,6 @@ fn the_no_payload_emphasis_draws_that_share_of_payload_free_episodes_and_nothing
     // The reference profile, whose parity keeps the inertial masses fixed: a no-payload
     // episode here is the evaluation's no-payload condition exactly.
     let mut cfg = EnvConfig::reference();
-    let draw = |cfg: &EnvConfig, seed: u64| {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        (0..2000)
-            .map(|_| sample_episode(cfg, &EpisodeOverrides::default(), &mut rng))
-            .collect::<Vec<_>>()
-    };
     let payload_free = |e: &roverfly_common::env::Episode| {
         e.payload_mass == 0.0
             && e.cable_length == 0.0
@@ -337,11 +333,11 @@ fn the_no_payload_emphasis_draws_that_share_of_payload_free_episodes_and_nothing
         eps.iter().filter(|e| payload_free(e)).count() as f64 / eps.len() as f64
     };
     // Off, the uniform draw never lands on m_P = 0, l = 0 exactly.
-    let plain = draw(&cfg, 7);
+    let plain = draw_2000(&cfg, 7);
     assert_eq!(share(&plain), 0.0);
     cfg.randomization.no_payload_fraction = 0.3;
     cfg.validate().expect("valid");
-    let emphasised = draw(&cfg, 7);
+    let emphasised = draw_2000(&cfg, 7);
     // Binomial(2000, 0.3): the standard deviation of the share is 0.010.
     assert!(
         (share(&emphasised) - 0.3).abs() < 0.04,

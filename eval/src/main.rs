@@ -148,9 +148,11 @@ impl ProtocolArgs {
             return Ok(policy);
         }
         let env = with_env_sets(&policy.env, &sets)?;
+        // Whatever `without_training_emphasis` removes, `--set` may not put back.
         ensure!(
-            env.training.is_empty(),
-            "--set env.training.…: training-only settings never act in an evaluation"
+            env == env.without_training_emphasis(),
+            "--set env.training.… or the randomisation's corner and no-payload fractions: \
+             training-only settings never act in an evaluation"
         );
         let layout = roverfly_common::env::Env::new(std::sync::Arc::new(env.clone()), 0, 0)
             .context("--set made the evaluation environment invalid")?

@@ -287,11 +287,8 @@ impl TrainConfig {
         let table = config::to_table(&self.env.without_training_emphasis())?;
         let env = EnvConfig::from_table_with_overrides(table, &self.eval.env)
             .map_err(|e| located(e, "eval.env: "))?;
-        let r = &env.randomization;
-        if !env.training.is_empty()
-            || r.payload_corner_fraction != 0.0
-            || r.no_payload_fraction != 0.0
-        {
+        // Whatever `without_training_emphasis` removes, `eval.env` may not put back.
+        if env != env.without_training_emphasis() {
             return Err(ConfigError::invalid(
                 "eval.env",
                 format!("{:?}", self.eval.env),

@@ -990,20 +990,11 @@ impl EnvConfig {
             .check("randomization.payload_mass", 0.0, 10.0)?;
         d.cable_length
             .check("randomization.cable_length", 0.0, 10.0)?;
-        if !(0.0..=1.0).contains(&d.payload_corner_fraction) {
-            return Err(ConfigError::invalid(
-                "randomization.payload_corner_fraction",
-                d.payload_corner_fraction,
-                "a fraction in [0, 1]",
-            ));
-        }
-        if !(0.0..=1.0).contains(&d.no_payload_fraction) {
-            return Err(ConfigError::invalid(
-                "randomization.no_payload_fraction",
-                d.no_payload_fraction,
-                "a fraction in [0, 1]",
-            ));
-        }
+        fraction(
+            "randomization.payload_corner_fraction",
+            d.payload_corner_fraction,
+        )?;
+        fraction("randomization.no_payload_fraction", d.no_payload_fraction)?;
         if d.mujoco_parity {
             // The nominal masses are the compiled, fixed inertial masses under parity.
             if self.sim.payload.mass.is_nan() || self.sim.payload.mass <= 0.0 {
@@ -1185,6 +1176,15 @@ pub(super) fn non_negative(field: &str, v: f64) -> Result<(), ConfigError> {
         Ok(())
     } else {
         Err(ConfigError::invalid(field, v, "a finite value >= 0"))
+    }
+}
+
+/// A fraction in [0, 1] (NaN is refused).
+fn fraction(field: &str, v: f64) -> Result<(), ConfigError> {
+    if (0.0..=1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(field, v, "a fraction in [0, 1]"))
     }
 }
 
