@@ -264,6 +264,15 @@ fn refuses_bad_sources_and_training_seeds_by_name() {
     assert!(e.contains("unknown suite `dance`"), "{e}");
     let e = failed(&eval(&["run", r, "--set", "ppo.lr=1", "--quiet"]));
     assert!(e.contains("env.*"), "{e}");
+    // Training emphases never act in an evaluation: an extra draw would shift every episode.
+    for set in [
+        "env.randomization.no_payload_fraction=0.2",
+        "env.randomization.payload_corner_fraction=0.25",
+        "env.training.max_payload_position_error=0.35",
+    ] {
+        let e = failed(&eval(&["run", r, "--set", set, "--quiet"]));
+        assert!(e.contains("training-only settings"), "{set}: {e}");
+    }
     let e = failed(&eval(&["run", "/nonexistent/run", "--quiet"]));
     assert!(e.contains("/nonexistent/run"), "{e}");
     // A corrupt snapshot is refused with its file named.
