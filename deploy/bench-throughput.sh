@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# End-to-end env steps/s of the default run (configs/default.toml: the paper's task, the
-# reference's 10 PPO epochs) on this host: --local, then one peer-mode learner with 1, 2 and 4
-# actor processes. The batch is 2048 env steps (rollout.actors = 1 × 32 envs × 64 steps) in
+# End-to-end env steps/s of the plain PPO recipe (configs/ppo.toml: the paper's task; the
+# default adds a behaviour-cloning term on top of the same rollout and update) on this host:
+# --local, then one peer-mode learner with 1, 2 and 4 actor processes. The batch is 2048 env steps (rollout.actors = 1 × 32 envs × 64 steps) in
 # every case; evaluation is off. Usage: deploy/bench-throughput.sh [SECONDS] [extra --set ...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,7 +10,7 @@ shift || true
 BIN=target/release
 WORK=target/bench-throughput
 rm -rf "$WORK" && mkdir -p "$WORK"
-SETS=(--set rollout.actors=1 --set eval.every_updates=0 --set checkpoint.every_updates=100000 "$@")
+SETS=(--config configs/ppo.toml --set rollout.actors=1 --set eval.every_updates=0 --set checkpoint.every_updates=100000 "$@")
 
 sps() { # last charts/SPS of a run folder
   awk -F, '$3 == "charts/SPS" { v = $4 } END { printf "%.0f", v }' "$1/metrics.csv"

@@ -473,16 +473,41 @@ mod tests {
     use super::*;
 
     /// One source of defaults: an empty configuration file trains exactly what the embedded
-    /// `configs/default.toml` (the README's first command) trains.
+    /// `configs/default.toml` (the README's first command) trains, less its behaviour-cloning
+    /// term, whose files belong to the repository, not to the structs.
     #[test]
     fn the_built_in_defaults_are_the_embedded_default_file() {
         let empty = TrainConfig::from_toml_str("", &[]).expect("empty config");
-        let file = TrainConfig::from_toml_str(DEFAULT_CONFIG, &[]).expect("default.toml");
+        let mut file = TrainConfig::from_toml_str(DEFAULT_CONFIG, &[]).expect("default.toml");
+        assert!(empty.ppo.demonstrations.is_none());
+        assert!(
+            file.ppo.demonstrations.take().is_some(),
+            "the default imitates the study's demonstrations"
+        );
         assert_eq!(
             empty, file,
             "configs/default.toml and the structs' defaults differ"
         );
         assert_eq!(empty.hash(), file.hash());
+    }
+
+    /// `configs/ppo.toml` is the default recipe without the study's two additions (the
+    /// behaviour-cloning term and the no-payload emphasis): the plain recipe, for runs that
+    /// change what the demonstrations were recorded under.
+    #[test]
+    fn the_plain_recipe_is_the_default_less_its_two_additions() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
+        let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
+        let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
+            .expect("default.toml");
+        assert_eq!(d.env.randomization.no_payload_fraction, 0.2);
+        d.ppo.demonstrations = None;
+        d.env.randomization.no_payload_fraction = 0.0;
+        assert_eq!(
+            plain, d,
+            "configs/ppo.toml is not the default less its additions"
+        );
+        assert!(plain.env == plain.env.without_training_emphasis());
     }
 
     #[test]
@@ -537,8 +562,10 @@ mod tests {
 
     #[test]
     fn the_no_payload_fraction_trains_only_and_leaves_earlier_configurations_alone() {
+        // An [env] table of its own: the default's table sets the fraction to 0.2.
+        let base = "[env]\nprofile = \"paper\"\n";
         let set = ["env.randomization.no_payload_fraction=0.25".to_owned()];
-        let cfg = TrainConfig::from_toml_str("", &set).expect("config");
+        let cfg = TrainConfig::from_toml_str(base, &set).expect("config");
         assert_eq!(cfg.env.randomization.no_payload_fraction, 0.25);
         let eval = cfg.eval_env().expect("eval env");
         assert_eq!(eval.randomization.no_payload_fraction, 0.0);
@@ -547,7 +574,7 @@ mod tests {
         assert!(text.contains("no_payload_fraction = 0.25"), "{text}");
         let back = TrainConfig::from_toml_str(&text, &[]).expect("read back");
         assert_eq!(back.env.randomization.no_payload_fraction, 0.25);
-        let plain = TrainConfig::from_toml_str("", &[]).expect("config");
+        let plain = TrainConfig::from_toml_str(base, &[]).expect("config");
         assert_ne!(cfg.hash(), plain.hash());
         // At 0 it is not written, so a configuration from before the option hashes as before.
         let text = plain.to_toml().expect("write");

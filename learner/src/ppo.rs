@@ -189,9 +189,9 @@ impl DemoConfig {
 
 impl Default for PpoConfig {
     fn default() -> Self {
-        // The study's recipe (configs/default.toml, docs/results/study/STUDY.md); the reference
-        // code's own settings (lr 1e-4, clip 0.05 decaying, 10 epochs, no target KL) are in
-        // docs/reference-profile.md.
+        // The study's recipe (configs/ppo.toml; configs/default.toml adds its demonstrations,
+        // docs/results/study/STUDY.md); the reference code's own settings (lr 1e-4, clip 0.05
+        // decaying, 10 epochs, no target KL) are in docs/reference-profile.md.
         Self {
             lr: 3e-4,
             lr_schedule: Schedule::Linear,

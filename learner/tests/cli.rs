@@ -679,3 +679,31 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// The default configuration imitates files committed in the repository, named relative to
+/// its root: run from elsewhere it is refused before anything trains, naming the file, the
+/// working directory and the plain recipe that needs no files.
+#[test]
+fn the_default_away_from_the_repository_names_its_demonstrations_and_the_way_out() {
+    let tmp = std::env::temp_dir().join(format!("roverfly-cli-cwd-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("dir");
+    let o = Command::new(bin())
+        .args(["--local", "--quiet", "--runs-dir", "runs"])
+        .current_dir(&tmp)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("the learner binary runs");
+    assert!(!o.status.success());
+    let t = text(&o);
+    for want in [
+        "ppo.demonstrations.file",
+        "recipe-s1-seed7200001.safetensors.gz does not exist",
+        "configs/ppo.toml",
+        &tmp.display().to_string(),
+    ] {
+        assert!(t.contains(want), "{want}: {t}");
+    }
+    assert!(!t.contains("panicked"), "{t}");
+    assert!(!tmp.join("runs/default/checkpoints").exists());
+    std::fs::remove_dir_all(&tmp).ok();
+}

@@ -87,19 +87,20 @@ fn the_study_recipes_still_train() {
     }
 }
 
-/// `configs/dagger.toml`, the study's best recipe, trains what the study trained for rows 33
-/// and 33c (row 33's written configuration with the no-payload emphasis), with the merged
-/// demonstration file replaced by the two committed files it was merged from, and those read
-/// under its layout to the 178 176 rows the study's runs imitated.
+/// The default configuration (`configs/default.toml`, the README's first command) trains what
+/// the study trained for rows 33 and 33c at three seeds (row 33's written configuration with
+/// the no-payload emphasis), with the merged demonstration file replaced by the two committed
+/// files it was merged from, and those read under its layout to the 178 176 rows the study's
+/// runs imitated.
 #[test]
-fn the_dagger_preset_is_the_studys_best_run_from_committed_rows() {
+fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let preset = TrainConfig::from_file(&root.join("configs/dagger.toml"), &[])
-        .unwrap_or_else(|e| panic!("configs/dagger.toml: {e}"));
+    let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
+        .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
     let used = results().join("study/screening/s-dagger1-s1/config.used.toml.txt");
     let sets = [
         "env.randomization.no_payload_fraction=0.2".to_owned(),
-        "run_name=dagger".to_owned(),
+        "run_name=default".to_owned(),
     ];
     let mut study =
         TrainConfig::from_file(&used, &sets).unwrap_or_else(|e| panic!("{}: {e}", used.display()));
@@ -107,7 +108,7 @@ fn the_dagger_preset_is_the_studys_best_run_from_committed_rows() {
         .ppo
         .demonstrations
         .clone()
-        .expect("the preset imitates demonstrations");
+        .expect("the default imitates demonstrations");
     let sdc = study
         .ppo
         .demonstrations
@@ -122,16 +123,16 @@ fn the_dagger_preset_is_the_studys_best_run_from_committed_rows() {
     study.ppo.threads = preset.ppo.threads;
     assert_eq!(
         preset, study,
-        "configs/dagger.toml is not row 33c's configuration"
+        "configs/default.toml is not row 33c's configuration"
     );
     let files: Vec<_> = dc.files().iter().map(|f| root.join(f)).collect();
     let d = roverfly_common::policy::Demonstrations::read_joined(
         &files,
         roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
     )
-    .unwrap_or_else(|e| panic!("configs/dagger.toml's demonstrations: {e}"));
+    .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
     d.check_env(&preset.env)
-        .unwrap_or_else(|e| panic!("configs/dagger.toml's demonstrations: {e}"));
+        .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
     assert_eq!(d.rows(), 178_176, "the rows rows 33 and 33c imitated");
     // Evaluations fly without the emphasis; training flies a fifth of its episodes without
     // a payload.

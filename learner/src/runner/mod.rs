@@ -162,6 +162,23 @@ fn build_learner(
         let files = dc.files();
         let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
         let file = names.join(", ");
+        if let Some(missing) = files.iter().find(|f| !f.exists()) {
+            let field = if *missing == dc.file {
+                "ppo.demonstrations.file"
+            } else {
+                "ppo.demonstrations.more_files"
+            };
+            let cwd = std::env::current_dir()
+                .map(|d| d.display().to_string())
+                .unwrap_or_else(|_| "?".to_owned());
+            bail!(
+                "{field}: {} does not exist (relative paths are taken from the working \
+                 directory, {cwd}). The default configuration imitates files committed in the \
+                 repository under docs/results/study/demos/: run from the repository root, or \
+                 train without behaviour cloning from configs/ppo.toml",
+                missing.display()
+            );
+        }
         let d = roverfly_common::policy::Demonstrations::read_joined(
             &files,
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,

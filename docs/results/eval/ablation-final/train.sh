@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# The history ablation at the default recipe (configs/default.toml, 8 M env steps): one
-# training run per H and training seed, two at a time with ppo.threads=1 (H = 5 is the recipe
+# The history ablation at the default recipe of its day (configs/ppo.toml, 8 M env steps):
+# one training run per H and training seed, two at a time with ppo.threads=1 (H = 5 is the recipe
 # itself: docs/results/study/final-s1 and final-s2), then one ablation table per seed.
 set -euo pipefail
 cd "$(dirname "$0")/../../../.."
 for seed in 1 2; do
   for h in 0 1 10; do
-    CONFIG=configs/default.toml docs/results/study/run.sh a-h$h-s$seed 8000000 \
+    CONFIG=configs/ppo.toml docs/results/study/run.sh a-h$h-s$seed 8000000 \
       --set ppo.threads=1 --set env.observation.history=$h --set seed=$seed &
     [ "$(jobs -r | wc -l)" -ge 2 ] && wait -n
   done
