@@ -7,8 +7,10 @@
 name=$1; shift
 R=${E2E_RUNS:-/tmp/e2e-runs}
 rm -rf "${R:?}/$name"; mkdir -p "$R"
-timeout -s INT 30 target/release/roverfly-learner --local --runs-dir "$R" --set run_name="$name" \
-  --quiet "$@" > "$R/$name.log" 2>&1
+# CONFIG: the configuration (default configs/ppo.toml, the plain PPO recipe the figures in
+# BENCHMARKS.md were measured on; configs/default.toml adds behaviour cloning).
+timeout -s INT 30 target/release/roverfly-learner --local --config "${CONFIG:-configs/ppo.toml}" \
+  --runs-dir "$R" --set run_name="$name" --quiet "$@" > "$R/$name.log" 2>&1
 python3 - "$R/$name/metrics.csv" "$name" <<'PY'
 import csv,sys
 v={}

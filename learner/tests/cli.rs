@@ -687,6 +687,9 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
 fn the_default_away_from_the_repository_names_its_demonstrations_and_the_way_out() {
     let tmp = std::env::temp_dir().join(format!("roverfly-cli-cwd-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).expect("dir");
+    // The message names the working directory as the process sees it (symbolic links
+    // resolved).
+    let tmp = std::fs::canonicalize(&tmp).expect("canonical");
     let o = Command::new(bin())
         .args(["--local", "--quiet", "--runs-dir", "runs"])
         .current_dir(&tmp)
@@ -704,6 +707,6 @@ fn the_default_away_from_the_repository_names_its_demonstrations_and_the_way_out
         assert!(t.contains(want), "{want}: {t}");
     }
     assert!(!t.contains("panicked"), "{t}");
-    assert!(!tmp.join("runs/default/checkpoints").exists());
+    assert!(!tmp.join("runs").exists(), "a refused run leaves no folder");
     std::fs::remove_dir_all(&tmp).ok();
 }

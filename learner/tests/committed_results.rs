@@ -134,7 +134,15 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     d.check_env(&preset.env)
         .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
     assert_eq!(d.rows(), 178_176, "the rows rows 33 and 33c imitated");
-    // Evaluations fly without the emphasis; training flies a fifth of its episodes without
-    // a payload.
-    assert_eq!(preset.env.randomization.no_payload_fraction, 0.2);
+    // The rows fix what they were recorded under: the default with another history or
+    // action filter is refused (such a run trains from configs/ppo.toml).
+    for set in [
+        "env.observation.history=10",
+        "env.action.filter_cutoff_hz=10.0",
+    ] {
+        let other =
+            TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[set.to_owned()])
+                .unwrap_or_else(|e| panic!("{set}: {e}"));
+        assert!(d.check_env(&other.env).is_err(), "{set} was not refused");
+    }
 }

@@ -171,11 +171,16 @@ fn build_learner(
             let cwd = std::env::current_dir()
                 .map(|d| d.display().to_string())
                 .unwrap_or_else(|_| "?".to_owned());
+            let hint = if missing.starts_with("docs/results/study/demos") {
+                ". The default configuration imitates files committed in the repository \
+                 under docs/results/study/demos/: run from the repository root, or train \
+                 without behaviour cloning from configs/ppo.toml"
+            } else {
+                ""
+            };
             bail!(
                 "{field}: {} does not exist (relative paths are taken from the working \
-                 directory, {cwd}). The default configuration imitates files committed in the \
-                 repository under docs/results/study/demos/: run from the repository root, or \
-                 train without behaviour cloning from configs/ppo.toml",
+                 directory, {cwd}){hint}",
                 missing.display()
             );
         }
@@ -184,8 +189,14 @@ fn build_learner(
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
         )
         .with_context(|| format!("ppo.demonstrations.file {file}"))?;
-        d.check_env(&cfg.env)
-            .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
+        d.check_env(&cfg.env).map_err(|e| {
+            anyhow!(
+                "ppo.demonstrations.file {file}: {e} (the rows fix the observation layout, \
+                 [env.action] and [env.observation]: to change those, train without behaviour \
+                 cloning from configs/ppo.toml, or record rows under the new settings with \
+                 `roverfly-eval recover --demonstrations`)"
+            )
+        })?;
         let digest = d
             .digest()
             .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
@@ -325,8 +336,6 @@ pub fn train_with(
     transport: &Transport,
 ) -> Result<RunSummary> {
     let _span = info_span!("learner", run = %cfg.run_name).entered();
-    std::fs::create_dir_all(run_dir)
-        .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
     let config_toml = cfg.to_toml()?;
     let hash = cfg.hash();
     let eval_env_cfg = Arc::new(cfg.eval_env()?);
@@ -339,7 +348,10 @@ pub fn train_with(
     let mut link = open_link(cfg, transport, &state, &hash, &ppo)?;
     // Only now that a resume's checkpoint is known to fit and the link is up: a refused
     // `--resume --set …` leaves the run's config.toml and metrics.csv as they were. Written
-    // atomically (temporary file, then rename).
+    // atomically (temporary file, then rename). A run refused before this point (a bad
+    // demonstration file, a resources bound) leaves no folder behind.
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("cannot create run folder {}", run_dir.display()))?;
     let tmp = run_dir.join("config.toml.tmp");
     std::fs::write(&tmp, &config_toml)
         .and_then(|()| std::fs::rename(&tmp, run_dir.join("config.toml")))

@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # History ablation: the same recipe as track-1, 4M env steps, H in {0,1,5,10}.
+# (It ran the binary of its day, whose embedded default was plain PPO; today's default imitates
+# demonstrations recorded at H = 5 and refuses another H: add --config configs/ppo.toml.)
 cd /work/main
 for h in 0 1 5 10; do
   nice -n 19 /work/runs/roverfly-learner-abl --local --runs-dir /work/runs --set run_name=abl-h$h \
