@@ -137,6 +137,20 @@ pub fn from_path(path: &Path, best: bool) -> Result<LoadedPolicy> {
     from_snapshot(snapshot, env, provenance)
 }
 
+/// The folder `checkpoints/latest` names in `run_dir` when it holds a policy but no optimiser
+/// state (a run committed with its last policy only), so that policy can be evaluated alone.
+fn latest_policy_only(run_dir: &Path) -> Option<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let name = std::fs::read_to_string(root.join("latest")).ok()?;
+    let name = name.trim();
+    if name.is_empty() || name.len() > 64 || name.contains('/') || name.contains("..") {
+        return None;
+    }
+    let dir = root.join(name);
+    (dir.join("policy.safetensors").is_file() && !dir.join("optimizer.safetensors").exists())
+        .then_some(dir)
+}
+
 /// The snapshot a run folder, checkpoint folder or snapshot file names (see [`from_path`]),
 /// with its evaluation environment (the run's training environment with its `eval.env`
 /// changes) and where it came from.
@@ -149,9 +163,20 @@ pub fn read_snapshot(path: &Path, best: bool) -> Result<(PolicySnapshot, EnvConf
             let (s, e) = read_best(path)?;
             (path.to_path_buf(), s, e, "best")
         } else {
-            let ck = checkpoint::read_latest(path).with_context(|| {
-                format!("cannot read the latest checkpoint of `{}`", path.display())
-            })?;
+            let ck = match checkpoint::read_latest(path) {
+                Ok(ck) => ck,
+                // A committed run may keep only its last policy, without the optimiser state
+                // training would need: the evaluation needs only the policy.
+                Err(e) => match latest_policy_only(path) {
+                    Some(dir) => return read_snapshot(&dir, false),
+                    None => {
+                        return Err(anyhow::Error::new(e).context(format!(
+                            "cannot read the latest checkpoint of `{}`",
+                            path.display()
+                        )))
+                    }
+                },
+            };
             (
                 path.to_path_buf(),
                 ck.snapshot,

@@ -313,6 +313,30 @@ fn refuses_bad_sources_and_training_seeds_by_name() {
     let json: serde_json::Value = results(&out);
     assert_eq!(json["policy"]["kind"], "snapshot");
     assert_eq!(json["policy"]["version"].as_u64(), Some(ck_version));
+    // A run folder whose latest checkpoint keeps only its policy (how runs are committed) is
+    // evaluated from that policy; without the policy it is refused as before.
+    let kept = dir.join("kept");
+    let ck_name = ck.file_name().expect("a name");
+    std::fs::create_dir_all(kept.join("checkpoints").join(ck_name)).expect("dir");
+    std::fs::copy(run.join("config.toml"), kept.join("config.toml")).expect("copy");
+    std::fs::write(
+        kept.join("checkpoints/latest"),
+        ck_name.to_string_lossy().as_bytes(),
+    )
+    .expect("latest");
+    let e = failed(&eval(&["run", kept.to_str().expect("utf-8"), "--quiet"]));
+    assert!(e.contains("latest checkpoint"), "{e}");
+    std::fs::copy(
+        ck.join("policy.safetensors"),
+        kept.join("checkpoints")
+            .join(ck_name)
+            .join("policy.safetensors"),
+    )
+    .expect("copy");
+    let out = dir.join("kept-eval");
+    eval_small("run", &[&kept], &["--suites", "tracking"], &out);
+    let json: serde_json::Value = results(&out);
+    assert_eq!(json["policy"]["version"].as_u64(), Some(ck_version));
     // The checkpoint folder itself is a checkpoint, with its env steps.
     let out = dir.join("ck");
     eval_small("run", &[&ck], &["--suites", "tracking"], &out);
