@@ -140,13 +140,7 @@ pub fn from_path(path: &Path, best: bool) -> Result<LoadedPolicy> {
 /// The folder `checkpoints/latest` names in `run_dir` when it holds a policy but no optimiser
 /// state (a run committed with its last policy only), so that policy can be evaluated alone.
 fn latest_policy_only(run_dir: &Path) -> Option<PathBuf> {
-    let root = run_dir.join("checkpoints");
-    let name = std::fs::read_to_string(root.join("latest")).ok()?;
-    let name = name.trim();
-    if name.is_empty() || name.len() > 64 || name.contains('/') || name.contains("..") {
-        return None;
-    }
-    let dir = root.join(name);
+    let dir = checkpoint::latest_dir(run_dir).ok()?;
     (dir.join("policy.safetensors").is_file() && !dir.join("optimizer.safetensors").exists())
         .then_some(dir)
 }

@@ -347,8 +347,9 @@ pub fn write(run_dir: &Path, ckpt: &Checkpoint, keep: usize) -> Result<PathBuf, 
     Ok(fin)
 }
 
-/// Reads the checkpoint `latest` names in `run_dir`, checking every part.
-pub fn read_latest(run_dir: &Path) -> Result<Checkpoint, CheckpointError> {
+/// The checkpoint folder `latest` names in `run_dir` (checked to be a name inside
+/// `checkpoints/`, not that the folder is whole).
+pub fn latest_dir(run_dir: &Path) -> Result<PathBuf, CheckpointError> {
     let root = dir(run_dir);
     let latest = root.join("latest");
     let name = fs::read_to_string(&latest).map_err(io(&latest))?;
@@ -359,7 +360,12 @@ pub fn read_latest(run_dir: &Path) -> Result<Checkpoint, CheckpointError> {
             format!("names `{name}`, not a checkpoint folder"),
         ));
     }
-    read(&root.join(name))
+    Ok(root.join(name))
+}
+
+/// Reads the checkpoint `latest` names in `run_dir`, checking every part.
+pub fn read_latest(run_dir: &Path) -> Result<Checkpoint, CheckpointError> {
+    read(&latest_dir(run_dir)?)
 }
 
 /// Reads one checkpoint folder.
