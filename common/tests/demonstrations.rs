@@ -277,3 +277,57 @@ fn merged_files_hold_every_row_in_order_and_foreign_or_clobbering_merges_are_ref
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Rows recorded with a long history serve a policy that reads a shorter one: cut to H they
+/// are, to the bit and down to their contract, the rows an environment built with H records
+/// on the same flight, and a learner's `for_env` cuts them itself; a longer history than the
+/// recorded one is refused by name.
+#[test]
+fn rows_cut_to_a_shorter_history_are_the_rows_recorded_with_it() {
+    let with = |h: usize| {
+        let mut cfg = EnvConfig::paper();
+        cfg.observation.history = h;
+        cfg
+    };
+    let record = |h: usize| {
+        let cfg = with(h);
+        let mut env = Env::new(Arc::new(cfg.clone()), 3, 1).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let mut d = Demonstrations::new(&cfg, "flight");
+        for k in 0..12 {
+            let a = [0.1 * (k % 5) as f32 - 0.2, 0.05 * k as f32 - 0.3, 0.2, -0.1];
+            d.push(&obs, &a).expect("row");
+            env.step(&a, &mut obs).expect("step");
+        }
+        d
+    };
+    let long = record(5);
+    for h in [1, 2, 5] {
+        let cut = long.with_history(h).expect("a shorter history");
+        assert_eq!(cut, record(h), "H {h}");
+        assert_eq!(cut.layout(), &with(h).layout());
+        cut.check_env(&with(h)).expect("its environment's contract");
+        assert_eq!(long.clone().for_env(&with(h)).expect("for_env"), cut);
+    }
+    // At H = 0 the states are the same; the sensor noise is drawn apart (see `ObsLayout::
+    // project_history`), so only the layout and contract are compared.
+    let zero = long.clone().for_env(&with(0)).expect("for_env at H 0");
+    assert_eq!(zero.layout(), &with(0).layout());
+    assert_eq!(zero.rows(), long.rows());
+    assert_eq!(zero.actions(), long.actions());
+    let e = long
+        .with_history(6)
+        .expect_err("a longer history")
+        .to_string();
+    assert!(e.contains("H 5") && e.contains("--record-history 6"), "{e}");
+    let e = long
+        .clone()
+        .for_env(&with(10))
+        .expect_err("H 10")
+        .to_string();
+    assert!(e.contains("layout"), "{e}");
+    let mut other = with(2);
+    other.observation.preview = 3;
+    assert!(long.for_env(&other).is_err(), "another preview is refused");
+}

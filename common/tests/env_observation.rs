@@ -457,3 +457,70 @@ fn step_observing_records_the_observed_action_and_flies_the_taken_one() {
         assert!(e.to_string().contains("action"), "{e}");
     }
 }
+
+/// `ObsLayout::project_history`: an observation with a long history, cut to `h`, is what an
+/// environment built with history `h` observes at the same step (same seed, same actions),
+/// to the bit for `h` ≥ 1; at `h` = 0 too once the sensor noise is off (with it, an
+/// environment without history draws one measurement fewer at the start).
+#[test]
+fn a_long_history_cut_short_is_the_short_historys_observation() {
+    for kind in [ActionKind::Ctbr, ActionKind::Tvec] {
+        let profile = format!("paper, {kind:?}");
+        let mut base = EnvConfig::paper();
+        base.action.kind = kind;
+        for noise in [true, false] {
+            let with = |h: usize| {
+                let mut cfg = base.clone();
+                cfg.observation.history = h;
+                cfg.noise.enabled = noise;
+                Env::new(Arc::new(cfg), 11, 2).expect("env")
+            };
+            let mut long = with(10);
+            let layout = long.layout().clone();
+            let mut short: Vec<(usize, Env)> =
+                [0, 1, 3, 5, 10].into_iter().map(|h| (h, with(h))).collect();
+            let mut o_long = vec![0.0; long.obs_dim()];
+            long.reset(&mut o_long).expect("reset");
+            let mut o_short: Vec<Vec<f32>> = short
+                .iter_mut()
+                .map(|(_, e)| {
+                    let mut o = vec![0.0; e.obs_dim()];
+                    e.reset(&mut o).expect("reset");
+                    o
+                })
+                .collect();
+            let hover = long.hover_action();
+            let mut cut = Vec::new();
+            let mut noise_apart = false;
+            for t in 0..40 {
+                for ((h, _), o) in short.iter().zip(&o_short) {
+                    layout
+                        .project_history(&o_long, *h, &mut cut)
+                        .expect("a shorter history");
+                    if *h > 0 || !noise {
+                        assert_eq!(
+                            cut.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                            o.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                            "{profile}, noise {noise}, H {h}, step {t}"
+                        );
+                    } else {
+                        assert_eq!(cut.len(), o.len(), "{profile}, H 0, step {t}");
+                        noise_apart |= cut != *o;
+                    }
+                }
+                let a: Vec<f32> = hover
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &x)| (x + 0.3 * ((t as f32) * 0.4 + i as f32).sin()).clamp(-1.0, 1.0))
+                    .collect();
+                long.step(&a, &mut o_long).expect("step");
+                for ((_, e), o) in short.iter_mut().zip(&mut o_short) {
+                    e.step(&a, o).expect("step");
+                }
+            }
+            assert_eq!(noise_apart, noise, "{profile}: H 0's noise draws run apart");
+            assert!(layout.project_history(&o_long, 11, &mut cut).is_none());
+            assert!(layout.project_history(&o_long[1..], 5, &mut cut).is_none());
+        }
+    }
+}

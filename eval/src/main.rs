@@ -247,6 +247,17 @@ enum Cmd {
         /// policy is judged by (`--seed`).
         #[arg(long)]
         demonstrations: Option<PathBuf>,
+        /// Record the demonstrations with this observation history instead of the policy's
+        /// (the same flights: the policy reads its own history cut from the longer one), so
+        /// that rows flown by an H = 5 policy serve a policy trained with H = 10.
+        #[arg(long, requires = "demonstrations")]
+        record_history: Option<usize>,
+        /// Take every failure's correction from this earlier search's `recoveries.json`
+        /// (or `.json.gz`) of the same policy, protocol and search settings instead of
+        /// searching: the flights are flown again in seconds (with `--demonstrations`, to
+        /// record them anew, e.g. under `--record-history`). No journal is kept.
+        #[arg(long, conflicts_with = "fresh")]
+        replay: Option<PathBuf>,
         #[command(flatten)]
         protocol: ProtocolArgs,
     },
@@ -426,6 +437,8 @@ fn run(cli: Cli) -> Result<()> {
             refine,
             margin_seconds,
             demonstrations,
+            record_history,
+            replay,
             protocol,
         } => {
             let p = protocol.protocol(None, 16)?;
@@ -438,6 +451,7 @@ fn run(cli: Cli) -> Result<()> {
                 margin_seconds,
                 threads: p.threads,
                 demonstrations: demonstrations.is_some(),
+                record_history,
                 ..Default::default()
             };
             let out = out.unwrap_or_else(|| default_out(&source, best).join("recover"));
@@ -447,16 +461,27 @@ fn run(cli: Cli) -> Result<()> {
                     .with_context(|| format!("cannot remove {}", journal.display()))?;
             }
             let b = bar(0, protocol.quiet);
-            let (ev, recs, resume) = roverfly_eval::recover::recover_failures_journaled(
-                &policy,
-                &p,
-                &oracle,
-                &journal,
-                &|d, n| {
-                    b.set_length(n as u64);
-                    b.set_position(d as u64);
-                },
-            )?;
+            let shown = |d: usize, n: usize| {
+                b.set_length(n as u64);
+                b.set_position(d as u64);
+            };
+            let (ev, recs, resume) = match &replay {
+                Some(file) => {
+                    let prior = roverfly_eval::recover::read_recoveries(file, &p, &oracle)?;
+                    let (ev, recs) = roverfly_eval::recover::replay_failures(
+                        &policy, &p, &oracle, &prior, &shown,
+                    )?;
+                    println!(
+                        "replay: {} failures' corrections taken from {}, flown again",
+                        recs.len(),
+                        file.display()
+                    );
+                    (ev, recs, Default::default())
+                }
+                None => roverfly_eval::recover::recover_failures_journaled(
+                    &policy, &p, &oracle, &journal, &shown,
+                )?,
+            };
             b.finish_and_clear();
             if resume.dropped_partial_line {
                 println!(

@@ -63,6 +63,12 @@ pub struct OracleConfig {
     pub threads: usize,
     /// Record each recovered episode's corrected flight ([`Recovery::demonstration`]).
     pub demonstrations: bool,
+    /// Record the demonstrations with this observation history instead of the policy's: the
+    /// same flights (the policy reads its own history, cut from the longer one by
+    /// [`roverfly_common::env::ObsLayout::project_history`], so it acts to the bit as it
+    /// does alone), observed as an environment with this history observes them. `None`: the
+    /// policy's own.
+    pub record_history: Option<usize>,
 }
 
 impl Default for OracleConfig {
@@ -80,6 +86,7 @@ impl Default for OracleConfig {
             seed: 1,
             threads: std::thread::available_parallelism().map_or(1, usize::from),
             demonstrations: false,
+            record_history: None,
         }
     }
 }
@@ -195,8 +202,105 @@ pub fn recover_failures(
     oracle: &OracleConfig,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<(Evaluation, Vec<Recovery>)> {
-    let (ev, recoveries, _) = recover(policy, p, oracle, None, progress)?;
+    let (ev, recoveries, _) = recover(policy, p, oracle, None, None, progress)?;
     Ok((ev, recoveries))
+}
+
+/// [`recover_failures`] without the search: each failure's correction is taken from `prior`,
+/// the results of an earlier search of the same policy under the same protocol and search
+/// settings (`recoveries.json`, [`read_recoveries`]), and only flown again, so that its
+/// demonstrations can be recorded anew (under another [`OracleConfig::record_history`]) in
+/// a few seconds instead of the search's minutes. Refused unless `prior` holds exactly this
+/// evaluation's failures, each with a correction that fits its window; a corrected flight
+/// that no longer ends as `prior` says (another build's arithmetic, another policy) is
+/// refused by name.
+pub fn replay_failures(
+    policy: &LoadedPolicy,
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+    prior: &[Recovery],
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(Evaluation, Vec<Recovery>)> {
+    let (ev, recoveries, _) = recover(policy, p, oracle, None, Some(prior), progress)?;
+    Ok((ev, recoveries))
+}
+
+/// The largest `recoveries.json` read, decompressed (bytes).
+const MAX_RECOVERIES_BYTES: u64 = 256 << 20;
+
+/// Reads an earlier search's `recoveries.json` (gzip-compressed if it ends in `.gz`) for
+/// [`replay_failures`]: its recoveries, after checking that it ran under `p` and `oracle`
+/// (the settings that decide the search's results, not the thread counts or what it
+/// recorded). Bounded before it is read past [`MAX_RECOVERIES_BYTES`].
+pub fn read_recoveries(
+    path: &Path,
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+) -> Result<Vec<Recovery>> {
+    let f = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let reader: Box<dyn std::io::Read> = if path.extension().is_some_and(|e| e == "gz") {
+        Box::new(flate2::read::GzDecoder::new(f))
+    } else {
+        Box::new(f)
+    };
+    let mut text = String::new();
+    reader
+        .take(MAX_RECOVERIES_BYTES + 1)
+        .read_to_string(&mut text)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    ensure!(
+        text.len() as u64 <= MAX_RECOVERIES_BYTES,
+        "{}: more than {MAX_RECOVERIES_BYTES} bytes",
+        path.display()
+    );
+    #[derive(Deserialize)]
+    struct Report {
+        oracle: serde_json::Value,
+        protocol: serde_json::Value,
+        recoveries: Vec<Recovery>,
+    }
+    let r: Report = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a `recover` report", path.display()))?;
+    let strip = |mut v: serde_json::Value, keys: &[&str]| {
+        if let Some(m) = v.as_object_mut() {
+            for k in keys {
+                m.remove(*k);
+            }
+        }
+        v
+    };
+    let oracle_keys = ["threads", "demonstrations", "record_history"];
+    let protocol_keys = ["threads", "traces"];
+    for (what, found, want, keys) in [
+        (
+            "search settings",
+            r.oracle,
+            serde_json::to_value(oracle).context("cannot encode the search")?,
+            &oracle_keys[..],
+        ),
+        (
+            "protocol",
+            r.protocol,
+            serde_json::to_value(p).context("cannot encode the protocol")?,
+            &protocol_keys[..],
+        ),
+    ] {
+        let (found, want) = (strip(found, keys), strip(want, keys));
+        if found != want {
+            let differs = want
+                .as_object()
+                .into_iter()
+                .flatten()
+                .find(|(k, v)| found.get(k.as_str()) != Some(*v))
+                .map_or_else(|| "its fields".to_owned(), |(k, _)| format!("`{k}`"));
+            bail!(
+                "{}: the earlier search ran under other {what} ({differs} differs): found \
+                 {found}, this command has {want}",
+                path.display()
+            );
+        }
+    }
+    Ok(r.recoveries)
 }
 
 /// [`recover_failures`], keeping a journal at `journal`: each searched failure is appended to
@@ -213,7 +317,7 @@ pub fn recover_failures_journaled(
     journal: &Path,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<(Evaluation, Vec<Recovery>, JournalResume)> {
-    recover(policy, p, oracle, Some(journal), progress)
+    recover(policy, p, oracle, Some(journal), None, progress)
 }
 
 /// What a journaled search found in its journal.
@@ -236,6 +340,7 @@ fn recover(
     p: &ProtocolConfig,
     oracle: &OracleConfig,
     journal: Option<&Path>,
+    prior: Option<&[Recovery]>,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<(Evaluation, Vec<Recovery>, JournalResume)> {
     oracle.validate()?;
@@ -263,6 +368,15 @@ fn recover(
             failed.push((suite.clone(), spec.clone(), row.steps));
         }
     }
+    if let Some(prior) = prior {
+        ensure!(
+            prior.len() == failed.len(),
+            "the earlier search holds {} results, this evaluation has {} failures (another \
+             policy, protocol or environment?)",
+            prior.len(),
+            failed.len()
+        );
+    }
     let (journal, earlier, resume) = match journal {
         Some(path) => {
             let header = journal_header(policy, p, oracle, &failed)?;
@@ -287,9 +401,13 @@ fn recover(
                             return Ok(mine);
                         };
                         let context = || format!("{suite} stream {}", spec.stream);
-                        let (mut r, window) = match &earlier[i] {
-                            Some(e) => e.clone(),
-                            None => {
+                        let (mut r, window) = match (&earlier[i], prior) {
+                            (Some(e), _) => e.clone(),
+                            (None, Some(prior)) => {
+                                replayed(pol.as_mut(), i, &failed, prior, oracle)
+                                    .with_context(context)?
+                            }
+                            (None, None) => {
                                 let found = search(pol.as_mut(), suite, spec, *steps, oracle)
                                     .with_context(context)?;
                                 if let Some(j) = &journal {
@@ -400,6 +518,7 @@ fn journal_header(
         (&mut search, ["threads", "demonstrations"]),
     ] {
         if let Some(m) = v.as_object_mut() {
+            m.remove("record_history");
             for k in keys {
                 m.remove(k);
             }
@@ -725,13 +844,70 @@ fn check_entry(
     Ok(from..to)
 }
 
+/// Failure `index`'s result taken from an earlier search's `prior` (the one of the same
+/// suite, seed and stream) instead of searched: its window placed again by the policy alone,
+/// and checked as a journal entry is.
+fn replayed(
+    policy: &mut dyn EvalPolicy,
+    index: usize,
+    failed: &[Failure],
+    prior: &[Recovery],
+    oracle: &OracleConfig,
+) -> Result<Searched> {
+    let (suite, spec, steps) = failed.get(index).context("no such failure")?;
+    let r = prior
+        .iter()
+        .find(|r| r.suite == *suite && r.seed == spec.seed && r.stream == spec.stream)
+        .with_context(|| {
+            format!(
+                "the earlier search has no result for {suite} seed {} stream {} (another \
+                 policy, protocol or environment?)",
+                spec.seed, spec.stream
+            )
+        })?;
+    let (_, window) = failure_window(policy, spec, *steps, oracle)?;
+    let entry = JournalEntry {
+        index,
+        window: [window.start, window.end],
+        recovery: r.clone(),
+    };
+    let window = check_entry(&entry, failed, oracle)
+        .context("the earlier search's result does not fit this failure")?;
+    Ok((entry.recovery, window))
+}
+
 /// Policy steps per correction knot.
 fn knot_steps(spec: &EpisodeSpec, oracle: &OracleConfig) -> usize {
     ((oracle.knot_seconds / spec.env.policy_dt()).round() as usize).max(1)
 }
 
+/// A policy that reads a shorter history than its environment observes: each observation
+/// cut to the policy's history before it acts ([`roverfly_common::env::ObsLayout::project_history`]).
+struct ShorterHistory<'a> {
+    inner: &'a mut dyn EvalPolicy,
+    layout: roverfly_common::env::ObsLayout,
+    history: usize,
+    cut: Vec<f32>,
+    row: Vec<f32>,
+}
+
+impl EvalPolicy for ShorterHistory<'_> {
+    fn act(&mut self, obs: &[f32], n: usize, out: &mut Vec<f32>) -> Result<()> {
+        self.cut.clear();
+        for o in obs.chunks(self.layout.dim.max(1)) {
+            self.layout
+                .project_history(o, self.history, &mut self.row)
+                .context("an observation of the wrong length")?;
+            self.cut.extend_from_slice(&self.row);
+        }
+        self.inner.act(&self.cut, n, out)
+    }
+}
+
 /// The corrected flight over `window` (each step's observation and the action flown there),
-/// flown again from the episode's start: the episode is deterministic given its draws.
+/// flown again from the episode's start: the episode is deterministic given its draws. With
+/// [`OracleConfig::record_history`], flown in an environment with the longer of the two
+/// histories (the policy reading its own cut from it) and recorded with the asked one.
 fn record_flight(
     policy: &mut dyn EvalPolicy,
     suite: &str,
@@ -740,20 +916,53 @@ fn record_flight(
     oracle: &OracleConfig,
     window: Range<usize>,
 ) -> Result<Demonstrations> {
+    let own = spec.env.observation.history;
+    let want = oracle.record_history.unwrap_or(own);
+    let mut flown = spec.clone();
+    if want > own {
+        let mut env = (*spec.env).clone();
+        env.observation.history = want;
+        env.validate()
+            .with_context(|| format!("the environment with history {want}"))?;
+        flown.env = Arc::new(env);
+    }
     let mut d = Demonstrations::new(
-        &spec.env,
+        &flown.env,
         &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
     );
-    fly(
+    let mut cut;
+    let policy: &mut dyn EvalPolicy = if want > own {
+        cut = ShorterHistory {
+            inner: policy,
+            layout: flown.env.layout(),
+            history: own,
+            cut: Vec::new(),
+            row: Vec::new(),
+        };
+        &mut cut
+    } else {
+        policy
+    };
+    let flights = fly(
         policy,
-        spec,
+        &flown,
         &[correction.to_vec()],
         knot_steps(spec, oracle),
         window.clone(),
-        window.end,
+        spec.env.episode_steps as usize,
         Some(&mut d),
     )?;
-    Ok(d)
+    // Flown to the episode's end, the corrected flight must complete as the search found.
+    let end = flights
+        .first()
+        .and_then(|f| f.finished.as_ref())
+        .map(|f| end_name(f.end));
+    ensure!(
+        end.as_deref() == Some("truncated"),
+        "the recovered episode flown again ends {}, not as the search found (completed)",
+        end.as_deref().unwrap_or("unfinished")
+    );
+    Ok(if want < own { d.with_history(want)? } else { d })
 }
 
 /// What a flown candidate did.
@@ -931,6 +1140,37 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
+/// The policy alone on a failed episode: how it ends, and the correction window the search
+/// corrects over (from the look-back before the failure, or the start, to the margin past it).
+fn failure_window(
+    policy: &mut dyn EvalPolicy,
+    spec: &EpisodeSpec,
+    evaluated_steps: u32,
+    cfg: &OracleConfig,
+) -> Result<(EpisodeStats, Range<usize>)> {
+    let dt = spec.env.policy_dt();
+    let episode_steps = spec.env.episode_steps as usize;
+    let steps_of = |s: f64| (s / dt).round() as usize;
+    // The policy alone: where and how it fails.
+    let plain = fly(policy, spec, &[Vec::new()], 1, 0..0, episode_steps, None)?;
+    let plain = plain.first().context("no flight")?;
+    let Some(stats) = plain.finished.clone() else {
+        bail!("the episode did not finish");
+    };
+    // The search flies the policy alone and in batches of candidates, and a policy's matmuls
+    // round differently at different batch sizes: over a long flight a marginal failure can
+    // come a few steps earlier or later than in the batched evaluation, or not at all. The
+    // window is placed at the failure flown alone, or at the evaluation's where alone the
+    // policy completes (its δ = 0 candidate then saves it at once).
+    let fail_step = match stats.end {
+        EpisodeEnd::Terminated(_) => stats.length as usize,
+        EpisodeEnd::Truncated => evaluated_steps as usize,
+    };
+    let end = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
+    let window = fail_step.saturating_sub(steps_of(cfg.lookback_seconds))..end;
+    Ok((stats, window))
+}
+
 fn search(
     policy: &mut dyn EvalPolicy,
     suite: &str,
@@ -947,31 +1187,8 @@ fn search(
     let steps_of = |s: f64| (s / dt).round() as usize;
     let knot_steps = knot_steps(spec, cfg);
 
-    // The policy alone: where and how it fails.
-    let plain = fly(
-        policy,
-        spec,
-        &[Vec::new()],
-        knot_steps,
-        0..0,
-        episode_steps,
-        None,
-    )?;
-    let plain = plain.first().context("no flight")?;
-    let Some(stats) = plain.finished.clone() else {
-        bail!("the episode did not finish");
-    };
-    // The search flies the policy alone and in batches of candidates, and a policy's matmuls
-    // round differently at different batch sizes: over a long flight a marginal failure can
-    // come a few steps earlier or later than in the batched evaluation, or not at all. The
-    // window is placed at the failure flown alone, or at the evaluation's where alone the
-    // policy completes (its δ = 0 candidate then saves it at once).
-    let fail_step = match stats.end {
-        EpisodeEnd::Terminated(_) => stats.length as usize,
-        EpisodeEnd::Truncated => evaluated_steps as usize,
-    };
-    let end = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
-    let window = fail_step.saturating_sub(steps_of(cfg.lookback_seconds))..end;
+    let (stats, window) = failure_window(policy, spec, evaluated_steps, cfg)?;
+    let end = window.end;
     let horizon = (end + steps_of(cfg.settle_seconds)).min(episode_steps);
     let knots = window.len().div_ceil(knot_steps);
     let dim = knots * act_dim;

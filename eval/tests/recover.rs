@@ -479,3 +479,109 @@ fn a_journal_of_another_search_or_a_damaged_one_is_refused_by_name() {
     assert!(!full.is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The study's committed policy of the paper profile (H = 5), which loses payload starts in
+/// the first second often enough for a short protocol.
+fn paper_policy() -> policy::LoadedPolicy {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/results/study/final-s1/run");
+    policy::from_path(&p, false).expect("the study's final-s1 policy")
+}
+
+/// `recover --replay`: an earlier search's corrections flown again give its recoveries and
+/// demonstrations to the bit without searching, and with `--record-history` the same flights
+/// observed with a longer history (cut back, the very rows recorded at the policy's own) or
+/// a shorter one; a report of another search, or one that does not hold this evaluation's
+/// failures, is refused by name.
+#[test]
+fn a_replayed_search_records_the_same_flights_under_another_history() {
+    use roverfly_eval::recover::{read_recoveries, replay_failures, write_report};
+    let p = paper_policy();
+    assert_eq!(p.env.observation.history, 5);
+    let proto = ProtocolConfig {
+        episodes: 24,
+        suites: vec!["tracking".to_owned()],
+        tracking_seconds: Some(1.0),
+        seed: 7_200_001,
+        threads: 2,
+        ..ProtocolConfig::default()
+    };
+    let search = OracleConfig {
+        margin_seconds: 0.3,
+        settle_seconds: 0.3,
+        ..oracle(2)
+    };
+    let (ev, recs) = recover_failures(&p, &proto, &search, &|_, _| {}).expect("search");
+    assert!(
+        recs.iter().filter(|r| r.recovered).count() >= 1,
+        "a saved start to record: {recs:?}"
+    );
+    let dir = scratch("replay");
+    write_report(&dir, &ev, &recs, &search, "test").expect("report");
+    let report = dir.join("recoveries.json");
+    let prior = read_recoveries(&report, &proto, &search).expect("the report reads back");
+    let rows = |rs: &[roverfly_eval::recover::Recovery]| {
+        rs.iter()
+            .map(|r| r.demonstration.clone())
+            .collect::<Vec<_>>()
+    };
+    for record_history in [None, Some(10), Some(1)] {
+        let o = OracleConfig {
+            record_history,
+            ..search.clone()
+        };
+        let (_, again) = replay_failures(&p, &proto, &o, &prior, &|_, _| {}).expect("replay");
+        assert_eq!(again.len(), recs.len());
+        for (a, r) in again.iter().zip(&recs) {
+            assert_eq!(
+                (a.stream, a.recovered, &a.correction, a.correction_from),
+                (r.stream, r.recovered, &r.correction, r.correction_from)
+            );
+        }
+        match record_history {
+            None => assert_eq!(rows(&again), rows(&recs)),
+            Some(h) => {
+                for (a, r) in again.iter().zip(&recs) {
+                    let (Some(a), Some(r)) = (&a.demonstration, &r.demonstration) else {
+                        assert_eq!(a.demonstration.is_some(), r.demonstration.is_some());
+                        continue;
+                    };
+                    assert_eq!(a.layout().history, h);
+                    let back = if h > 5 {
+                        a.with_history(5).expect("cut")
+                    } else {
+                        r.with_history(h).expect("cut")
+                    };
+                    assert_eq!(&back, if h > 5 { r } else { a }, "stream {}", r.source());
+                    let mut env = p.env.clone();
+                    env.observation.history = h;
+                    a.check_env(&env).expect("the longer history's contract");
+                }
+            }
+        }
+    }
+    // Another search's report, or one missing a failure, is refused.
+    let other = OracleConfig {
+        sigma: 0.25,
+        ..search.clone()
+    };
+    let e = read_recoveries(&report, &proto, &other)
+        .expect_err("other settings")
+        .to_string();
+    assert!(e.contains("sigma"), "{e}");
+    let e = replay_failures(&p, &proto, &search, &prior[1..], &|_, _| {})
+        .expect_err("a missing failure")
+        .to_string();
+    assert!(e.contains("failures"), "{e}");
+    let mut moved = prior.clone();
+    moved[0].correction.pop();
+    let e = format!(
+        "{:#}",
+        replay_failures(&p, &proto, &search, &moved, &|_, _| {}).expect_err("a bad correction")
+    );
+    assert!(e.contains("correction"), "{e}");
+    let e = read_recoveries(&dir.join("absent.json"), &proto, &search)
+        .expect_err("absent")
+        .to_string();
+    assert!(e.contains("absent.json"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

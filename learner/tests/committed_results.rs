@@ -144,5 +144,23 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
             TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[set.to_owned()])
                 .unwrap_or_else(|e| panic!("{set}: {e}"));
         assert!(d.check_env(&other.env).is_err(), "{set} was not refused");
+        assert!(
+            d.clone().for_env(&other.env).is_err(),
+            "{set} was not refused"
+        );
+    }
+    // A shorter history takes the rows cut to it: the history ablation at the default recipe
+    // (`docs/results/eval/ablation-final/`).
+    for h in [0, 1] {
+        let other = TrainConfig::from_toml_str(
+            roverfly_learner::config::DEFAULT_CONFIG,
+            &[format!("env.observation.history={h}")],
+        )
+        .unwrap_or_else(|e| panic!("H {h}: {e}"));
+        let cut = d
+            .clone()
+            .for_env(&other.env)
+            .unwrap_or_else(|e| panic!("H {h}: {e}"));
+        assert_eq!((cut.rows(), cut.layout().history), (178_176, h));
     }
 }

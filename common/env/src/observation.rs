@@ -175,6 +175,33 @@ impl ObsLayout {
         12 * self.preview
     }
 
+    /// Writes into `out` what an environment with history `h` ≤ [`Self::history`] (the same
+    /// preview and action) observes at the step where one laid out as `self` observed `obs`:
+    /// the present and preview blocks as they are, and of each history block its `h` newest
+    /// rows (the rows are oldest first, so its last `h`). `None`, with `out` untouched, for
+    /// an `obs` of another length or an `h` past [`Self::history`].
+    ///
+    /// For `h` ≥ 1 this is the other environment's observation to the bit, given the same
+    /// seed and actions (`common/tests/env_observation.rs`). At `h` = 0 the entries are the
+    /// same state's, but an environment built with no history skips the first step's extra
+    /// measurement, and so its sensor-noise draws run one step behind.
+    pub fn project_history(&self, obs: &[f32], h: usize, out: &mut Vec<f32>) -> Option<()> {
+        if obs.len() != self.dim || h > self.history {
+            return None;
+        }
+        out.clear();
+        out.reserve(Self::formula(h, self.preview, self.action_dim));
+        for b in &self.blocks {
+            let block = &obs[b.range()];
+            if b.name.starts_with("history_") {
+                out.extend_from_slice(&block[(b.rows - h) * b.cols..]);
+            } else {
+                out.extend_from_slice(block);
+            }
+        }
+        Some(())
+    }
+
     /// The name of entry `index`, as `block[row][col]` (`block[col]` for one-row blocks).
     pub fn entry_name(&self, index: usize) -> Option<String> {
         let b = self.blocks.iter().find(|b| b.range().contains(&index))?;

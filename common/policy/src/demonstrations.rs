@@ -522,6 +522,69 @@ impl Demonstrations {
         Ok(())
     }
 
+    /// These rows as an environment with history `h` ≤ the recorded one would have observed
+    /// them: each observation cut by [`ObsLayout::project_history`] (the `h` newest rows of
+    /// every history block), the actions as they are, and the contract's
+    /// `observation.history` set to `h`. Rows recorded at H = 5 thereby serve a policy that
+    /// reads H = 0, 1 or 5 (for H ≥ 1 exactly what its own environment observes on the same
+    /// flight; at H = 0 the same states with other sensor-noise draws). Refused for an `h`
+    /// past the recorded history.
+    pub fn with_history(&self, h: usize) -> Result<Self, DemonstrationError> {
+        let from = self.layout.history;
+        if h > from {
+            return Err(DemonstrationError::Mismatch(format!(
+                "rows recorded with history H {from} cannot give observations with H {h}: \
+                 the older rows were never observed (record them again with `roverfly-eval \
+                 recover --record-history {h}`)"
+            )));
+        }
+        let layout = ObsLayout::new(h, self.layout.preview, self.layout.action_dim);
+        let contract = if self.contract.is_empty() {
+            String::new()
+        } else {
+            let mut v: serde_json::Value = serde_json::from_str(&self.contract)
+                .map_err(|e| format_err(format!("metadata `env_contract`: {e}")))?;
+            let slot = v
+                .get_mut("observation")
+                .and_then(|o| o.get_mut("history"))
+                .ok_or_else(|| format_err("metadata `env_contract` has no observation.history"))?;
+            *slot = serde_json::Value::from(h);
+            v.to_string()
+        };
+        let mut observations = Vec::with_capacity(self.rows() * layout.dim);
+        let mut cut = Vec::with_capacity(layout.dim);
+        for obs in self.observations.chunks_exact(self.layout.dim.max(1)) {
+            self.layout
+                .project_history(obs, h, &mut cut)
+                .ok_or_else(|| format_err("an observation row of the wrong length"))?;
+            observations.extend_from_slice(&cut);
+        }
+        Ok(Self {
+            layout,
+            contract,
+            observations,
+            actions: self.actions.clone(),
+            source: self.source.clone(),
+        })
+    }
+
+    /// These rows for `env`: as they are if they were recorded under its layout, cut to its
+    /// history ([`Self::with_history`]) if they were recorded with a longer one and are
+    /// otherwise its layout; then [`Self::check_env`].
+    pub fn for_env(self, env: &EnvConfig) -> Result<Self, DemonstrationError> {
+        let want = env.layout();
+        let d = if self.layout.history > want.history
+            && self.layout.preview == want.preview
+            && self.layout.action_dim == want.action_dim
+        {
+            self.with_history(want.history)?
+        } else {
+            self
+        };
+        d.check_env(env)?;
+        Ok(d)
+    }
+
     /// Refuses demonstrations recorded in an environment whose observation layout, action
     /// table or observation table differs from `env`'s: their actions would do something
     /// else there, or their observations mean something else.

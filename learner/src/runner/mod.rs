@@ -189,14 +189,23 @@ fn build_learner(
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
         )
         .with_context(|| format!("ppo.demonstrations.file {file}"))?;
-        d.check_env(&cfg.env).map_err(|e| {
+        let recorded = d.layout().history;
+        let d = d.for_env(&cfg.env).map_err(|e| {
             anyhow!(
                 "ppo.demonstrations.file {file}: {e} (the rows fix the observation layout, \
-                 [env.action] and [env.observation]: to change those, train without behaviour \
+                 [env.action] and [env.observation], except that rows recorded with a longer \
+                 history serve a shorter one: to change the rest, train without behaviour \
                  cloning from configs/ppo.toml, or record rows under the new settings with \
                  `roverfly-eval recover --demonstrations`)"
             )
         })?;
+        if d.layout().history != recorded {
+            info!(
+                "ppo.demonstrations: rows recorded with history H {recorded}, cut to the \
+                 policy's H {} (the newest rows of each history block)",
+                d.layout().history
+            );
+        }
         let digest = d
             .digest()
             .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
