@@ -326,7 +326,7 @@ fn rows_cut_to_a_shorter_history_are_the_rows_recorded_with_it() {
         .for_env(&with(10))
         .expect_err("H 10")
         .to_string();
-    assert!(e.contains("layout"), "{e}");
+    assert!(e.contains("--record-history 10"), "{e}");
     let mut other = with(2);
     other.observation.preview = 3;
     assert!(long.for_env(&other).is_err(), "another preview is refused");

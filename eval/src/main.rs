@@ -254,8 +254,10 @@ enum Cmd {
         record_history: Option<usize>,
         /// Take every failure's correction from this earlier search's `recoveries.json`
         /// (or `.json.gz`) of the same policy, protocol and search settings instead of
-        /// searching: the flights are flown again in seconds (with `--demonstrations`, to
-        /// record them anew, e.g. under `--record-history`). No journal is kept.
+        /// searching: the evaluation and each failure's flights are flown again, for a
+        /// fraction of the search's time (with `--demonstrations`, to record them anew, e.g.
+        /// under `--record-history`); a saved flight that no longer completes is refused. No
+        /// journal is kept.
         #[arg(long, conflicts_with = "fresh")]
         replay: Option<PathBuf>,
         #[command(flatten)]

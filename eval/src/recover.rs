@@ -122,6 +122,13 @@ impl OracleConfig {
             self.sigma
         );
         ensure!(self.threads >= 1, "oracle threads: at least 1");
+        if let Some(h) = self.record_history {
+            ensure!(
+                h <= roverfly_common::env::MAX_HISTORY,
+                "oracle record_history {h}: at most {}",
+                roverfly_common::env::MAX_HISTORY
+            );
+        }
         Ok(())
     }
 }
@@ -209,11 +216,12 @@ pub fn recover_failures(
 /// [`recover_failures`] without the search: each failure's correction is taken from `prior`,
 /// the results of an earlier search of the same policy under the same protocol and search
 /// settings (`recoveries.json`, [`read_recoveries`]), and only flown again, so that its
-/// demonstrations can be recorded anew (under another [`OracleConfig::record_history`]) in
-/// a few seconds instead of the search's minutes. Refused unless `prior` holds exactly this
-/// evaluation's failures, each with a correction that fits its window; a corrected flight
-/// that no longer ends as `prior` says (another build's arithmetic, another policy) is
-/// refused by name.
+/// demonstrations can be recorded anew (under another [`OracleConfig::record_history`])
+/// for the cost of the evaluation and two flights per failure instead of the search's.
+/// Refused unless `prior` holds exactly this evaluation's failures, each with a correction
+/// that fits its window; every recovered episode is flown again to its end (recorded or not),
+/// and one that no longer completes (another build's arithmetic, another policy) is refused
+/// by name.
 pub fn replay_failures(
     policy: &LoadedPolicy,
     p: &ProtocolConfig,
@@ -239,7 +247,7 @@ pub fn read_recoveries(
 ) -> Result<Vec<Recovery>> {
     let f = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let reader: Box<dyn std::io::Read> = if path.extension().is_some_and(|e| e == "gz") {
-        Box::new(flate2::read::GzDecoder::new(f))
+        Box::new(flate2::read::MultiGzDecoder::new(f))
     } else {
         Box::new(f)
     };
@@ -344,6 +352,19 @@ fn recover(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<(Evaluation, Vec<Recovery>, JournalResume)> {
     oracle.validate()?;
+    let own = policy.env.observation.history;
+    if let Some(h) = oracle.record_history.filter(|&h| h > own) {
+        ensure!(
+            own > 0,
+            "record_history {h}: the policy reads no history, and an environment with history \
+             draws one more measurement at the start, so the policy would fly another flight \
+             in it (record H = {h} rows with a policy that reads some history)"
+        );
+        let mut env = policy.env.clone();
+        env.observation.history = h;
+        env.validate()
+            .with_context(|| format!("record_history {h}: the environment with that history"))?;
+    }
     let ev = protocol::evaluate(
         policy,
         p,
@@ -416,18 +437,19 @@ fn recover(
                                 found
                             }
                         };
-                        if r.recovered && oracle.demonstrations {
-                            r.demonstration = Some(
-                                record_flight(
-                                    pol.as_mut(),
-                                    suite,
-                                    spec,
-                                    &r.correction,
-                                    oracle,
-                                    window,
-                                )
-                                .with_context(context)?,
-                            );
+                        // A replayed correction is flown again whether or not it is
+                        // recorded: it must still complete.
+                        if r.recovered && (oracle.demonstrations || prior.is_some()) {
+                            let d = record_flight(
+                                pol.as_mut(),
+                                suite,
+                                spec,
+                                &r.correction,
+                                oracle,
+                                window,
+                            )
+                            .with_context(context)?;
+                            r.demonstration = oracle.demonstrations.then_some(d);
                         }
                         mine.push((i, r));
                         progress(done.fetch_add(1, Ordering::Relaxed) + 1, failed.len());

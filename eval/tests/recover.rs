@@ -583,5 +583,30 @@ fn a_replayed_search_records_the_same_flights_under_another_history() {
         .expect_err("absent")
         .to_string();
     assert!(e.contains("absent.json"), "{e}");
+    // A history past the bound, and a policy without history recorded with one (it would fly
+    // other flights there), are refused before anything is flown.
+    let far = OracleConfig {
+        record_history: Some(65),
+        ..search.clone()
+    };
+    let e = replay_failures(&p, &proto, &far, &prior, &|_, _| {})
+        .expect_err("past the bound")
+        .to_string();
+    assert!(e.contains("record_history 65"), "{e}");
+    let h0 = policy::from_path(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../docs/results/eval/ablation-final/default/runs/d-h0-s1"),
+        false,
+    )
+    .expect("the ablation's H = 0 policy");
+    assert_eq!(h0.env.observation.history, 0);
+    let longer = OracleConfig {
+        record_history: Some(5),
+        ..search.clone()
+    };
+    let e = recover_failures(&h0, &proto, &longer, &|_, _| {})
+        .expect_err("an H = 0 policy recorded at H = 5")
+        .to_string();
+    assert!(e.contains("reads no history"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -182,9 +182,10 @@ impl ObsLayout {
     /// an `obs` of another length or an `h` past [`Self::history`].
     ///
     /// For `h` ≥ 1 this is the other environment's observation to the bit, given the same
-    /// seed and actions (`common/tests/env_observation.rs`). At `h` = 0 the entries are the
-    /// same state's, but an environment built with no history skips the first step's extra
-    /// measurement, and so its sensor-noise draws run one step behind.
+    /// seed and actions (`common/tests/env_observation.rs`). At `h` = 0 it is this flight's
+    /// observation without history; an environment built with no history would fly another:
+    /// it skips the first extra measurement an environment with history takes, so its random
+    /// stream (sensor noise, delays, pushes) runs apart.
     pub fn project_history(&self, obs: &[f32], h: usize, out: &mut Vec<f32>) -> Option<()> {
         if obs.len() != self.dim || h > self.history {
             return None;
@@ -194,7 +195,10 @@ impl ObsLayout {
         for b in &self.blocks {
             let block = &obs[b.range()];
             if b.name.starts_with("history_") {
-                out.extend_from_slice(&block[(b.rows - h) * b.cols..]);
+                // A layout whose blocks disagree with its own `history` (one read from
+                // outside) is refused, not sliced past its end.
+                let skip = b.rows.checked_sub(h)? * b.cols;
+                out.extend_from_slice(block.get(skip..)?);
             } else {
                 out.extend_from_slice(block);
             }

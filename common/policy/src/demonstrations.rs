@@ -527,15 +527,17 @@ impl Demonstrations {
     /// every history block), the actions as they are, and the contract's
     /// `observation.history` set to `h`. Rows recorded at H = 5 thereby serve a policy that
     /// reads H = 0, 1 or 5 (for H ≥ 1 exactly what its own environment observes on the same
-    /// flight; at H = 0 the same states with other sensor-noise draws). Refused for an `h`
-    /// past the recorded history.
+    /// flight; at H = 0 the recorded flight's observations without history, a flight an
+    /// environment without history would draw differently). Refused for an `h` past the
+    /// recorded history.
     pub fn with_history(&self, h: usize) -> Result<Self, DemonstrationError> {
         let from = self.layout.history;
         if h > from {
             return Err(DemonstrationError::Mismatch(format!(
                 "rows recorded with history H {from} cannot give observations with H {h}: \
                  the older rows were never observed (record them again with `roverfly-eval \
-                 recover --record-history {h}`)"
+                 recover --demonstrations FILE --record-history {h}`, after `--replay` of the \
+                 search that found them to skip the search)"
             )));
         }
         let layout = ObsLayout::new(h, self.layout.preview, self.layout.action_dim);
@@ -556,7 +558,9 @@ impl Demonstrations {
         for obs in self.observations.chunks_exact(self.layout.dim.max(1)) {
             self.layout
                 .project_history(obs, h, &mut cut)
-                .ok_or_else(|| format_err("an observation row of the wrong length"))?;
+                .ok_or_else(|| {
+                    format_err("an observation row that does not fit the recorded layout")
+                })?;
             observations.extend_from_slice(&cut);
         }
         Ok(Self {
@@ -570,10 +574,11 @@ impl Demonstrations {
 
     /// These rows for `env`: as they are if they were recorded under its layout, cut to its
     /// history ([`Self::with_history`]) if they were recorded with a longer one and are
-    /// otherwise its layout; then [`Self::check_env`].
+    /// otherwise its layout (a shorter one is refused with the way to record them); then
+    /// [`Self::check_env`].
     pub fn for_env(self, env: &EnvConfig) -> Result<Self, DemonstrationError> {
         let want = env.layout();
-        let d = if self.layout.history > want.history
+        let d = if self.layout.history != want.history
             && self.layout.preview == want.preview
             && self.layout.action_dim == want.action_dim
         {
