@@ -65,7 +65,9 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
         )
         .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-        d.check_env(&cfg.env)
+        // As the learner reads them: rows recorded with a longer history cut to the run's.
+        let d = d
+            .for_env(&cfg.env)
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         assert!(d.rows() > 0, "{}: no rows", p.display());
         imitating += 1;
