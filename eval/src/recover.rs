@@ -234,7 +234,7 @@ pub fn replay_failures(
 }
 
 /// The largest `recoveries.json` read, decompressed (bytes).
-const MAX_RECOVERIES_BYTES: u64 = 256 << 20;
+pub const MAX_RECOVERIES_BYTES: u64 = 256 << 20;
 
 /// Reads an earlier search's `recoveries.json` (gzip-compressed if it ends in `.gz`) for
 /// [`replay_failures`]: its recoveries, after checking that it ran under `p` and `oracle`
