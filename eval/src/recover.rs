@@ -269,31 +269,19 @@ pub fn read_recoveries(
     }
     let r: Report = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a `recover` report", path.display()))?;
-    let strip = |mut v: serde_json::Value, keys: &[&str]| {
-        if let Some(m) = v.as_object_mut() {
-            for k in keys {
-                m.remove(*k);
-            }
-        }
-        v
-    };
-    let oracle_keys = ["threads", "demonstrations", "record_history"];
-    let protocol_keys = ["threads", "traces"];
-    for (what, found, want, keys) in [
+    let (protocol, search) = deciding_settings(p, oracle)?;
+    for (what, found, want) in [
         (
             "search settings",
-            r.oracle,
-            serde_json::to_value(oracle).context("cannot encode the search")?,
-            &oracle_keys[..],
+            decisive(r.oracle, ORACLE_INCIDENTAL),
+            search,
         ),
         (
             "protocol",
-            r.protocol,
-            serde_json::to_value(p).context("cannot encode the protocol")?,
-            &protocol_keys[..],
+            decisive(r.protocol, PROTOCOL_INCIDENTAL),
+            protocol,
         ),
     ] {
-        let (found, want) = (strip(found, keys), strip(want, keys));
         if found != want {
             let differs = want
                 .as_object()
@@ -524,6 +512,35 @@ fn policy_probe(policy: &LoadedPolicy) -> Result<Vec<f64>> {
     Ok(out.into_iter().map(f64::from).collect())
 }
 
+/// Protocol fields that change nothing a search finds.
+const PROTOCOL_INCIDENTAL: &[&str] = &["threads", "traces"];
+/// Search settings that change nothing it finds (what it records is not what it finds).
+const ORACLE_INCIDENTAL: &[&str] = &["threads", "demonstrations", "record_history"];
+
+/// `v` (a JSON object) without the `incidental` fields.
+fn decisive(mut v: serde_json::Value, incidental: &[&str]) -> serde_json::Value {
+    if let Some(m) = v.as_object_mut() {
+        for k in incidental {
+            m.remove(*k);
+        }
+    }
+    v
+}
+
+/// The protocol and the search settings as JSON, without the fields that change nothing a
+/// search finds: what a journal header and a replayed report are matched on.
+fn deciding_settings(
+    p: &ProtocolConfig,
+    oracle: &OracleConfig,
+) -> Result<(serde_json::Value, serde_json::Value)> {
+    let protocol = serde_json::to_value(p).context("cannot encode the protocol")?;
+    let search = serde_json::to_value(oracle).context("cannot encode the search")?;
+    Ok((
+        decisive(protocol, PROTOCOL_INCIDENTAL),
+        decisive(search, ORACLE_INCIDENTAL),
+    ))
+}
+
 /// What identifies a search: the search's version, the policy (its provenance and its actions
 /// on two observations), the environment, the protocol and the search's settings (not the
 /// thread counts, which change nothing) and the evaluation's failures.
@@ -533,19 +550,7 @@ fn journal_header(
     oracle: &OracleConfig,
     failed: &[Failure],
 ) -> Result<serde_json::Value> {
-    let mut protocol = serde_json::to_value(p).context("cannot encode the protocol")?;
-    let mut search = serde_json::to_value(oracle).context("cannot encode the search")?;
-    for (v, keys) in [
-        (&mut protocol, ["threads", "traces"]),
-        (&mut search, ["threads", "demonstrations"]),
-    ] {
-        if let Some(m) = v.as_object_mut() {
-            m.remove("record_history");
-            for k in keys {
-                m.remove(k);
-            }
-        }
-    }
+    let (protocol, search) = deciding_settings(p, oracle)?;
     let pv = &policy.provenance;
     Ok(serde_json::json!({
         "format": JOURNAL_FORMAT,
@@ -943,9 +948,8 @@ fn record_flight(
     let mut flown = spec.clone();
     if want > own {
         let mut env = (*spec.env).clone();
+        // `recover` checked up front that this environment is valid.
         env.observation.history = want;
-        env.validate()
-            .with_context(|| format!("the environment with history {want}"))?;
         flown.env = Arc::new(env);
     }
     let mut d = Demonstrations::new(
