@@ -171,22 +171,52 @@ fn run(cli: Cli) -> Result<()> {
         runner::Transport::Zenoh(cfg.net.clone())
     };
     let s = runner::train_with(&cfg, &run_dir, resume, &stop, progress, &transport)?;
-    let last = |v: &[(u64, f64)]| v.last().map_or(f64::NAN, |p| p.1);
-    let first = |v: &[(u64, f64)]| v.first().map_or(f64::NAN, |p| p.1);
-    println!(
+    println!("{}", summary_line(&s));
+    Ok(())
+}
+
+/// The closing line of a run. One update's finished episodes are few, and late in a run
+/// mostly its failures (a completed episode ends once every 30 s of flight), so the return and
+/// RMSE are means over a window of updates at each end (a twentieth of the session, 1 to 100
+/// updates), and the in-training evaluation, where the run had one, is quoted first and last.
+fn summary_line(s: &runner::RunSummary) -> String {
+    let k = (s.returns.len() / 20).clamp(1, 100);
+    let window = |v: &[(u64, f64)], end: bool| {
+        let w = if end {
+            &v[v.len().saturating_sub(k)..]
+        } else {
+            &v[..k.min(v.len())]
+        };
+        if w.is_empty() {
+            f64::NAN
+        } else {
+            w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64
+        }
+    };
+    let mut line = format!(
         "{} at update {} ({} env steps, {:.0} s this session): episodic return {:.1} → {:.1}, \
-         payload RMSE {:.3} → {:.3} m. Metrics, learning_curve.png and checkpoints in {}",
+         payload RMSE {:.3} → {:.3} m (training episodes, means over the first and last {k} \
+         updates)",
         if s.interrupted { "stopped" } else { "finished" },
         s.updates,
         s.env_steps,
         s.session_seconds,
-        first(&s.returns),
-        last(&s.returns),
-        first(&s.rmse),
-        last(&s.rmse),
+        window(&s.returns, false),
+        window(&s.returns, true),
+        window(&s.rmse, false),
+        window(&s.rmse, true),
+    );
+    if let (Some(a), Some(b)) = (s.evals.first(), s.evals.last()) {
+        line += &format!(
+            "; evaluation payload RMSE {:.3} → {:.3} m, failed {}/{} → {}/{}",
+            a.1, b.1, a.2, a.3, b.2, b.3
+        );
+    }
+    line += &format!(
+        ". Metrics, learning_curve.png and checkpoints in {}",
         s.run_dir.display()
     );
-    Ok(())
+    line
 }
 
 fn main() -> ExitCode {
@@ -204,5 +234,45 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_closing_line_averages_each_end_and_quotes_the_evaluation() {
+        // 200 updates: returns climb from 2 to 1 200, but the very last update finished only
+        // one failed episode (return 1.8); the line must not report the run as unlearnt.
+        let mut returns: Vec<(u64, f64)> = (0..199).map(|i| (i, 2.0 + 6.0 * i as f64)).collect();
+        returns.push((199, 1.8));
+        let rmse: Vec<(u64, f64)> = returns.iter().map(|p| (p.0, 0.2)).collect();
+        let s = runner::RunSummary {
+            run_dir: PathBuf::from("runs/x"),
+            updates: 200,
+            env_steps: 819_200,
+            session_seconds: 60.0,
+            returns,
+            rmse,
+            evals: vec![(4096, 0.25, 16, 16), (819_200, 0.031, 1, 16)],
+            interrupted: false,
+        };
+        let line = summary_line(&s);
+        // k = 10: first window mean of 2 + 6i over i < 10 is 29, last is (sum of 2+6i for
+        // i = 190..198 + 1.8) / 10.
+        let last = ((190..199).map(|i| 2.0 + 6.0 * i as f64).sum::<f64>() + 1.8) / 10.0;
+        assert!(
+            line.contains(&format!("episodic return 29.0 → {last:.1}")),
+            "{line}"
+        );
+        assert!(line.contains("first and last 10 updates"), "{line}");
+        assert!(
+            line.contains("evaluation payload RMSE 0.250 → 0.031 m, failed 16/16 → 1/16"),
+            "{line}"
+        );
+        let empty = summary_line(&runner::RunSummary::default());
+        assert!(empty.contains("return NaN → NaN"), "{empty}");
+        assert!(!empty.contains("evaluation"), "{empty}");
     }
 }

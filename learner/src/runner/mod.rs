@@ -467,11 +467,13 @@ pub fn train_with(
                 episodes: state.episodes,
                 chunks_by_actor: by_actor.clone(),
             });
-            let (ret, rmse) = summary
-                .returns
-                .last()
-                .zip(summary.rmse.last())
-                .map_or((f64::NAN, f64::NAN), |(a, b)| (a.1, b.1));
+            // The progress line's return and RMSE: means over the last 20 updates that
+            // finished an episode (one update's are few, and late in a run mostly failures).
+            let recent = |v: &[(u64, f64)]| {
+                let w = &v[v.len().saturating_sub(20)..];
+                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64
+            };
+            let (ret, rmse) = (recent(&summary.returns), recent(&summary.rmse));
             view.update(state.env_steps, state.update, sps, ret, rmse);
             if let Some(e) = periodic_eval.after_update(
                 || Ok(ppo.snapshot()?),
