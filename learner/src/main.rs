@@ -175,24 +175,12 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-/// The closing line of a run. One update's finished episodes are few, and late in a run
-/// mostly its failures (a completed episode ends once every 30 s of flight), so the return and
-/// RMSE are means over a window of updates at each end (a twentieth of the session, 1 to 100
-/// updates), and the in-training evaluation, where the run had one, is quoted first and last.
+/// The closing line of a run: the return and RMSE as means over a window of updates at each
+/// end ([`runner::window_mean`]; a twentieth of the session, 1 to 100 updates), and the
+/// in-training evaluation, where the run had one, first and last.
 fn summary_line(s: &runner::RunSummary) -> String {
     let k = (s.returns.len() / 20).clamp(1, 100);
-    let window = |v: &[(u64, f64)], end: bool| {
-        let w = if end {
-            &v[v.len().saturating_sub(k)..]
-        } else {
-            &v[..k.min(v.len())]
-        };
-        if w.is_empty() {
-            f64::NAN
-        } else {
-            w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64
-        }
-    };
+    let window = |v: &[(u64, f64)], end: bool| runner::window_mean(v, k, end);
     let mut line = format!(
         "{} at update {} ({} env steps, {:.0} s this session): episodic return {:.1} → {:.1}, \
          payload RMSE {:.3} → {:.3} m (training episodes, means over the first and last {k} \

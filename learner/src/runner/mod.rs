@@ -57,6 +57,22 @@ pub struct RunSummary {
     pub interrupted: bool,
 }
 
+/// The mean value of a [`RunSummary`] series over its first (`from_end` false) or last `k`
+/// entries; NaN when it has none. One update's finished episodes are few, and late in a run
+/// mostly its failures (a completed episode ends once per episode length of flight), so a
+/// single update's mean says little.
+pub fn window_mean(series: &[(u64, f64)], k: usize, from_end: bool) -> f64 {
+    let w = if from_end {
+        &series[series.len().saturating_sub(k)..]
+    } else {
+        &series[..k.min(series.len())]
+    };
+    if w.is_empty() {
+        return f64::NAN;
+    }
+    w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64
+}
+
 /// Where the chunks come from.
 #[derive(Debug, Clone)]
 pub enum Transport {
@@ -467,13 +483,12 @@ pub fn train_with(
                 episodes: state.episodes,
                 chunks_by_actor: by_actor.clone(),
             });
-            // The progress line's return and RMSE: means over the last 20 updates that
-            // finished an episode (one update's are few, and late in a run mostly failures).
-            let recent = |v: &[(u64, f64)]| {
-                let w = &v[v.len().saturating_sub(20)..];
-                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64
-            };
-            let (ret, rmse) = (recent(&summary.returns), recent(&summary.rmse));
+            // The progress line's return and RMSE: over the last 20 updates that finished an
+            // episode.
+            let (ret, rmse) = (
+                window_mean(&summary.returns, 20, true),
+                window_mean(&summary.rmse, 20, true),
+            );
             view.update(state.env_steps, state.update, sps, ret, rmse);
             if let Some(e) = periodic_eval.after_update(
                 || Ok(ppo.snapshot()?),
