@@ -6,6 +6,9 @@
 //! - `roverfly-eval ablation SOURCE...`: the history ablation table over policies trained
 //!   with different H.
 //! - `roverfly-eval follow --run NAME`: evaluates a live run's versions over Zenoh.
+//! - `roverfly-eval recover SOURCE`: searches each failed episode, with the true simulator,
+//!   for a correction that saves it (`--objective track`: each episode for the lowest error
+//!   over its start).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -180,6 +183,15 @@ fn with_env_sets(env: &EnvConfig, sets: &[String]) -> Result<EnvConfig> {
     EnvConfig::from_table_with_overrides(config::to_table(env)?, sets).context("--set")
 }
 
+/// `recover --objective`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum ObjectiveArg {
+    /// Save the failures.
+    Survive,
+    /// Lower every episode's error over its start.
+    Track,
+}
+
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Evaluate one policy: the paper's tracking, impulse, hover and grid suites.
@@ -241,6 +253,25 @@ enum Cmd {
         /// The correction window ends this long after the policy's failure, s.
         #[arg(long, default_value_t = 1.0)]
         margin_seconds: f64,
+        /// What to search for: `survive` (the failures, for a correction that saves them) or
+        /// `track` (every episode, for the correction over its first `--window-seconds` with
+        /// the lowest RMS payload error over the window and `--settle-seconds` after it whose
+        /// episode still completes: how low the start's error can go).
+        #[arg(long, value_enum, default_value_t = ObjectiveArg::Survive)]
+        objective: ObjectiveArg,
+        /// Search only the episodes of these conditions, comma-separated (e.g.
+        /// `tracking/payload`; default: every condition the protocol flies).
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+        /// With `--objective track`: the correction window from the episode's start, s.
+        #[arg(long, default_value_t = 3.0)]
+        window_seconds: f64,
+        /// Candidates are scored this long past the window, the policy alone, s.
+        #[arg(long, default_value_t = 2.0)]
+        settle_seconds: f64,
+        /// Length of one correction knot, s.
+        #[arg(long, default_value_t = 0.05)]
+        knot_seconds: f64,
         /// Also write the recovered episodes' corrected flights (each step's observation and
         /// the corrected action flown there, over the correction window) to this
         /// safetensors file (gzip-compressed if it ends in `.gz`), for `ppo.demonstrations`. Record them at evaluation seeds that no
@@ -438,6 +469,11 @@ fn run(cli: Cli) -> Result<()> {
             iterations,
             refine,
             margin_seconds,
+            objective,
+            only,
+            window_seconds,
+            settle_seconds,
+            knot_seconds,
             demonstrations,
             record_history,
             replay,
@@ -445,7 +481,15 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let p = protocol.protocol(None, 16)?;
             let policy = protocol.apply_env(policy::from_path(&source, best)?)?;
+            let objective = match objective {
+                ObjectiveArg::Survive => roverfly_eval::recover::Objective::Survive,
+                ObjectiveArg::Track => roverfly_eval::recover::Objective::Track { window_seconds },
+            };
             let oracle = roverfly_eval::recover::OracleConfig {
+                objective,
+                only,
+                settle_seconds,
+                knot_seconds,
                 population,
                 elites: (population / 8).max(1),
                 iterations,
@@ -456,7 +500,13 @@ fn run(cli: Cli) -> Result<()> {
                 record_history,
                 ..Default::default()
             };
-            let out = out.unwrap_or_else(|| default_out(&source, best).join("recover"));
+            let out = out.unwrap_or_else(|| {
+                default_out(&source, best).join(if objective.is_survive() {
+                    "recover"
+                } else {
+                    "transient"
+                })
+            });
             let journal = out.join(roverfly_eval::recover::JOURNAL_FILE);
             if fresh && journal.exists() {
                 std::fs::remove_file(&journal)
@@ -493,9 +543,14 @@ fn run(cli: Cli) -> Result<()> {
             }
             if resume.resumed > 0 {
                 println!(
-                    "journal: {} of {} failures taken from {}, {} searched now",
+                    "journal: {} of {} {} taken from {}, {} searched now",
                     resume.resumed,
                     recs.len(),
+                    if objective.is_survive() {
+                        "failures"
+                    } else {
+                        "episodes"
+                    },
                     journal.display(),
                     recs.len() - resume.resumed
                 );
@@ -503,11 +558,17 @@ fn run(cli: Cli) -> Result<()> {
             let md =
                 roverfly_eval::recover::write_report(&out, &ev, &recs, &oracle, &command_line())?;
             let saved = recs.iter().filter(|r| r.recovered).count();
-            println!(
-                "{} failures: {saved} recovered by the search, {} not",
-                recs.len(),
-                recs.len() - saved
-            );
+            if objective.is_survive() {
+                println!(
+                    "{} failures: {saved} recovered by the search, {} not",
+                    recs.len(),
+                    recs.len() - saved
+                );
+            } else {
+                for s in roverfly_eval::recover::transient_by_suite(&ev, &recs) {
+                    println!("{}", s.line());
+                }
+            }
             println!("report: {}", md.display());
             if let Some(file) = demonstrations {
                 let source = format!(

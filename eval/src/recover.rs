@@ -13,6 +13,15 @@
 //! flown to the episode's end. "Recovered" means that the corrected episode completes: a
 //! controller that saves it exists (this one). "Not recovered" is evidence, not proof, that none
 //! does: the search is finite.
+//!
+//! Under [`Objective::Track`] the same search asks another question of every episode, failed
+//! or not: how low can the payload's error over the start go? The window is the episode's
+//! first seconds, a candidate's cost is its RMS payload error over the window and the settling
+//! span after it, and the best correction is kept only if its episode still completes. The
+//! corrected episode's whole-episode RMSE is then a figure some controller reaches from that
+//! start (this one: the correction over the start, the policy after it): an upper bound on
+//! the best possible, so a protocol figure below the search's is not ruled out, and one above
+//! it is within reach of a better policy.
 
 use std::io::{BufRead as _, Read as _, Seek as _, Write as _};
 use std::ops::Range;
@@ -28,12 +37,46 @@ use roverfly_common::policy::Demonstrations;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::{EvalPolicy, LoadedPolicy};
-use crate::protocol::{self, Evaluation, ProtocolConfig};
+use crate::protocol::{self, EpisodeRow, Evaluation, ProtocolConfig};
 use roverfly_common::rollout::EpisodeSpec;
+
+/// What the search looks for.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Objective {
+    /// Save the failed episodes: every failure is searched, over a window around it, for a
+    /// correction whose episode completes (cost: survival first, then the mean error and the
+    /// margin to the bounds), stopping at the first that does.
+    #[default]
+    Survive,
+    /// Lower the start's error: every episode of the protocol is searched, over its first
+    /// `window_seconds`, for the correction with the lowest RMS payload error over the
+    /// window and the settling span after it whose episode still completes (or, for a start
+    /// the policy loses, the one that survives longest); all iterations are run.
+    Track {
+        /// Length of the correction window from the episode's start, s.
+        window_seconds: f64,
+    },
+}
+
+impl Objective {
+    /// The default, which reports and journals leave out (so that their settings read as
+    /// before the objective existed).
+    pub fn is_survive(&self) -> bool {
+        matches!(self, Self::Survive)
+    }
+}
 
 /// The search's settings.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct OracleConfig {
+    /// What the search looks for (default: corrections that save the failures).
+    #[serde(skip_serializing_if = "Objective::is_survive")]
+    pub objective: Objective,
+    /// Search only the episodes of these conditions (`tracking/payload`, …; empty: all the
+    /// protocol's). The evaluation still flies every condition of its suites.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub only: Vec<String>,
     /// The correction window ends this long after the policy's failure, s.
     pub margin_seconds: f64,
     /// The correction window starts this long before the policy's failure (or at the start),
@@ -74,6 +117,8 @@ pub struct OracleConfig {
 impl Default for OracleConfig {
     fn default() -> Self {
         Self {
+            objective: Objective::Survive,
+            only: Vec::new(),
             margin_seconds: 1.0,
             lookback_seconds: 2.0,
             settle_seconds: 2.0,
@@ -122,6 +167,12 @@ impl OracleConfig {
             self.sigma
         );
         ensure!(self.threads >= 1, "oracle threads: at least 1");
+        if let Objective::Track { window_seconds } = self.objective {
+            ensure!(
+                window_seconds.is_finite() && window_seconds > 0.0,
+                "oracle window_seconds {window_seconds}: a positive number of seconds"
+            );
+        }
         if let Some(h) = self.record_history {
             ensure!(
                 h <= roverfly_common::env::MAX_HISTORY,
@@ -191,8 +242,17 @@ pub struct Recovery {
     pub iterations: usize,
     /// The search's cost of the best candidate (lower is better; below 1000 it survives the
     /// scoring horizon): the mean payload error plus half the window margin plus the errors
-    /// at the horizon.
+    /// at the horizon ([`Objective::Survive`]), or the RMS payload error over the scoring
+    /// horizon ([`Objective::Track`]).
     pub cost: f64,
+    /// [`Objective::Track`]: the RMS payload error over the scoring horizon (the window and
+    /// the settling span) of the policy alone and of the best correction, m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon_rms: Option<[f64; 2]>,
+    /// [`Objective::Track`], a hover episode: the settling time of the corrected episode,
+    /// when it completes and settles (the protocol's ε and τ on ‖x_P − x_P^d‖), s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub corrected_settling_time: Option<f64>,
     /// For a recovered episode, when [`OracleConfig::demonstrations`] asks, the corrected
     /// flight over the correction window: each step's observation and the corrected action
     /// flown there (for `ppo.demonstrations`; written by `recover --demonstrations`, not part
@@ -361,6 +421,23 @@ fn recover(
     )?;
     // The evaluation's rows are in the plan's episode order.
     let batches = protocol::plan(&policy.env, p)?;
+    // The hover conditions, whose corrected episodes the tracking search times to settling.
+    let hover: Vec<&str> = batches
+        .iter()
+        .filter(|b| b.group.flight == protocol::Flight::Hover)
+        .map(|b| b.group.name.as_str())
+        .collect();
+    for c in &oracle.only {
+        ensure!(
+            batches.iter().any(|b| b.group.name == *c),
+            "--only {c}: not a condition this protocol flies (it flies {})",
+            batches
+                .iter()
+                .map(|b| b.group.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     let specs = batches
         .iter()
         .flat_map(|b| b.specs.iter().map(move |s| (&b.group.name, s)));
@@ -373,7 +450,9 @@ fn recover(
             row.stream,
             spec.stream
         );
-        if row.end != "truncated" {
+        // The survival search takes the failures; the tracking search every episode.
+        let wanted = oracle.only.is_empty() || oracle.only.iter().any(|c| c == suite);
+        if wanted && (row.end != "truncated" || !oracle.objective.is_survive()) {
             failed.push((suite.clone(), spec.clone(), row.steps));
         }
     }
@@ -417,8 +496,17 @@ fn recover(
                                     .with_context(context)?
                             }
                             (None, None) => {
-                                let found = search(pol.as_mut(), suite, spec, *steps, oracle)
-                                    .with_context(context)?;
+                                let found = search(
+                                    pol.as_mut(),
+                                    suite,
+                                    spec,
+                                    *steps,
+                                    oracle,
+                                    hover
+                                        .contains(&suite.as_str())
+                                        .then_some((p.settling_eps, p.settling_tau)),
+                                )
+                                .with_context(context)?;
                                 if let Some(j) = &journal {
                                     j.append(i, &found.0, &found.1).with_context(context)?;
                                 }
@@ -892,7 +980,7 @@ fn replayed(
                 spec.seed, spec.stream
             )
         })?;
-    let (_, window) = failure_window(policy, spec, *steps, oracle)?;
+    let (_, window) = correction_window(policy, spec, *steps, oracle)?;
     let entry = JournalEntry {
         index,
         window: [window.start, window.end],
@@ -976,7 +1064,7 @@ fn record_flight(
         knot_steps(spec, oracle),
         window.clone(),
         spec.env.episode_steps as usize,
-        Some(&mut d),
+        Keep::Flight(&mut d),
     )?;
     // Flown to the episode's end, the corrected flight must complete as the search found.
     let end = flights
@@ -1000,10 +1088,14 @@ struct Flight {
     finished: Option<EpisodeStats>,
     /// Mean ‖x_P − x_P^d‖ over the steps flown, m.
     mean_error: f64,
+    /// RMS ‖x_P − x_P^d‖ over the steps flown, m.
+    rms_error: f64,
     /// Largest bound ratio within the correction window.
     window_margin: f64,
     /// Payload position and velocity error at the last step, m and m/s.
     last_errors: (f64, f64),
+    /// ‖x_P − x_P^d‖ at every sample (sample 0 the initial state), when asked for, m.
+    errors: Vec<f64>,
 }
 
 impl Flight {
@@ -1026,6 +1118,18 @@ impl Flight {
             + 0.5 * self.window_margin
             + self.last_errors.0
             + 0.2 * self.last_errors.1
+    }
+
+    /// [`Objective::Track`]'s cost: as [`Self::cost`], every surviving candidate beats every
+    /// failing one and a later failure an earlier one; among the survivors, the lower RMS
+    /// payload error over the horizon wins.
+    fn track_cost(&self, horizon: usize) -> f64 {
+        let fail = if self.failed() {
+            1000.0 + 10.0 * (horizon - self.steps.min(horizon)) as f64 / horizon.max(1) as f64
+        } else {
+            0.0
+        };
+        fail + self.rms_error
     }
 }
 
@@ -1061,8 +1165,19 @@ fn start_facts(env: &Env) -> StartFacts {
 /// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
 /// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
 /// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps. With
-/// `record`, the first candidate's observation and flown action at each step inside the
-/// window are appended to it.
+/// [`Keep::Flight`], the first candidate's observation and flown action at each step inside
+/// the window are appended to the demonstrations; with [`Keep::Errors`], each flight keeps
+/// its error series.
+/// What [`fly`] keeps besides each flight's figures.
+enum Keep<'a> {
+    /// Nothing.
+    Nothing,
+    /// Each flight's error series ([`Flight::errors`]).
+    Errors,
+    /// The first candidate's flight over the window, as demonstrations.
+    Flight(&'a mut Demonstrations),
+}
+
 fn fly(
     policy: &mut dyn EvalPolicy,
     spec: &EpisodeSpec,
@@ -1070,8 +1185,13 @@ fn fly(
     knot_steps: usize,
     window: std::ops::Range<usize>,
     horizon: usize,
-    mut record: Option<&mut Demonstrations>,
+    keep: Keep<'_>,
 ) -> Result<Vec<Flight>> {
+    let keep_errors = matches!(keep, Keep::Errors);
+    let mut record = match keep {
+        Keep::Flight(d) => Some(d),
+        Keep::Nothing | Keep::Errors => None,
+    };
     let tm = spec.env.termination.clone();
     let mut envs = Vec::with_capacity(corrections.len());
     let mut obs_of = Vec::with_capacity(corrections.len());
@@ -1086,11 +1206,20 @@ fn fly(
             steps: 0,
             finished: None,
             mean_error: 0.0,
+            rms_error: 0.0,
             window_margin: 0.0,
             last_errors: (0.0, 0.0),
+            errors: Vec::new(),
         };
         corrections.len()
     ];
+    if keep_errors {
+        for (f, env) in flights.iter_mut().zip(&envs) {
+            let s = env.sim().state();
+            f.errors
+                .push((s.payload_pos_world - env.current_reference().x_p).norm());
+        }
+    }
     let mut active: Vec<usize> = (0..corrections.len()).collect();
     let mut obs = Vec::new();
     let mut actions = Vec::new();
@@ -1135,7 +1264,11 @@ fn fly(
             let f = &mut flights[i];
             f.steps = t + 1;
             f.mean_error += ep;
+            f.rms_error += ep * ep;
             f.last_errors = (ep, ev);
+            if keep_errors {
+                f.errors.push(ep);
+            }
             if inside {
                 f.window_margin = f
                     .window_margin
@@ -1148,6 +1281,7 @@ fn fly(
     }
     for f in &mut flights {
         f.mean_error /= f.steps.max(1) as f64;
+        f.rms_error = (f.rms_error / f.steps.max(1) as f64).sqrt();
     }
     Ok(flights)
 }
@@ -1166,9 +1300,11 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
-/// The policy alone on a failed episode: how it ends, and the correction window the search
-/// corrects over (from the look-back before the failure, or the start, to the margin past it).
-fn failure_window(
+/// The policy alone on an episode: how it ends, and the correction window the search
+/// corrects over: for [`Objective::Survive`], from the look-back before the failure (or the
+/// start) to the margin past it; for [`Objective::Track`], the episode's first
+/// `window_seconds`.
+fn correction_window(
     policy: &mut dyn EvalPolicy,
     spec: &EpisodeSpec,
     evaluated_steps: u32,
@@ -1178,7 +1314,15 @@ fn failure_window(
     let episode_steps = spec.env.episode_steps as usize;
     let steps_of = |s: f64| (s / dt).round() as usize;
     // The policy alone: where and how it fails.
-    let plain = fly(policy, spec, &[Vec::new()], 1, 0..0, episode_steps, None)?;
+    let plain = fly(
+        policy,
+        spec,
+        &[Vec::new()],
+        1,
+        0..0,
+        episode_steps,
+        Keep::Nothing,
+    )?;
     let plain = plain.first().context("no flight")?;
     let Some(stats) = plain.finished.clone() else {
         bail!("the episode did not finish");
@@ -1192,17 +1336,26 @@ fn failure_window(
         EpisodeEnd::Terminated(_) => stats.length as usize,
         EpisodeEnd::Truncated => evaluated_steps as usize,
     };
-    let end = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
-    let window = fail_step.saturating_sub(steps_of(cfg.lookback_seconds))..end;
+    let window = match cfg.objective {
+        Objective::Survive => {
+            let end = (fail_step + steps_of(cfg.margin_seconds)).min(episode_steps);
+            fail_step.saturating_sub(steps_of(cfg.lookback_seconds))..end
+        }
+        Objective::Track { window_seconds } => 0..steps_of(window_seconds).clamp(1, episode_steps),
+    };
     Ok((stats, window))
 }
 
+/// Searches one episode under `cfg`'s objective; `settling` is the protocol's (ε, τ) for a
+/// hover episode, whose corrected episode the tracking search times to settling (`None`
+/// for the others).
 fn search(
     policy: &mut dyn EvalPolicy,
     suite: &str,
     spec: &EpisodeSpec,
     evaluated_steps: u32,
     cfg: &OracleConfig,
+    settling: Option<(f64, f64)>,
 ) -> Result<Searched> {
     let mut obs = Vec::new();
     let env = new_env(spec, &mut obs)?;
@@ -1213,7 +1366,7 @@ fn search(
     let steps_of = |s: f64| (s / dt).round() as usize;
     let knot_steps = knot_steps(spec, cfg);
 
-    let (stats, window) = failure_window(policy, spec, evaluated_steps, cfg)?;
+    let (stats, window) = correction_window(policy, spec, evaluated_steps, cfg)?;
     let end = window.end;
     let horizon = (end + steps_of(cfg.settle_seconds)).min(episode_steps);
     let knots = window.len().div_ceil(knot_steps);
@@ -1228,7 +1381,11 @@ fn search(
             knot_steps,
             window.clone(),
             episode_steps,
-            None,
+            if cfg.objective.is_survive() {
+                Keep::Nothing
+            } else {
+                Keep::Errors
+            },
         )?
         .into_iter()
         .next()
@@ -1244,6 +1401,23 @@ fn search(
     // episode).
     let mut completed: Option<(f64, Vec<f32>, Flight, Flight)> = None;
     let mut refine_left: Option<usize> = None;
+    let track = !cfg.objective.is_survive();
+    // The tracking search runs every iteration: its first completed candidate is the policy.
+    let refine = if track {
+        cfg.iterations
+    } else {
+        cfg.refine_iterations
+    };
+    let cost_of = |f: &Flight| {
+        if track {
+            f.track_cost(horizon)
+        } else {
+            f.cost(horizon)
+        }
+    };
+    // The policy's own RMS error over the horizon: the first iteration's first candidate is
+    // δ = 0.
+    let mut policy_horizon_rms = f64::NAN;
     for it in 0..cfg.iterations {
         iterations = it + 1;
         let mut cands: Vec<Vec<f32>> = Vec::with_capacity(cfg.population);
@@ -1267,13 +1441,16 @@ fn search(
             knot_steps,
             window.clone(),
             horizon,
-            None,
+            Keep::Nothing,
         )?;
         let mut scored: Vec<(f64, usize)> = flights
             .iter()
             .enumerate()
-            .map(|(i, f)| (f.cost(horizon), i))
+            .map(|(i, f)| (cost_of(f), i))
             .collect();
+        if it == 0 {
+            policy_horizon_rms = flights.first().map_or(f64::NAN, |f| f.rms_error);
+        }
         scored.sort_by(|x, y| x.0.total_cmp(&y.0));
         let (c0, i0) = scored[0];
         let improved = best.as_ref().is_none_or(|(c, _, _)| c0 < *c);
@@ -1303,7 +1480,7 @@ fn search(
                     full = Some(whole);
                 } else {
                     completed = Some((*c, b.clone(), f.clone(), whole));
-                    refine_left.get_or_insert(cfg.refine_iterations);
+                    refine_left.get_or_insert(refine);
                 }
             }
         }
@@ -1352,6 +1529,10 @@ fn search(
         correction,
         iterations,
         cost,
+        horizon_rms: track.then_some([policy_horizon_rms, window_flight.rms_error]),
+        corrected_settling_time: settling
+            .filter(|_| track && recovered)
+            .and_then(|(eps, tau)| crate::metrics::settling_time(&whole.errors, dt, eps, tau)),
         demonstration: None,
     };
     Ok((recovery, window))
@@ -1427,6 +1608,159 @@ pub fn split_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<SuiteSpli
         .collect()
 }
 
+/// One suite's figures under [`Objective::Track`]: the policy alone (the evaluation's
+/// episodes) against each episode flown with its searched correction over the start.
+#[derive(Debug, Clone, Serialize)]
+pub struct TransientSplit {
+    /// Suite.
+    pub suite: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Episodes the policy completes.
+    pub completed: usize,
+    /// The policy's mean total RMSE over all episodes, m.
+    pub rmse: f64,
+    /// The policy's mean total RMSE over the episodes it completes, m.
+    pub rmse_completed: f64,
+    /// The policy's mean RMS payload error over the scoring horizon, m.
+    pub horizon_rms: f64,
+    /// Episodes that complete with the searched correction.
+    pub searched_completed: usize,
+    /// Mean total RMSE over all episodes with the searched corrections, m.
+    pub searched_rmse: f64,
+    /// The same over the episodes that complete with it, m.
+    pub searched_rmse_completed: f64,
+    /// Mean RMS payload error over the scoring horizon with the searched corrections, m.
+    pub searched_horizon_rms: f64,
+    /// Hover conditions with a cable (the episodes have a natural period T_n): the episodes
+    /// the policy settles (the protocol's ε for τ, completed episodes only), and their mean
+    /// T_s/T_n; `None` elsewhere.
+    pub settling: Option<SettlingSplit>,
+}
+
+/// Settled episodes and their mean T_s/T_n, the policy's and with the searched corrections.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct SettlingSplit {
+    /// Episodes the policy settles.
+    pub settled: usize,
+    /// Their mean T_s/T_n (NaN when none settles).
+    pub ratio: f64,
+    /// Episodes that settle with the searched corrections.
+    pub searched_settled: usize,
+    /// Their mean T_s/T_n.
+    pub searched_ratio: f64,
+}
+
+impl TransientSplit {
+    /// One line for the terminal.
+    pub fn line(&self) -> String {
+        let settling = self.settling.map_or_else(String::new, |s| {
+            format!(
+                "; settled {} → {}, T_s/T_n {:.2} → {:.2}",
+                s.settled, s.searched_settled, s.ratio, s.searched_ratio
+            )
+        });
+        format!(
+            "{}: the policy {:.2} cm ({}/{} completed; over the start {:.2} cm), with the \
+             searched start {:.2} cm ({}/{}; over the start {:.2} cm){settling}",
+            self.suite,
+            100.0 * self.rmse,
+            self.completed,
+            self.episodes,
+            100.0 * self.horizon_rms,
+            100.0 * self.searched_rmse,
+            self.searched_completed,
+            self.episodes,
+            100.0 * self.searched_horizon_rms
+        )
+    }
+}
+
+/// Per suite (in the evaluation's order) of a [`Objective::Track`] search, the policy's
+/// figures against the searched ones. Suites without searched episodes are left out.
+pub fn transient_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<TransientSplit> {
+    let mut suites: Vec<String> = Vec::new();
+    for r in &ev.episodes {
+        if !suites.contains(&r.suite) {
+            suites.push(r.suite.clone());
+        }
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    suites
+        .into_iter()
+        .filter_map(|suite| {
+            let rows: Vec<_> = ev.episodes.iter().filter(|r| r.suite == suite).collect();
+            let recs: Vec<_> = recoveries.iter().filter(|r| r.suite == suite).collect();
+            if recs.is_empty() {
+                return None;
+            }
+            let done: Vec<_> = rows.iter().filter(|r| r.end == "truncated").collect();
+            let saved: Vec<_> = recs.iter().filter(|r| r.recovered).collect();
+            let horizon = |i: usize| {
+                mean(
+                    &recs
+                        .iter()
+                        .filter_map(|r| r.horizon_rms.map(|h| h[i]))
+                        .collect::<Vec<_>>(),
+                )
+            };
+            Some(TransientSplit {
+                episodes: rows.len(),
+                completed: done.len(),
+                rmse: mean(&rows.iter().map(|r| r.rmse).collect::<Vec<_>>()),
+                rmse_completed: mean(&done.iter().map(|r| r.rmse).collect::<Vec<_>>()),
+                horizon_rms: horizon(0),
+                searched_completed: saved.len(),
+                searched_rmse: mean(&recs.iter().map(|r| r.corrected_rmse).collect::<Vec<_>>()),
+                searched_rmse_completed: mean(
+                    &saved.iter().map(|r| r.corrected_rmse).collect::<Vec<_>>(),
+                ),
+                searched_horizon_rms: horizon(1),
+                settling: settling_split(&rows, &recs),
+                suite,
+            })
+        })
+        .collect()
+}
+
+/// The settling figures of one condition's episodes (`rows`, the policy's) and their searched
+/// counterparts, for a hover condition with a cable; `None` otherwise.
+fn settling_split(rows: &[&EpisodeRow], recs: &[&Recovery]) -> Option<SettlingSplit> {
+    if rows.iter().all(|r| r.natural_period.is_none()) {
+        return None;
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let policy: Vec<f64> = rows.iter().filter_map(|r| r.settling_ratio).collect();
+    let searched: Vec<f64> = recs
+        .iter()
+        .filter_map(|r| {
+            let tn = rows
+                .iter()
+                .find(|row| row.stream == r.stream)?
+                .natural_period?;
+            r.corrected_settling_time.map(|ts| ts / tn)
+        })
+        .collect();
+    Some(SettlingSplit {
+        settled: policy.len(),
+        ratio: mean(&policy),
+        searched_settled: searched.len(),
+        searched_ratio: mean(&searched),
+    })
+}
+
 /// Writes `recoveries.csv`, `recoveries.json` and `recoveries.md` into `dir`; returns the
 /// Markdown file's path.
 pub fn write_report(
@@ -1475,6 +1809,9 @@ pub fn write_report(
         std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
     };
     write("recoveries.csv", csv.as_bytes())?;
+    if let Objective::Track { window_seconds } = oracle.objective {
+        return write_transient_report(dir, ev, recoveries, oracle, window_seconds, command);
+    }
     let splits = split_by_suite(ev, recoveries);
     let json = serde_json::json!({
         "oracle": oracle,
@@ -1578,6 +1915,141 @@ pub fn write_report(
             r.corrected_end,
             r.corrected_end_time,
             r.corrected_window_margin,
+            r.correction_max
+        );
+    }
+    let path = dir.join("recoveries.md");
+    write("recoveries.md", md.as_bytes())?;
+    Ok(path)
+}
+
+/// [`write_report`]'s JSON and Markdown for a [`Objective::Track`] search.
+fn write_transient_report(
+    dir: &std::path::Path,
+    ev: &Evaluation,
+    recoveries: &[Recovery],
+    oracle: &OracleConfig,
+    window_seconds: f64,
+    command: &str,
+) -> Result<std::path::PathBuf> {
+    use std::fmt::Write as _;
+    let write = |name: &str, bytes: &[u8]| -> Result<()> {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
+    };
+    let splits = transient_by_suite(ev, recoveries);
+    let json = serde_json::json!({
+        "oracle": oracle,
+        "protocol": ev.protocol,
+        "recoveries": recoveries,
+        "suites": splits,
+    });
+    write(
+        "recoveries.json",
+        serde_json::to_string_pretty(&json)
+            .context("cannot encode the searched starts")?
+            .as_bytes(),
+    )?;
+    let mut md = String::new();
+    let _ = writeln!(md, "# How low can the start's error go?\n");
+    let _ = writeln!(md, "Command: `{command}`\n");
+    let _ = writeln!(
+        md,
+        "Every episode is searched with the true simulator (the episode's own draws and state): \
+         the cross-entropy method over an additive correction of the policy's action, piecewise \
+         constant over {:.0} ms knots, over the episode's first {window_seconds:.1} s; a candidate \
+         scores its RMS payload error over those seconds and a further {:.1} s with the policy \
+         alone (surviving first); {} candidates × {} iterations; the best correction is kept only \
+         if its episode, flown to the end with the policy after the window, completes (for a \
+         start the policy loses, the best that survives longest). *Searched*: the episodes \
+         flown so. Each searched figure is one that a controller reaches from the same starts \
+         (the correction over the start, the policy after it): it bounds the best possible \
+         from above, not from below.\n",
+        oracle.knot_seconds * 1000.0,
+        oracle.settle_seconds,
+        oracle.population,
+        oracle.iterations,
+    );
+    let horizon = window_seconds + oracle.settle_seconds;
+    let _ = writeln!(
+        md,
+        "| suite | episodes | policy: completed | RMSE all [cm] | RMSE completed [cm] | RMS over the first {horizon:.1} s [cm] | searched: completed | RMSE all [cm] | RMSE completed [cm] | RMS over the first {horizon:.1} s [cm] |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|");
+    for s in &splits {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {} | {:.2} | {:.2} | {:.2} |",
+            s.suite,
+            s.episodes,
+            s.completed,
+            100.0 * s.rmse,
+            100.0 * s.rmse_completed,
+            100.0 * s.horizon_rms,
+            s.searched_completed,
+            100.0 * s.searched_rmse,
+            100.0 * s.searched_rmse_completed,
+            100.0 * s.searched_horizon_rms
+        );
+    }
+    if splits.iter().any(|s| s.settling.is_some()) {
+        let _ = writeln!(
+            md,
+            "\nHover conditions: episodes settled within ε = {:.0} cm for τ = {:.1} s (completed \
+             ones), and their mean T_s/T_n.\n",
+            100.0 * ev.protocol.settling_eps,
+            ev.protocol.settling_tau
+        );
+        let _ = writeln!(
+            md,
+            "| suite | policy: settled | T_s/T_n | searched: settled | T_s/T_n |"
+        );
+        let _ = writeln!(md, "|---|---|---|---|---|");
+        for (s, t) in splits.iter().filter_map(|s| s.settling.map(|t| (s, t))) {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {:.2} | {} | {:.2} |",
+                s.suite, t.settled, t.ratio, t.searched_settled, t.searched_ratio
+            );
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\n| suite | stream | m_P | l | e₀ [cm] | cable tilt [°] | quad offset [cm] | policy: end | t [s] | RMSE [cm] | RMS over the start [cm] | T_s [s] | searched: end | t [s] | RMSE [cm] | RMS over the start [cm] | T_s [s] | max δ |"
+    );
+    let _ = writeln!(
+        md,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for r in recoveries {
+        let s = &r.start;
+        let row = ev
+            .episodes
+            .iter()
+            .find(|e| e.suite == r.suite && e.stream == r.stream);
+        let policy_rmse = row.map_or(f64::NAN, |e| e.rmse);
+        let ts = |t: Option<f64>| t.map_or_else(|| "—".to_owned(), |t| format!("{t:.2}"));
+        let [hp, hs] = r.horizon_rms.unwrap_or([f64::NAN; 2]);
+        let _ = writeln!(
+            md,
+"| {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {:.2} | {:.2} | {:.2} | {} | {} | {:.2} | {:.2} | {:.2} | {} | {:.2} |",
+            r.suite,
+            r.stream,
+            r.mass,
+            r.length,
+            100.0 * s.payload_error,
+            s.cable_tilt_deg,
+            100.0 * s.quad_horizontal_offset,
+            r.end,
+            r.end_time,
+            100.0 * policy_rmse,
+            100.0 * hp,
+            ts(row.and_then(|e| e.settling_time)),
+            r.corrected_end,
+            r.corrected_end_time,
+            100.0 * r.corrected_rmse,
+            100.0 * hs,
+            ts(r.corrected_settling_time),
             r.correction_max
         );
     }

@@ -610,3 +610,191 @@ fn a_replayed_search_records_the_same_flights_under_another_history() {
     assert!(e.contains("reads no history"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The tracking search (`recover --objective track`) of the published policy: every episode of
+/// the asked condition is searched, failed or not, over the start; the kept correction never
+/// flies the start worse than the policy does alone (δ = 0 is its first candidate) and always
+/// completes where the policy completes; the report says what was searched; a search of the
+/// other objective is a different search to its journal; nonsense is refused by name.
+#[test]
+fn the_tracking_search_lowers_every_episodes_start_and_keeps_only_completed_corrections() {
+    use roverfly_eval::recover::{transient_by_suite, write_report, Objective};
+    let p = reference_policy();
+    let track = |threads: usize| OracleConfig {
+        objective: Objective::Track {
+            window_seconds: 0.5,
+        },
+        only: vec!["tracking/payload".to_owned()],
+        demonstrations: false,
+        ..oracle(threads)
+    };
+    let (ev, recs) = recover_failures(&p, &protocol(2), &track(2), &|_, _| {}).expect("search");
+    let payload: Vec<_> = ev
+        .episodes
+        .iter()
+        .filter(|r| r.suite == "tracking/payload")
+        .collect();
+    assert_eq!(recs.len(), payload.len(), "every payload episode, no other");
+    let mut lowered = 0;
+    for (r, row) in recs.iter().zip(&payload) {
+        assert_eq!(
+            (r.suite.as_str(), r.stream),
+            (row.suite.as_str(), row.stream)
+        );
+        assert_eq!(r.correction_from, 0.0);
+        assert_eq!(r.iterations, 4, "every iteration is run: {r:?}");
+        let [policy, searched] = r.horizon_rms.expect("the horizon's RMS error");
+        assert!(policy.is_finite() && searched.is_finite(), "{r:?}");
+        if row.end == "truncated" {
+            assert!(r.recovered, "a start the policy completes completes: {r:?}");
+            assert!(searched <= policy, "{r:?}");
+            lowered += usize::from(searched < policy);
+        }
+        assert_eq!(r.recovered, r.corrected_end == "truncated", "{r:?}");
+        // The reported cost is the kept candidate's RMS error (it survives the horizon).
+        if r.recovered {
+            assert!((r.cost - searched).abs() < 1e-12, "{r:?}");
+        }
+    }
+    assert!(
+        lowered >= 1,
+        "the search lowers some start's error: {recs:?}"
+    );
+    let splits = transient_by_suite(&ev, &recs);
+    assert_eq!(splits.len(), 1);
+    let s = &splits[0];
+    assert_eq!(
+        (s.suite.as_str(), s.episodes, s.completed),
+        (
+            "tracking/payload",
+            payload.len(),
+            payload.iter().filter(|r| r.end == "truncated").count()
+        )
+    );
+    assert!(s.searched_completed >= s.completed, "{s:?}");
+    assert!(s.searched_horizon_rms <= s.horizon_rms + 1e-12, "{s:?}");
+    assert!(s.line().starts_with("tracking/payload: the policy"));
+    // The same on one thread, to the bit.
+    let (_, again) = recover_failures(&p, &protocol(1), &track(1), &|_, _| {}).expect("search");
+    assert_eq!(format!("{recs:?}"), format!("{again:?}"));
+
+    let dir = scratch("transient");
+    write_report(&dir, &ev, &recs, &track(2), "test").expect("report");
+    let md = std::fs::read_to_string(dir.join("recoveries.md")).expect("report");
+    assert!(
+        md.starts_with("# How low can the start's error go?"),
+        "{md}"
+    );
+    assert!(md.contains("| tracking/payload | 6 |"), "{md}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("recoveries.json")).expect("json"))
+            .expect("json");
+    assert_eq!(
+        json["oracle"]["objective"],
+        serde_json::json!({"track": {"window_seconds": 0.5}})
+    );
+    assert_eq!(json["suites"][0]["suite"], "tracking/payload");
+
+    // The journal of a tracking search is not a survival search's.
+    let journal = dir.join(JOURNAL_FILE);
+    recover_failures_journaled(&p, &protocol(2), &track(2), &journal, &|_, _| {})
+        .expect("journaled");
+    let e = recover_failures_journaled(&p, &protocol(2), &oracle(2), &journal, &|_, _| {})
+        .expect_err("another search's journal");
+    assert!(format!("{e:#}").contains("journal"), "{e:#}");
+
+    assert!(
+        recs.iter().all(|r| r.corrected_settling_time.is_none()),
+        "a tracking episode is not timed to settling"
+    );
+    // A hover condition with a cable has its settling figures, the policy's and the searched
+    // ones (T_s of each corrected episode over its T_n); a tracking condition has none.
+    assert!(s.settling.is_none());
+    let hover = ProtocolConfig {
+        episodes: 4,
+        suites: vec!["hover".to_owned()],
+        hover_seconds: 3.0,
+        settling_eps: 0.05,
+        threads: 2,
+        ..ProtocolConfig::default()
+    };
+    let o = OracleConfig {
+        only: vec!["hover/payload".to_owned()],
+        ..track(2)
+    };
+    let (ev, recs) = recover_failures(&p, &hover, &o, &|_, _| {}).expect("hover search");
+    assert_eq!(recs.len(), 4);
+    let split = transient_by_suite(&ev, &recs);
+    let t = split[0]
+        .settling
+        .expect("a hover condition's settling figures");
+    let rows: Vec<_> = ev
+        .episodes
+        .iter()
+        .filter(|r| r.suite == "hover/payload")
+        .collect();
+    assert_eq!(
+        t.settled,
+        rows.iter().filter(|r| r.settling_time.is_some()).count()
+    );
+    let ratios: Vec<f64> = recs
+        .iter()
+        .zip(&rows)
+        .filter_map(|(r, row)| {
+            assert!(r.recovered || r.corrected_settling_time.is_none(), "{r:?}");
+            r.corrected_settling_time
+                .map(|ts| ts / row.natural_period.expect("T_n"))
+        })
+        .collect();
+    assert!(
+        !ratios.is_empty(),
+        "some corrected hover settles within 5 cm: {recs:?}"
+    );
+    assert_eq!(t.searched_settled, ratios.len());
+    assert!((t.searched_ratio - ratios.iter().sum::<f64>() / ratios.len() as f64).abs() < 1e-12);
+    for r in &recs {
+        if let Some(ts) = r.corrected_settling_time {
+            assert!((0.0..=3.0).contains(&ts), "{r:?}");
+        }
+    }
+
+    for (bad, name) in [
+        (
+            OracleConfig {
+                objective: Objective::Track {
+                    window_seconds: 0.0,
+                },
+                ..oracle(1)
+            },
+            "window_seconds",
+        ),
+        (
+            OracleConfig {
+                only: vec!["tracking/heavy".to_owned()],
+                ..oracle(1)
+            },
+            "tracking/heavy",
+        ),
+    ] {
+        let e = recover_failures(&p, &protocol(1), &bad, &|_, _| {}).expect_err("refused");
+        assert!(format!("{e:#}").contains(name), "{e:#}");
+    }
+}
+
+/// The survival search's settings read as they did before the objective and the condition
+/// filter existed, so that its earlier reports and journals still match.
+#[test]
+fn the_default_search_settings_serialise_as_before() {
+    let v = serde_json::to_value(OracleConfig::default()).expect("json");
+    let keys: Vec<&str> = v
+        .as_object()
+        .expect("object")
+        .keys()
+        .map(String::as_str)
+        .collect();
+    assert!(
+        !keys.contains(&"objective") && !keys.contains(&"only"),
+        "{keys:?}"
+    );
+    assert!(keys.contains(&"margin_seconds"), "{keys:?}");
+}
