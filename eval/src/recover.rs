@@ -1551,6 +1551,15 @@ pub fn demonstrations(recoveries: &[Recovery], source: &str) -> Result<Option<De
     Ok(all)
 }
 
+/// The mean of `v` (NaN when empty).
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
 /// One suite's figures with every episode, and without the starts the search could not save.
 #[derive(Debug, Clone, Serialize)]
 pub struct SuiteSplit {
@@ -1572,8 +1581,12 @@ pub struct SuiteSplit {
     pub rmse_saveable: f64,
 }
 
-/// Per suite (in the evaluation's order), the figures with and without the unsaved starts.
-pub fn split_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<SuiteSplit> {
+/// The evaluation's episodes and the search's results of each suite, in the evaluation's
+/// order of suites.
+fn by_suite<'a>(
+    ev: &'a Evaluation,
+    recoveries: &'a [Recovery],
+) -> Vec<(String, Vec<&'a EpisodeRow>, Vec<&'a Recovery>)> {
     let mut suites: Vec<String> = Vec::new();
     for r in &ev.episodes {
         if !suites.contains(&r.suite) {
@@ -1583,17 +1596,20 @@ pub fn split_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<SuiteSpli
     suites
         .into_iter()
         .map(|suite| {
-            let rows: Vec<_> = ev.episodes.iter().filter(|r| r.suite == suite).collect();
-            let recs: Vec<_> = recoveries.iter().filter(|r| r.suite == suite).collect();
+            let rows = ev.episodes.iter().filter(|r| r.suite == suite).collect();
+            let recs = recoveries.iter().filter(|r| r.suite == suite).collect();
+            (suite, rows, recs)
+        })
+        .collect()
+}
+
+/// Per suite (in the evaluation's order), the figures with and without the unsaved starts.
+pub fn split_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<SuiteSplit> {
+    by_suite(ev, recoveries)
+        .into_iter()
+        .map(|(suite, rows, recs)| {
             let unsaved = |stream: u64| recs.iter().any(|r| r.stream == stream && !r.recovered);
             let kept: Vec<_> = rows.iter().filter(|r| !unsaved(r.stream)).collect();
-            let mean = |v: &[f64]| {
-                if v.is_empty() {
-                    f64::NAN
-                } else {
-                    v.iter().sum::<f64>() / v.len() as f64
-                }
-            };
             SuiteSplit {
                 episodes: rows.len(),
                 failures: rows.iter().filter(|r| r.end != "truncated").count(),
@@ -1679,24 +1695,9 @@ impl TransientSplit {
 /// Per suite (in the evaluation's order) of a [`Objective::Track`] search, the policy's
 /// figures against the searched ones. Suites without searched episodes are left out.
 pub fn transient_by_suite(ev: &Evaluation, recoveries: &[Recovery]) -> Vec<TransientSplit> {
-    let mut suites: Vec<String> = Vec::new();
-    for r in &ev.episodes {
-        if !suites.contains(&r.suite) {
-            suites.push(r.suite.clone());
-        }
-    }
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            f64::NAN
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
-    suites
+    by_suite(ev, recoveries)
         .into_iter()
-        .filter_map(|suite| {
-            let rows: Vec<_> = ev.episodes.iter().filter(|r| r.suite == suite).collect();
-            let recs: Vec<_> = recoveries.iter().filter(|r| r.suite == suite).collect();
+        .filter_map(|(suite, rows, recs)| {
             if recs.is_empty() {
                 return None;
             }
@@ -1735,13 +1736,6 @@ fn settling_split(rows: &[&EpisodeRow], recs: &[&Recovery]) -> Option<SettlingSp
     if rows.iter().all(|r| r.natural_period.is_none()) {
         return None;
     }
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            f64::NAN
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
     let policy: Vec<f64> = rows.iter().filter_map(|r| r.settling_ratio).collect();
     let searched: Vec<f64> = recs
         .iter()
@@ -1804,27 +1798,35 @@ pub fn write_report(
             r.iterations
         );
     }
-    let write = |name: &str, bytes: &[u8]| -> Result<()> {
-        let p = dir.join(name);
-        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
-    };
-    write("recoveries.csv", csv.as_bytes())?;
-    if let Objective::Track { window_seconds } = oracle.objective {
-        return write_transient_report(dir, ev, recoveries, oracle, window_seconds, command);
-    }
+    write_file(dir, "recoveries.csv", csv.as_bytes())?;
     let splits = split_by_suite(ev, recoveries);
+    let transient = match oracle.objective {
+        Objective::Survive => None,
+        Objective::Track { window_seconds } => {
+            Some((window_seconds, transient_by_suite(ev, recoveries)))
+        }
+    };
+    let suites = match &transient {
+        None => serde_json::to_value(&splits),
+        Some((_, t)) => serde_json::to_value(t),
+    }
+    .context("cannot encode the suites' figures")?;
     let json = serde_json::json!({
         "oracle": oracle,
         "protocol": ev.protocol,
         "recoveries": recoveries,
-        "suites": splits,
+        "suites": suites,
     });
-    write(
+    write_file(
+        dir,
         "recoveries.json",
         serde_json::to_string_pretty(&json)
             .context("cannot encode the recoveries")?
             .as_bytes(),
     )?;
+    if let Some((window_seconds, t)) = transient {
+        return write_transient_report(dir, ev, recoveries, &t, oracle, window_seconds, command);
+    }
 
     let mut md = String::new();
     let saved = recoveries.iter().filter(|r| r.recovered).count();
@@ -1918,38 +1920,28 @@ pub fn write_report(
             r.correction_max
         );
     }
-    let path = dir.join("recoveries.md");
-    write("recoveries.md", md.as_bytes())?;
-    Ok(path)
+    write_file(dir, "recoveries.md", md.as_bytes())?;
+    Ok(dir.join("recoveries.md"))
 }
 
-/// [`write_report`]'s JSON and Markdown for a [`Objective::Track`] search.
+/// Writes `bytes` to `dir/name`.
+fn write_file(dir: &std::path::Path, name: &str, bytes: &[u8]) -> Result<()> {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
+}
+
+/// [`write_report`]'s Markdown for a [`Objective::Track`] search, whose per-suite figures are
+/// `splits`.
 fn write_transient_report(
     dir: &std::path::Path,
     ev: &Evaluation,
     recoveries: &[Recovery],
+    splits: &[TransientSplit],
     oracle: &OracleConfig,
     window_seconds: f64,
     command: &str,
 ) -> Result<std::path::PathBuf> {
     use std::fmt::Write as _;
-    let write = |name: &str, bytes: &[u8]| -> Result<()> {
-        let p = dir.join(name);
-        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
-    };
-    let splits = transient_by_suite(ev, recoveries);
-    let json = serde_json::json!({
-        "oracle": oracle,
-        "protocol": ev.protocol,
-        "recoveries": recoveries,
-        "suites": splits,
-    });
-    write(
-        "recoveries.json",
-        serde_json::to_string_pretty(&json)
-            .context("cannot encode the searched starts")?
-            .as_bytes(),
-    )?;
     let mut md = String::new();
     let _ = writeln!(md, "# How low can the start's error go?\n");
     let _ = writeln!(md, "Command: `{command}`\n");
@@ -1976,7 +1968,7 @@ fn write_transient_report(
         "| suite | episodes | policy: completed | RMSE all [cm] | RMSE completed [cm] | RMS over the first {horizon:.1} s [cm] | searched: completed | RMSE all [cm] | RMSE completed [cm] | RMS over the first {horizon:.1} s [cm] |"
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|");
-    for s in &splits {
+    for s in splits {
         let _ = writeln!(
             md,
             "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {} | {:.2} | {:.2} | {:.2} |",
@@ -2053,7 +2045,6 @@ fn write_transient_report(
             r.correction_max
         );
     }
-    let path = dir.join("recoveries.md");
-    write("recoveries.md", md.as_bytes())?;
-    Ok(path)
+    write_file(dir, "recoveries.md", md.as_bytes())?;
+    Ok(dir.join("recoveries.md"))
 }
