@@ -585,7 +585,10 @@ fn run(cli: Cli) -> Result<()> {
                             file.display()
                         );
                     }
-                    None => println!("demonstrations: none (no failure was recovered)"),
+                    None if objective.is_survive() => {
+                        println!("demonstrations: none (no failure was recovered)")
+                    }
+                    None => println!("demonstrations: none (no searched episode completed)"),
                 }
             }
         }

@@ -51,8 +51,8 @@ pub enum Objective {
     Survive,
     /// Lower the start's error: every episode of the protocol is searched, over its first
     /// `window_seconds`, for the correction with the lowest RMS payload error over the
-    /// window and the settling span after it whose episode still completes (or, for a start
-    /// the policy loses, the one that survives longest); all iterations are run.
+    /// window and the settling span after it whose episode still completes (where none is
+    /// found, the lowest-cost correction, flown to its end); all iterations are run.
     Track {
         /// Length of the correction window from the episode's start, s.
         window_seconds: f64,
@@ -343,11 +343,13 @@ pub fn read_recoveries(
         ),
     ] {
         if found != want {
+            // A field either side leaves out (a default objective, no `only`) differs too.
             let differs = want
                 .as_object()
                 .into_iter()
+                .chain(found.as_object())
                 .flatten()
-                .find(|(k, v)| found.get(k.as_str()) != Some(*v))
+                .find(|(k, _)| found.get(k.as_str()) != want.get(k.as_str()))
                 .map_or_else(|| "its fields".to_owned(), |(k, _)| format!("`{k}`"));
             bail!(
                 "{}: the earlier search ran under other {what} ({differs} differs): found \
@@ -413,12 +415,6 @@ fn recover(
         env.validate()
             .with_context(|| format!("record_history {h}: the environment with that history"))?;
     }
-    let ev = protocol::evaluate(
-        policy,
-        p,
-        &|_| {},
-        &std::sync::atomic::AtomicBool::new(false),
-    )?;
     // The evaluation's rows are in the plan's episode order.
     let batches = protocol::plan(&policy.env, p)?;
     // The hover conditions, whose corrected episodes the tracking search times to settling.
@@ -438,6 +434,12 @@ fn recover(
                 .join(", ")
         );
     }
+    let ev = protocol::evaluate(
+        policy,
+        p,
+        &|_| {},
+        &std::sync::atomic::AtomicBool::new(false),
+    )?;
     let specs = batches
         .iter()
         .flat_map(|b| b.specs.iter().map(move |s| (&b.group.name, s)));
@@ -562,6 +564,10 @@ const JOURNAL_FORMAT: &str = "roverfly-eval recover journal, version 1";
 /// search (or to what it records) gives other results from the same inputs, so that journals
 /// of the older search are refused instead of mixed with the new one's results.
 const SEARCH_VERSION: u32 = 1;
+/// The tracking search's own version, in the headers of its journals only (the survival
+/// search's stay as they were): 2 since a start the policy completes is flown to its end at
+/// once, so it counts as completed even when no later best does.
+const TRACK_SEARCH_VERSION: u32 = 2;
 /// No journal line is longer: a correction is a few thousand numbers at most.
 const MAX_JOURNAL_LINE: u64 = 4 << 20;
 
@@ -643,6 +649,7 @@ fn journal_header(
     Ok(serde_json::json!({
         "format": JOURNAL_FORMAT,
         "search_version": SEARCH_VERSION,
+        "track_search_version": (!oracle.objective.is_survive()).then_some(TRACK_SEARCH_VERSION),
         "policy": {
             "probe": policy_probe(policy)?,
             "kind": pv.kind,
@@ -956,6 +963,17 @@ fn check_entry(
             .all(|x| x.is_finite()),
         "a value that is not a finite number"
     );
+    ensure!(
+        oracle.objective.is_survive()
+            || r.horizon_rms
+                .is_some_and(|h| h.iter().all(|x| x.is_finite())),
+        "a tracking search's entry without finite errors over the horizon"
+    );
+    ensure!(
+        r.corrected_settling_time
+            .is_none_or(|t| t.is_finite() && t >= 0.0),
+        "a settling time that is not a finite, non-negative number"
+    );
     Ok(from..to)
 }
 
@@ -1162,12 +1180,6 @@ fn start_facts(env: &Env) -> StartFacts {
     }
 }
 
-/// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
-/// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
-/// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps. With
-/// [`Keep::Flight`], the first candidate's observation and flown action at each step inside
-/// the window are appended to the demonstrations; with [`Keep::Errors`], each flight keeps
-/// its error series.
 /// What [`fly`] keeps besides each flight's figures.
 enum Keep<'a> {
     /// Nothing.
@@ -1178,6 +1190,12 @@ enum Keep<'a> {
     Flight(&'a mut Demonstrations),
 }
 
+/// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
+/// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
+/// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps. With
+/// [`Keep::Flight`], the first candidate's observation and flown action at each step inside
+/// the window are appended to the demonstrations; with [`Keep::Errors`], each flight keeps
+/// its error series.
 fn fly(
     policy: &mut dyn EvalPolicy,
     spec: &EpisodeSpec,
@@ -1402,7 +1420,7 @@ fn search(
     let mut completed: Option<(f64, Vec<f32>, Flight, Flight)> = None;
     let mut refine_left: Option<usize> = None;
     let track = !cfg.objective.is_survive();
-    // The tracking search runs every iteration: its first completed candidate is the policy.
+    // The tracking search runs every iteration.
     let refine = if track {
         cfg.iterations
     } else {
@@ -1448,11 +1466,24 @@ fn search(
             .enumerate()
             .map(|(i, f)| (cost_of(f), i))
             .collect();
-        if it == 0 {
-            policy_horizon_rms = flights.first().map_or(f64::NAN, |f| f.rms_error);
-        }
         scored.sort_by(|x, y| x.0.total_cmp(&y.0));
         let (c0, i0) = scored[0];
+        if it == 0 {
+            policy_horizon_rms = flights.first().map_or(f64::NAN, |f| f.rms_error);
+            // The policy itself is the tracking search's first completed candidate where it
+            // completes: flown to the end now if it is not this iteration's best (the best is
+            // flown below), so that a later best that crashes after the horizon cannot leave
+            // a start the policy completes without a completed correction.
+            if let (true, true, Some(f)) = (track, i0 != 0, flights.first()) {
+                if !f.failed() {
+                    let whole = fly_whole(policy, &cands[0])?;
+                    if !whole.failed() {
+                        completed = Some((cost_of(f), cands[0].clone(), f.clone(), whole));
+                        refine_left.get_or_insert(refine);
+                    }
+                }
+            }
+        }
         let improved = best.as_ref().is_none_or(|(c, _, _)| c0 < *c);
         if improved {
             best = Some((c0, cands[i0].clone(), flights[i0].clone()));
@@ -1549,6 +1580,11 @@ pub fn demonstrations(recoveries: &[Recovery], source: &str) -> Result<Option<De
         }
     }
     Ok(all)
+}
+
+/// A CSV cell: the number, or empty.
+fn opt(v: Option<f64>) -> String {
+    v.map_or_else(String::new, |x| x.to_string())
 }
 
 /// The mean of `v` (NaN when empty).
@@ -1769,13 +1805,14 @@ pub fn write_report(
     let mut csv = String::from(
         "suite,seed,stream,mass,length,end,end_time,payload_error,payload_speed_error,\
          cable_tilt_deg,quad_horizontal_offset,action_delay,correction_from,recovered,corrected_end,\
-         corrected_end_time,corrected_rmse,corrected_window_margin,correction_max,iterations\n",
+         corrected_end_time,corrected_rmse,corrected_window_margin,correction_max,iterations,\
+         policy_horizon_rms,corrected_horizon_rms,corrected_settling_time\n",
     );
     for r in recoveries {
         let s = &r.start;
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.suite,
             r.seed,
             r.stream,
@@ -1795,7 +1832,10 @@ pub fn write_report(
             r.corrected_rmse,
             r.corrected_window_margin,
             r.correction_max,
-            r.iterations
+            r.iterations,
+            opt(r.horizon_rms.map(|h| h[0])),
+            opt(r.horizon_rms.map(|h| h[1])),
+            opt(r.corrected_settling_time)
         );
     }
     write_file(dir, "recoveries.csv", csv.as_bytes())?;
@@ -1952,8 +1992,8 @@ fn write_transient_report(
          constant over {:.0} ms knots, over the episode's first {window_seconds:.1} s; a candidate \
          scores its RMS payload error over those seconds and a further {:.1} s with the policy \
          alone (surviving first); {} candidates × {} iterations; the best correction is kept only \
-         if its episode, flown to the end with the policy after the window, completes (for a \
-         start the policy loses, the best that survives longest). *Searched*: the episodes \
+         if its episode, flown to the end with the policy after the window, completes (where \
+         none does, the lowest-cost correction is flown to its end). *Searched*: the episodes \
          flown so. Each searched figure is one that a controller reaches from the same starts \
          (the correction over the start, the policy after it): it bounds the best possible \
          from above, not from below.\n",
@@ -2007,7 +2047,8 @@ fn write_transient_report(
     }
     let _ = writeln!(
         md,
-        "\n| suite | stream | m_P | l | e₀ [cm] | cable tilt [°] | quad offset [cm] | policy: end | t [s] | RMSE [cm] | RMS over the start [cm] | T_s [s] | searched: end | t [s] | RMSE [cm] | RMS over the start [cm] | T_s [s] | max δ |"
+        "\nPer episode (the RMS over the first {horizon:.1} s covers the steps flown, for an episode \
+         that ends sooner):\n\n| suite | stream | m_P | l | e₀ [cm] | cable tilt [°] | quad offset [cm] | policy: end | t [s] | RMSE [cm] | RMS over the first {horizon:.1} s [cm] | T_s [s] | searched: end | t [s] | RMSE [cm] | RMS over the first {horizon:.1} s [cm] | T_s [s] | max δ |"
     );
     let _ = writeln!(
         md,

@@ -694,6 +694,21 @@ fn the_tracking_search_lowers_every_episodes_start_and_keeps_only_completed_corr
         serde_json::json!({"track": {"window_seconds": 0.5}})
     );
     assert_eq!(json["suites"][0]["suite"], "tracking/payload");
+    let csv = std::fs::read_to_string(dir.join("recoveries.csv")).expect("csv");
+    assert!(
+        csv.lines().next().is_some_and(
+            |h| h.ends_with("policy_horizon_rms,corrected_horizon_rms,corrected_settling_time")
+        ),
+        "{csv}"
+    );
+    // Replayed by a survival search, the report names the setting that differs.
+    let e = roverfly_eval::recover::read_recoveries(
+        &dir.join("recoveries.json"),
+        &protocol(2),
+        &oracle(2),
+    )
+    .expect_err("another search's report");
+    assert!(format!("{e:#}").contains("`objective` differs"), "{e:#}");
 
     // The journal of a tracking search is not a survival search's.
     let journal = dir.join(JOURNAL_FILE);
