@@ -1127,12 +1127,8 @@ impl Flight {
     /// Lower is better; every surviving candidate beats every failing one, and a later failure
     /// beats an earlier one.
     fn cost(&self, horizon: usize) -> f64 {
-        let fail = if self.failed() {
-            1000.0 + 10.0 * (horizon - self.steps.min(horizon)) as f64 / horizon.max(1) as f64
-        } else {
-            0.0
-        };
-        fail + self.mean_error
+        self.fail_penalty(horizon)
+            + self.mean_error
             + 0.5 * self.window_margin
             + self.last_errors.0
             + 0.2 * self.last_errors.1
@@ -1142,12 +1138,17 @@ impl Flight {
     /// failing one and a later failure an earlier one; among the survivors, the lower RMS
     /// payload error over the horizon wins.
     fn track_cost(&self, horizon: usize) -> f64 {
-        let fail = if self.failed() {
+        self.fail_penalty(horizon) + self.rms_error
+    }
+
+    /// Both costs' first term: 0 for a candidate that survives the horizon, else 1000 plus up
+    /// to 10 the earlier it fails, so that every survivor beats every failure.
+    fn fail_penalty(&self, horizon: usize) -> f64 {
+        if self.failed() {
             1000.0 + 10.0 * (horizon - self.steps.min(horizon)) as f64 / horizon.max(1) as f64
         } else {
             0.0
-        };
-        fail + self.rms_error
+        }
     }
 }
 
@@ -1390,6 +1391,7 @@ fn search(
     let knots = window.len().div_ceil(knot_steps);
     let dim = knots * act_dim;
 
+    let track = !cfg.objective.is_survive();
     // One candidate, corrected over the window, flown to the episode's end.
     let fly_whole = |policy: &mut dyn EvalPolicy, correction: &Vec<f32>| -> Result<Flight> {
         fly(
@@ -1399,11 +1401,7 @@ fn search(
             knot_steps,
             window.clone(),
             episode_steps,
-            if cfg.objective.is_survive() {
-                Keep::Nothing
-            } else {
-                Keep::Errors
-            },
+            if track { Keep::Errors } else { Keep::Nothing },
         )?
         .into_iter()
         .next()
@@ -1419,7 +1417,6 @@ fn search(
     // episode).
     let mut completed: Option<(f64, Vec<f32>, Flight, Flight)> = None;
     let mut refine_left: Option<usize> = None;
-    let track = !cfg.objective.is_survive();
     // The tracking search runs every iteration.
     let refine = if track {
         cfg.iterations
