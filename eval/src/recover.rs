@@ -32,7 +32,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{bail, ensure, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats};
+use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats, RewardTerm, RewardTerms};
 use roverfly_common::policy::Demonstrations;
 use serde::{Deserialize, Serialize};
 
@@ -199,6 +199,20 @@ pub struct StartFacts {
     pub action_delay: f64,
 }
 
+/// The training reward (the run's own reward configuration) of one episode flown by the
+/// policy alone and with its searched correction.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeReturns {
+    /// The policy's episode: the sum of its rewards.
+    pub policy: f64,
+    /// The corrected episode: the sum of its rewards.
+    pub corrected: f64,
+    /// The policy's episode: each weighted reward term's mean over its steps.
+    pub policy_terms: RewardTerms,
+    /// The corrected episode: the same.
+    pub corrected_terms: RewardTerms,
+}
+
 /// One failed episode, and what the search found.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Recovery {
@@ -253,6 +267,11 @@ pub struct Recovery {
     /// when it completes and settles (the protocol's ε and τ on ‖x_P − x_P^d‖), s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corrected_settling_time: Option<f64>,
+    /// The training reward of the policy's own episode and of the corrected one, each flown
+    /// to its end: does the reward the policy was trained on prefer the searched flight?
+    /// (Absent from journals written before it was recorded.)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub returns: Option<EpisodeReturns>,
     /// For a recovered episode, when [`OracleConfig::demonstrations`] asks, the corrected
     /// flight over the correction window: each step's observation and the corrected action
     /// flown there (for `ppo.demonstrations`; written by `recover --demonstrations`, not part
@@ -1561,6 +1580,12 @@ fn search(
         corrected_settling_time: settling
             .filter(|_| track && recovered)
             .and_then(|(eps, tau)| crate::metrics::settling_time(&whole.errors, dt, eps, tau)),
+        returns: Some(EpisodeReturns {
+            policy: stats.episode_return,
+            corrected: corrected.episode_return,
+            policy_terms: stats.reward_terms,
+            corrected_terms: corrected.reward_terms,
+        }),
         demonstration: None,
     };
     Ok((recovery, window))
@@ -1803,13 +1828,14 @@ pub fn write_report(
         "suite,seed,stream,mass,length,end,end_time,payload_error,payload_speed_error,\
          cable_tilt_deg,quad_horizontal_offset,action_delay,correction_from,recovered,corrected_end,\
          corrected_end_time,corrected_rmse,corrected_window_margin,correction_max,iterations,\
-         policy_horizon_rms,corrected_horizon_rms,corrected_settling_time\n",
+         policy_horizon_rms,corrected_horizon_rms,corrected_settling_time,policy_return,\
+         corrected_return\n",
     );
     for r in recoveries {
         let s = &r.start;
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.suite,
             r.seed,
             r.stream,
@@ -1832,7 +1858,9 @@ pub fn write_report(
             r.iterations,
             opt(r.horizon_rms.map(|h| h[0])),
             opt(r.horizon_rms.map(|h| h[1])),
-            opt(r.corrected_settling_time)
+            opt(r.corrected_settling_time),
+            opt(r.returns.map(|x| x.policy)),
+            opt(r.returns.map(|x| x.corrected))
         );
     }
     write_file(dir, "recoveries.csv", csv.as_bytes())?;
@@ -1961,6 +1989,76 @@ pub fn write_report(
     Ok(dir.join("recoveries.md"))
 }
 
+/// The training reward of the policy's flights against the searched ones, per suite, over the
+/// episodes that both complete (the searched objective is the payload error alone; the reward
+/// the policy was trained on weighs more than that): the Markdown section of
+/// [`write_transient_report`]. Nothing where no recovery carries its returns (journals
+/// written before they were recorded).
+fn write_returns(md: &mut String, recoveries: &[Recovery]) {
+    use std::fmt::Write as _;
+    let mut suites: Vec<&str> = Vec::new();
+    for r in recoveries {
+        if !suites.contains(&r.suite.as_str()) {
+            suites.push(&r.suite);
+        }
+    }
+    let both = |suite: &str| -> Vec<EpisodeReturns> {
+        recoveries
+            .iter()
+            .filter(|r| r.suite == suite && r.recovered && r.end == "truncated")
+            .filter_map(|r| r.returns)
+            .collect()
+    };
+    if suites.iter().all(|s| both(s).is_empty()) {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\nThe training reward (the run's reward configuration, undiscounted sum over the episode) \
+         of the episodes both the policy and its searched correction complete; then each \
+         weighted reward term's mean per step, the policy's → the searched flight's.\n"
+    );
+    let terms = RewardTerm::ALL
+        .iter()
+        .map(|t| format!(" {} |", t.name()))
+        .collect::<String>();
+    let _ = writeln!(
+        md,
+        "| suite | episodes | policy: return | searched: return | searched higher |{terms}"
+    );
+    let _ = writeln!(
+        md,
+        "|---|---|---|---|---|{}",
+        "---|".repeat(RewardTerm::COUNT)
+    );
+    for suite in suites {
+        let rs = both(suite);
+        if rs.is_empty() {
+            continue;
+        }
+        let n = rs.len() as f64;
+        let avg = |f: &dyn Fn(&EpisodeReturns) -> f64| rs.iter().map(f).sum::<f64>() / n;
+        let cells = RewardTerm::ALL
+            .iter()
+            .map(|&t| {
+                format!(
+                    " {:.4} → {:.4} |",
+                    avg(&|x| x.policy_terms[t]),
+                    avg(&|x| x.corrected_terms[t])
+                )
+            })
+            .collect::<String>();
+        let _ = writeln!(
+            md,
+            "| {suite} | {} | {:.1} | {:.1} | {} |{cells}",
+            rs.len(),
+            avg(&|x| x.policy),
+            avg(&|x| x.corrected),
+            rs.iter().filter(|x| x.corrected > x.policy).count()
+        );
+    }
+}
+
 /// Writes `bytes` to `dir/name`.
 fn write_file(dir: &std::path::Path, name: &str, bytes: &[u8]) -> Result<()> {
     let p = dir.join(name);
@@ -2042,6 +2140,7 @@ fn write_transient_report(
             );
         }
     }
+    write_returns(&mut md, recoveries);
     let _ = writeln!(
         md,
         "\nPer episode (the RMS over the first {horizon:.1} s covers the steps flown, for an episode \

@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use roverfly_common::env::RewardTerm;
 use roverfly_eval::policy;
 use roverfly_eval::protocol::ProtocolConfig;
 use roverfly_eval::recover::{
@@ -651,6 +652,21 @@ fn the_tracking_search_lowers_every_episodes_start_and_keeps_only_completed_corr
             lowered += usize::from(searched < policy);
         }
         assert_eq!(r.recovered, r.corrected_end == "truncated", "{r:?}");
+        // The training reward of both flights, each flown to its end. The policy's own
+        // flight is flown alone, the evaluation's in a batch: equal up to the batched
+        // matmuls' rounding where both complete. A correction of zero is the policy's flight.
+        let ret = r.returns.expect("the returns");
+        assert!(ret.policy.is_finite() && ret.corrected.is_finite(), "{r:?}");
+        if row.end == "truncated" && r.end == "truncated" {
+            assert!(
+                (ret.policy - row.episode_return).abs() <= 1e-3 * row.episode_return.abs(),
+                "{ret:?} against the evaluation's {}",
+                row.episode_return
+            );
+        }
+        if r.correction.iter().all(|&d| d == 0.0) {
+            assert_eq!(ret.policy.to_bits(), ret.corrected.to_bits(), "{r:?}");
+        }
         // The reported cost is the kept candidate's RMS error (it survives the horizon).
         if r.recovered {
             assert!((r.cost - searched).abs() < 1e-12, "{r:?}");
@@ -686,6 +702,19 @@ fn the_tracking_search_lowers_every_episodes_start_and_keeps_only_completed_corr
         "{md}"
     );
     assert!(md.contains("| tracking/payload | 6 |"), "{md}");
+    let both = recs
+        .iter()
+        .filter(|r| r.recovered && r.end == "truncated")
+        .count();
+    assert!(both >= 1, "{recs:?}");
+    assert!(
+        md.contains("| suite | episodes | policy: return | searched: return | searched higher |")
+            && md.lines().any(
+                |l| l.starts_with(&format!("| tracking/payload | {both} | "))
+                    && l.matches(" → ").count() == RewardTerm::COUNT
+            ),
+        "{md}"
+    );
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("recoveries.json")).expect("json"))
             .expect("json");
@@ -696,9 +725,10 @@ fn the_tracking_search_lowers_every_episodes_start_and_keeps_only_completed_corr
     assert_eq!(json["suites"][0]["suite"], "tracking/payload");
     let csv = std::fs::read_to_string(dir.join("recoveries.csv")).expect("csv");
     assert!(
-        csv.lines().next().is_some_and(
-            |h| h.ends_with("policy_horizon_rms,corrected_horizon_rms,corrected_settling_time")
-        ),
+        csv.lines().next().is_some_and(|h| h.ends_with(
+            "policy_horizon_rms,corrected_horizon_rms,corrected_settling_time,policy_return,\
+                 corrected_return"
+        )),
         "{csv}"
     );
     // Replayed by a survival search, the report names the setting that differs.
