@@ -483,15 +483,32 @@ fn frozen_actor_with_large_weights_catches_up() {
     let mut obs = Observer::new(&ep, false, &prefix, run);
     let (v, _) = obs.wait_until("training with 4 MB weights", T, |v, _| v >= 3);
     wait_actor_version(&a1, v, T);
+    // The learner's pace with both actors running, over as long as the freeze will last: the
+    // freeze is judged against it, so that a loaded machine (slower in both windows) does not
+    // read as a stall.
+    let (v_before, _) = obs.wait_until("a version", T, |_, _| true);
+    std::thread::sleep(Duration::from_secs(7));
+    let (v_stop, _) = obs.wait_until("a version", T, |_, _| true);
+    wait_actor_version(&a1, v_stop, T);
     a1.signal("STOP");
     let (v_stop, _) = obs.wait_until("a version", T, |_, _| true);
     std::thread::sleep(Duration::from_secs(7));
     let (v_during, _) = obs.wait_until("the learner goes on", T, |_, _| true);
     a1.signal("CONT");
-    eprintln!("7 s with actor 1 frozen: v{v_stop} → v{v_during}");
+    let (paced, frozen) = (
+        v_stop.saturating_sub(v_before),
+        v_during.saturating_sub(v_stop),
+    );
+    eprintln!(
+        "7 s with both actors: {paced} versions; 7 s with actor 1 frozen: v{v_stop} → v{v_during}"
+    );
+    // Stalled behind the frozen actor, the learner would publish next to nothing; with one of
+    // its two actors it keeps its pace or better (measured on the 2-core VM beside a CI run:
+    // 12 versions in the 7 s before, 27 during), so a quarter of it is the bar.
     assert!(
-        v_during >= v_stop + 20,
-        "the learner stalled behind the frozen actor: v{v_stop} → v{v_during}"
+        frozen >= 4 && 4 * frozen >= paced,
+        "the learner stalled behind the frozen actor: v{v_stop} → v{v_during} in 7 s, against \
+         {paced} versions in 7 s before the freeze"
     );
     // Both actors end up with the newest weights.
     let (v_now, _) = obs.wait_until("a version", T, |_, _| true);
