@@ -1994,14 +1994,9 @@ pub fn write_report(
 /// the policy was trained on weighs more than that): the Markdown section of
 /// [`write_transient_report`]. Nothing where no recovery carries its returns (journals
 /// written before they were recorded).
-fn write_returns(md: &mut String, recoveries: &[Recovery]) {
+fn write_returns(md: &mut String, recoveries: &[Recovery], splits: &[TransientSplit]) {
     use std::fmt::Write as _;
-    let mut suites: Vec<&str> = Vec::new();
-    for r in recoveries {
-        if !suites.contains(&r.suite.as_str()) {
-            suites.push(&r.suite);
-        }
-    }
+    let suites: Vec<&str> = splits.iter().map(|s| s.suite.as_str()).collect();
     let both = |suite: &str| -> Vec<EpisodeReturns> {
         recoveries
             .iter()
@@ -2036,8 +2031,7 @@ fn write_returns(md: &mut String, recoveries: &[Recovery]) {
         if rs.is_empty() {
             continue;
         }
-        let n = rs.len() as f64;
-        let avg = |f: &dyn Fn(&EpisodeReturns) -> f64| rs.iter().map(f).sum::<f64>() / n;
+        let avg = |f: &dyn Fn(&EpisodeReturns) -> f64| mean(&rs.iter().map(f).collect::<Vec<_>>());
         let cells = RewardTerm::ALL
             .iter()
             .map(|&t| {
@@ -2140,7 +2134,7 @@ fn write_transient_report(
             );
         }
     }
-    write_returns(&mut md, recoveries);
+    write_returns(&mut md, recoveries, splits);
     let _ = writeln!(
         md,
         "\nPer episode (the RMS over the first {horizon:.1} s covers the steps flown, for an episode \
