@@ -474,7 +474,8 @@ mod tests {
 
     /// One source of defaults: an empty configuration file trains exactly what the embedded
     /// `configs/default.toml` (the README's first command) trains, less its behaviour-cloning
-    /// term, whose files belong to the repository, not to the structs.
+    /// term, whose files belong to the repository, not to the structs, and with the paper's
+    /// network, which stays the structs' default, where the file flies the study's flat MLP.
     #[test]
     fn the_built_in_defaults_are_the_embedded_default_file() {
         let empty = TrainConfig::from_toml_str("", &[]).expect("empty config");
@@ -484,6 +485,13 @@ mod tests {
             file.ppo.demonstrations.take().is_some(),
             "the default imitates the study's demonstrations"
         );
+        assert_eq!(empty.policy, PolicyConfig::default());
+        assert_eq!(
+            file.policy,
+            PolicyConfig::reference(),
+            "the default flies the reference code's flat MLP"
+        );
+        file.policy = PolicyConfig::default();
         assert_eq!(
             empty, file,
             "configs/default.toml and the structs' defaults differ"
@@ -491,11 +499,11 @@ mod tests {
         assert_eq!(empty.hash(), file.hash());
     }
 
-    /// `configs/ppo.toml` is the default recipe without the study's two additions (the
-    /// behaviour-cloning term and the no-payload emphasis): the plain recipe, for runs that
-    /// change what the demonstrations were recorded under.
+    /// `configs/ppo.toml` is the default recipe without the study's three additions (the
+    /// behaviour-cloning term, the no-payload emphasis and the flat MLP): the plain recipe, for
+    /// runs that change what the demonstrations were recorded under.
     #[test]
-    fn the_plain_recipe_is_the_default_less_its_two_additions() {
+    fn the_plain_recipe_is_the_default_less_its_three_additions() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
         let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
         let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
@@ -503,6 +511,8 @@ mod tests {
         assert_eq!(d.env.randomization.no_payload_fraction, 0.2);
         d.ppo.demonstrations = None;
         d.env.randomization.no_payload_fraction = 0.0;
+        assert_eq!(d.policy, PolicyConfig::reference());
+        d.policy = PolicyConfig::default();
         assert_eq!(
             plain, d,
             "configs/ppo.toml is not the default less its additions"

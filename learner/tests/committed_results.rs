@@ -90,43 +90,37 @@ fn the_study_recipes_still_train() {
 }
 
 /// The default configuration (`configs/default.toml`, the README's first command) trains what
-/// the study trained for rows 33 and 33c at three seeds (row 33's written configuration with
-/// the no-payload emphasis), with the merged demonstration file replaced by the two committed
-/// files it was merged from, and those read under its layout to the 178 176 rows the study's
-/// runs imitated.
+/// the study trained for row 38 at three seeds: the configuration its seed-1 run wrote, which
+/// names the three committed demonstration files, read under its layout to the 235 776 rows
+/// those runs imitated.
 #[test]
 fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
         .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
-    let used = results().join("study/screening/s-dagger1-s1/config.used.toml.txt");
-    let sets = [
-        "env.randomization.no_payload_fraction=0.2".to_owned(),
-        "run_name=default".to_owned(),
-    ];
-    let mut study =
-        TrainConfig::from_file(&used, &sets).unwrap_or_else(|e| panic!("{}: {e}", used.display()));
+    let used = results().join("study/screening/s-flattrack-s1/config.toml");
+    let mut study = TrainConfig::from_file(&used, &["run_name=default".to_owned()])
+        .unwrap_or_else(|e| panic!("{}: {e}", used.display()));
+    // Row 38's seed 1 ran with two update threads, seeds 2 and 3 with one: threads change the
+    // order gradients are summed in, not the recipe.
+    study.ppo.threads = preset.ppo.threads;
+    assert_eq!(
+        preset, study,
+        "configs/default.toml is not row 38's configuration"
+    );
+    for n in [2, 3] {
+        let p = results().join(format!("study/screening/s-flattrack-s{n}/config.toml"));
+        let mut other = TrainConfig::from_file(&p, &["run_name=default".to_owned()])
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        other.ppo.threads = preset.ppo.threads;
+        other.seed = preset.seed;
+        assert_eq!(preset, other, "row 38's seed {n} trained another recipe");
+    }
     let dc = preset
         .ppo
         .demonstrations
         .clone()
         .expect("the default imitates demonstrations");
-    let sdc = study
-        .ppo
-        .demonstrations
-        .as_mut()
-        .expect("row 33 imitated demonstrations");
-    assert_eq!(sdc.file, Path::new("runs/dagger/dagger1.safetensors.gz"));
-    assert!(sdc.more_files.is_empty());
-    sdc.file = dc.file.clone();
-    sdc.more_files = dc.more_files.clone();
-    // Row 33 ran with two update threads, row 33c with one: threads change the order gradients
-    // are summed in, not the recipe.
-    study.ppo.threads = preset.ppo.threads;
-    assert_eq!(
-        preset, study,
-        "configs/default.toml is not row 33c's configuration"
-    );
     let files: Vec<_> = dc.files().iter().map(|f| root.join(f)).collect();
     let d = roverfly_common::policy::Demonstrations::read_joined(
         &files,
@@ -135,7 +129,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
     d.check_env(&preset.env)
         .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
-    assert_eq!(d.rows(), 178_176, "the rows rows 33 and 33c imitated");
+    assert_eq!(d.rows(), 235_776, "the rows row 38 imitated");
     // The rows fix what they were recorded under: the default with another history or
     // action filter is refused (such a run trains from configs/ppo.toml).
     for set in [
@@ -163,6 +157,6 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
             .clone()
             .for_env(&other.env)
             .unwrap_or_else(|e| panic!("H {h}: {e}"));
-        assert_eq!((cut.rows(), cut.layout().history), (178_176, h));
+        assert_eq!((cut.rows(), cut.layout().history), (235_776, h));
     }
 }
