@@ -54,6 +54,24 @@ pub fn steady_state_error(error: &[f64], dt: f64, window: f64) -> Option<f64> {
     Some(tail.iter().map(|e| e.abs()).sum::<f64>() / k as f64)
 }
 
+/// The steady-state offset: the mean signed per-axis error over the same tail as
+/// [`steady_state_error`]. Its norm equals e_ss for a constant bias and falls toward 0 for a
+/// residual oscillation about the target, so the two tell a bias from a swing. `None` for an
+/// empty series.
+pub fn steady_state_offset(error_axes: &[[f64; 3]], dt: f64, window: f64) -> Option<[f64; 3]> {
+    if error_axes.is_empty() {
+        return None;
+    }
+    let k = ((window / dt).round() as usize).clamp(1, error_axes.len());
+    let mut mean = [0.0; 3];
+    for e in &error_axes[error_axes.len() - k..] {
+        for (m, x) in mean.iter_mut().zip(e) {
+            *m += x / k as f64;
+        }
+    }
+    Some(mean)
+}
+
 /// The cable pendulum's natural period T_n = 2π sqrt(l / g), s.
 pub fn natural_period(cable_length: f64, gravity: f64) -> f64 {
     2.0 * std::f64::consts::PI * (cable_length / gravity).sqrt()
@@ -195,6 +213,39 @@ mod tests {
         assert_relative_eq!(steady_state_error(&e, 0.1, 0.5).expect("some"), 97.0);
         assert_relative_eq!(steady_state_error(&[-2.0], 0.1, 0.5).expect("some"), 2.0);
         assert!(steady_state_error(&[], 0.1, 0.5).is_none());
+    }
+
+    #[test]
+    fn steady_state_offset_tells_a_bias_from_an_oscillation() {
+        let dt = 0.01;
+        // A 1.5 cm bias along x with a 1 cm, 0.5 s oscillation along y over the last 0.5 s.
+        let e: Vec<[f64; 3]> = (0..300)
+            .map(|k| {
+                let t = k as f64 * dt;
+                [
+                    0.015,
+                    0.01 * (2.0 * std::f64::consts::PI * t / 0.5).sin(),
+                    -0.002,
+                ]
+            })
+            .collect();
+        let o = steady_state_offset(&e, dt, 0.5).expect("some");
+        assert_relative_eq!(o[0], 0.015, epsilon = 1e-12);
+        // Whole periods of the sine average out.
+        assert!(o[1].abs() < 1e-12, "{o:?}");
+        assert_relative_eq!(o[2], -0.002, epsilon = 1e-12);
+        // The norm series' e_ss counts the swing, the offset does not.
+        let norms: Vec<f64> = e
+            .iter()
+            .map(|v| v.iter().map(|x| x * x).sum::<f64>().sqrt())
+            .collect();
+        let ess = steady_state_error(&norms, dt, 0.5).expect("some");
+        assert!(ess > 0.0155, "{ess}");
+        assert!(steady_state_offset(&[], dt, 0.5).is_none());
+        assert_eq!(
+            steady_state_offset(&[[1.0, -2.0, 3.0]], dt, 0.5),
+            Some([1.0, -2.0, 3.0])
+        );
     }
 
     #[test]

@@ -208,6 +208,9 @@ pub struct EpisodeRow {
     /// Total payload RMSE after the reference's initial hover segment (`task.hover_start`,
     /// where the initial perturbation plays out), m (completed tracking episodes).
     pub rmse_after_start: Option<f64>,
+    /// Mean signed payload error x_P − x_P^d per axis over the last 0.5 s, m (completed hover
+    /// episodes): a bias where its norm is near e_ss, a swing where it is much smaller.
+    pub steady_state_offset: Option<[f64; 3]>,
 }
 
 /// A group of episodes summarised.
@@ -254,6 +257,9 @@ pub struct Summary {
     /// Tracking: mean over the completed episodes of the RMSE after the initial hover
     /// segment, m.
     pub rmse_after_start: Option<f64>,
+    /// Hover: mean norm of the steady-state offset (the part of e_ss that is a bias, not a
+    /// swing), m.
+    pub steady_state_bias: Option<f64>,
 }
 
 /// An episode's position trace and per-axis error, for plots.
@@ -564,15 +570,16 @@ fn row(
     // settling is not a settling).
     let tn =
         Some(metrics::natural_period(s.cable_length, r.gravity)).filter(|t| hover && *t > 1e-9);
-    let (ts, ratio, ess) = if hover && s.end == EpisodeEnd::Truncated {
+    let (ts, ratio, ess, offset) = if hover && s.end == EpisodeEnd::Truncated {
         let ts = metrics::settling_time(&r.error, dt, p.settling_eps, p.settling_tau);
         (
             ts,
             metrics::normalized_settling(ts, s.cable_length, r.gravity),
             metrics::steady_state_error(&r.error, dt, STEADY_WINDOW),
+            metrics::steady_state_offset(&r.error_axes, dt, STEADY_WINDOW),
         )
     } else {
-        (None, None, None)
+        (None, None, None, None)
     };
     EpisodeRow {
         suite: suite.to_owned(),
@@ -591,6 +598,7 @@ fn row(
         settling_ratio: ratio,
         steady_state_error: ess,
         rmse_after_start,
+        steady_state_offset: offset,
     }
 }
 
@@ -617,6 +625,11 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
     let ratios: Vec<f64> = rows.iter().filter_map(|r| r.settling_ratio).collect();
     let ess: Vec<f64> = rows.iter().filter_map(|r| r.steady_state_error).collect();
     let after: Vec<f64> = rows.iter().filter_map(|r| r.rmse_after_start).collect();
+    let bias: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| r.steady_state_offset)
+        .map(|o| o.iter().map(|x| x * x).sum::<f64>().sqrt())
+        .collect();
     let mean_of = |v: &[f64]| metrics::mean_std(v).map(|m| m.0);
     Summary {
         suite: b.group.name.clone(),
@@ -639,6 +652,7 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
         settling_ratio_median: metrics::median(&ratios),
         steady_state_error: mean_of(&ess),
         rmse_after_start: mean_of(&after),
+        steady_state_bias: mean_of(&bias),
     }
 }
 

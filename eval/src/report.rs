@@ -103,12 +103,12 @@ fn csv_opt(v: Option<f64>) -> String {
 
 fn summaries_csv(rows: &[&Summary]) -> String {
     let mut s = String::from(
-        "suite,mass,length,seed,first_stream,episodes,completed,failures,rmse_x,rmse_y,rmse_z,rmse,rmse_std,rmse_completed,rmse_max,settled,settling_time,natural_period,settling_ratio,settling_ratio_median,steady_state_error,rmse_after_start\n",
+        "suite,mass,length,seed,first_stream,episodes,completed,failures,rmse_x,rmse_y,rmse_z,rmse,rmse_std,rmse_completed,rmse_max,settled,settling_time,natural_period,settling_ratio,settling_ratio_median,steady_state_error,rmse_after_start,steady_state_bias\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.suite,
             r.mass,
             r.length,
@@ -131,6 +131,7 @@ fn summaries_csv(rows: &[&Summary]) -> String {
             csv_opt(r.settling_ratio_median),
             csv_opt(r.steady_state_error),
             csv_opt(r.rmse_after_start),
+            csv_opt(r.steady_state_bias),
         );
     }
     s
@@ -138,12 +139,13 @@ fn summaries_csv(rows: &[&Summary]) -> String {
 
 fn episodes_csv(ev: &Evaluation) -> String {
     let mut s = String::from(
-        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time,rmse_after_start\n",
+        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time,rmse_after_start,offset_x,offset_y,offset_z\n",
     );
     for e in &ev.episodes {
+        let offset = |i: usize| csv_opt(e.steady_state_offset.map(|o| o[i]));
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             e.suite,
             e.seed,
             e.stream,
@@ -162,6 +164,9 @@ fn episodes_csv(ev: &Evaluation) -> String {
             csv_opt(e.steady_state_error),
             e.end_time,
             csv_opt(e.rmse_after_start),
+            offset(0),
+            offset(1),
+            offset(2),
         );
     }
     s
@@ -409,11 +414,12 @@ fn verdicts(ev: &Evaluation) -> Vec<String> {
             },
         );
         v.push(format!(
-            "Hover, {}: {settled} of {} episodes settle within {} m; {ratio}; e_ss {} cm (the paper: close to 0).",
+            "Hover, {}: {settled} of {} episodes settle within {} m; {ratio}; e_ss {} cm (the paper: close to 0), of which a steady bias of {} cm.",
             h.suite.trim_start_matches("hover/"),
             h.episodes,
             ev.protocol.settling_eps,
-            h.steady_state_error.map_or_else(|| "n/a".to_owned(), cm)
+            h.steady_state_error.map_or_else(|| "n/a".to_owned(), cm),
+            h.steady_state_bias.map_or_else(|| "n/a".to_owned(), cm)
         ));
     }
     let n_fail: usize = ev.failures.values().sum();
