@@ -30,7 +30,7 @@ train() { # name seed history [--set ...]
 }
 h10d=docs/results/eval/ablation-final/default/demos
 h10=(--set ppo.demonstrations.file=$h10d/recipe-s1-seed7200001-h10.safetensors.gz
-  --set "ppo.demonstrations.more_files=[\"$h10d/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"runs/rec38/r7600001-h10.safetensors.gz\"]")
+  --set "ppo.demonstrations.more_files=[\"$h10d/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"docs/results/eval/ablation-final/row38/demos/track-s1-seed7600001-h10.safetensors.gz\"]")
 train a-h0-s1 1 0 & train a-h1-s1 1 1 & wait
 replays & train a-h0-s2 2 0 & wait
 train a-h10-s1 1 10 "${h10[@]}" & train a-h1-s2 2 1 & wait
