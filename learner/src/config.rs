@@ -493,17 +493,24 @@ mod tests {
         );
         file.policy = PolicyConfig::default();
         assert_eq!(
+            (file.env.sim.rate_controller.ki, file.env.sim.rate_controller.integral_limit),
+            ([1.0, 1.0, 0.2], [0.5, 0.5, 0.1]),
+            "the default's rate-loop integral"
+        );
+        file.env.sim.rate_controller = empty.env.sim.rate_controller.clone();
+        assert_eq!(
             empty, file,
             "configs/default.toml and the structs' defaults differ"
         );
         assert_eq!(empty.hash(), file.hash());
     }
 
-    /// `configs/ppo.toml` is the default recipe without the study's three additions (the
-    /// behaviour-cloning term, the no-payload emphasis and the flat MLP): the plain recipe, for
-    /// runs that change what the demonstrations were recorded under.
+    /// `configs/ppo.toml` is the default recipe without the study's four additions (the
+    /// behaviour-cloning term, the no-payload emphasis, the flat MLP and the stronger rate-loop
+    /// integral): the plain recipe, for runs that change what the demonstrations were recorded
+    /// under.
     #[test]
-    fn the_plain_recipe_is_the_default_less_its_three_additions() {
+    fn the_plain_recipe_is_the_default_less_its_four_additions() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
         let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
         let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
@@ -513,6 +520,7 @@ mod tests {
         d.env.randomization.no_payload_fraction = 0.0;
         assert_eq!(d.policy, PolicyConfig::reference());
         d.policy = PolicyConfig::default();
+        d.env.sim.rate_controller = plain.env.sim.rate_controller.clone();
         assert_eq!(
             plain, d,
             "configs/ppo.toml is not the default less its additions"

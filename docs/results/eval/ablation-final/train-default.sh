@@ -2,7 +2,7 @@
 # The history ablation at row 33c of the accuracy study, the default recipe until 2026-12-24
 # (the plain recipe plus behaviour cloning toward 178 176 committed rows recorded at H = 5, and
 # a fifth of the episodes without payload; configs/default.toml less row 38's flat MLP and third
-# demonstration file, which `row33c` below sets back), 8 M env steps per run, two runs at a time with
+# demonstration file and row 39's rate loop, which `row33c` below sets back), 8 M env steps per run, two runs at a time with
 # ppo.threads=1 on the 2-core VM. H = 5 is the default itself: the study's row 33c runs at
 # training seeds 1 and 2 (docs/results/study/screening/s-dagger1np-s1, -s2), whose last
 # checkpoints are kept as run folders in default/runs/d-h5-s1 and -s2.
@@ -27,7 +27,9 @@ mkdir -p runs/rec runs/ablation
 wait
 row33c=(--set 'policy.history_encoder=[128,64]' --set 'policy.preview_encoder=[64,32]'
   --set 'policy.actor_hidden=[256,256]' --set 'policy.critic_hidden=[256,256]'
-  --set "ppo.demonstrations.more_files=[\"$demos/bcbig05-s1-seed7400001.safetensors.gz\"]")
+  --set "ppo.demonstrations.more_files=[\"$demos/bcbig05-s1-seed7400001.safetensors.gz\"]"
+  --set 'env.sim.rate_controller.ki=[0.2,0.2,0.05]'
+  --set 'env.sim.rate_controller.integral_limit=[0.15,0.15,0.05]')
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3

@@ -21,11 +21,14 @@ replays() {
     --replay docs/results/study/transient/seed7600001/recoveries.json.gz \
     --demonstrations runs/rec38/r7600001-h10.safetensors.gz --record-history 10
 }
+# configs/default.toml is row 39 since 2026-12-24: row 38 is it with the paper profile's rate loop.
+row38=(--set 'env.sim.rate_controller.ki=[0.2,0.2,0.05]'
+  --set 'env.sim.rate_controller.integral_limit=[0.15,0.15,0.05]')
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
   "$bin/roverfly-learner" --local --runs-dir runs/ablation38 --set run_name="$name" \
-    --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
+    --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "${row38[@]}" "$@" --quiet \
     > "runs/ablation38/$name.log" 2>&1
 }
 h10d=docs/results/eval/ablation-final/default/demos
