@@ -493,7 +493,10 @@ mod tests {
         );
         file.policy = PolicyConfig::default();
         assert_eq!(
-            (file.env.sim.rate_controller.ki, file.env.sim.rate_controller.integral_limit),
+            (
+                file.env.sim.rate_controller.ki,
+                file.env.sim.rate_controller.integral_limit
+            ),
             ([1.0, 1.0, 0.2], [0.5, 0.5, 0.1]),
             "the default's rate-loop integral"
         );
