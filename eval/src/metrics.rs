@@ -46,12 +46,18 @@ pub fn settling_time(error: &[f64], dt: f64, eps: f64, tau: f64) -> Option<f64> 
 /// The steady-state error e_ss: the mean |e| over the last `window` seconds of the series
 /// (at least one sample). `None` for an empty series.
 pub fn steady_state_error(error: &[f64], dt: f64, window: f64) -> Option<f64> {
-    if error.is_empty() {
+    let tail = steady_tail(error, dt, window)?;
+    Some(tail.iter().map(|e| e.abs()).sum::<f64>() / tail.len() as f64)
+}
+
+/// The last `window` seconds of a series sampled every `dt` (at least one sample); `None` for
+/// an empty series.
+fn steady_tail<T>(series: &[T], dt: f64, window: f64) -> Option<&[T]> {
+    if series.is_empty() {
         return None;
     }
-    let k = ((window / dt).round() as usize).clamp(1, error.len());
-    let tail = &error[error.len() - k..];
-    Some(tail.iter().map(|e| e.abs()).sum::<f64>() / k as f64)
+    let k = ((window / dt).round() as usize).clamp(1, series.len());
+    Some(&series[series.len() - k..])
 }
 
 /// The steady-state offset: the mean signed per-axis error over the same tail as
@@ -59,14 +65,12 @@ pub fn steady_state_error(error: &[f64], dt: f64, window: f64) -> Option<f64> {
 /// residual oscillation about the target, so the two tell a bias from a swing. `None` for an
 /// empty series.
 pub fn steady_state_offset(error_axes: &[[f64; 3]], dt: f64, window: f64) -> Option<[f64; 3]> {
-    if error_axes.is_empty() {
-        return None;
-    }
-    let k = ((window / dt).round() as usize).clamp(1, error_axes.len());
+    let tail = steady_tail(error_axes, dt, window)?;
+    let n = tail.len() as f64;
     let mut mean = [0.0; 3];
-    for e in &error_axes[error_axes.len() - k..] {
+    for e in tail {
         for (m, x) in mean.iter_mut().zip(e) {
-            *m += x / k as f64;
+            *m += x / n;
         }
     }
     Some(mean)
