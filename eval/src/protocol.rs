@@ -211,6 +211,12 @@ pub struct EpisodeRow {
     /// Mean signed payload error x_P − x_P^d per axis over the last 0.5 s, m (completed hover
     /// episodes): a bias where its norm is near e_ss, a swing where it is much smaller.
     pub steady_state_offset: Option<[f64; 3]>,
+    /// RMS of the quadrotor's body-rate norm ‖Ω‖ after the start segment, rad/s (completed
+    /// episodes): how hard the airframe wobbles while the payload is held or tracked.
+    pub body_rate_rms: Option<f64>,
+    /// Mean ‖a_k − a_{k−1}‖ of the raw policy actions after the start segment (completed
+    /// episodes): how much the commands chatter from one policy step to the next.
+    pub action_change: Option<f64>,
 }
 
 /// A group of episodes summarised.
@@ -260,6 +266,10 @@ pub struct Summary {
     /// Hover: mean norm of the steady-state offset (the part of e_ss that is a bias, not a
     /// swing), m.
     pub steady_state_bias: Option<f64>,
+    /// Mean of the episodes' body-rate RMS after the start segment, rad/s.
+    pub body_rate_rms: Option<f64>,
+    /// Mean of the episodes' mean action change after the start segment.
+    pub action_change: Option<f64>,
 }
 
 /// An episode's position trace and per-axis error, for plots.
@@ -566,6 +576,19 @@ fn row(
             let tail = &r.error[first..];
             (tail.iter().map(|e| e * e).sum::<f64>() / tail.len() as f64).sqrt()
         });
+    // Smoothness over the same samples (hover episodes too: their start segment is where the
+    // perturbation plays out). Action change j is between the actions of steps j and j + 1.
+    let completed = s.end == EpisodeEnd::Truncated;
+    let body_rate_rms = r
+        .body_rate
+        .get(first..)
+        .filter(|t| completed && !t.is_empty())
+        .map(|t| (t.iter().map(|w| w * w).sum::<f64>() / t.len() as f64).sqrt());
+    let action_change = r
+        .action_change
+        .get(first - 1..)
+        .filter(|t| completed && !t.is_empty())
+        .map(|t| t.iter().sum::<f64>() / t.len() as f64);
     // T_n belongs to the episode; the settling figures only to completed ones (a crash after
     // settling is not a settling).
     let tn =
@@ -599,6 +622,8 @@ fn row(
         steady_state_error: ess,
         rmse_after_start,
         steady_state_offset: offset,
+        body_rate_rms,
+        action_change,
     }
 }
 
@@ -653,6 +678,18 @@ fn summarise(b: &Batch, rows: &[EpisodeRow]) -> Summary {
         steady_state_error: mean_of(&ess),
         rmse_after_start: mean_of(&after),
         steady_state_bias: mean_of(&bias),
+        body_rate_rms: mean_of(
+            &rows
+                .iter()
+                .filter_map(|r| r.body_rate_rms)
+                .collect::<Vec<_>>(),
+        ),
+        action_change: mean_of(
+            &rows
+                .iter()
+                .filter_map(|r| r.action_change)
+                .collect::<Vec<_>>(),
+        ),
     }
 }
 

@@ -103,12 +103,12 @@ fn csv_opt(v: Option<f64>) -> String {
 
 fn summaries_csv(rows: &[&Summary]) -> String {
     let mut s = String::from(
-        "suite,mass,length,seed,first_stream,episodes,completed,failures,rmse_x,rmse_y,rmse_z,rmse,rmse_std,rmse_completed,rmse_max,settled,settling_time,natural_period,settling_ratio,settling_ratio_median,steady_state_error,rmse_after_start,steady_state_bias\n",
+        "suite,mass,length,seed,first_stream,episodes,completed,failures,rmse_x,rmse_y,rmse_z,rmse,rmse_std,rmse_completed,rmse_max,settled,settling_time,natural_period,settling_ratio,settling_ratio_median,steady_state_error,rmse_after_start,steady_state_bias,body_rate_rms,action_change\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.suite,
             r.mass,
             r.length,
@@ -132,6 +132,8 @@ fn summaries_csv(rows: &[&Summary]) -> String {
             csv_opt(r.steady_state_error),
             csv_opt(r.rmse_after_start),
             csv_opt(r.steady_state_bias),
+            csv_opt(r.body_rate_rms),
+            csv_opt(r.action_change),
         );
     }
     s
@@ -139,13 +141,13 @@ fn summaries_csv(rows: &[&Summary]) -> String {
 
 fn episodes_csv(ev: &Evaluation) -> String {
     let mut s = String::from(
-        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time,rmse_after_start,offset_x,offset_y,offset_z\n",
+        "suite,seed,stream,mass,length,steps,end,return,rmse_x,rmse_y,rmse_z,rmse,settling_time,natural_period,settling_ratio,steady_state_error,end_time,rmse_after_start,offset_x,offset_y,offset_z,body_rate_rms,action_change\n",
     );
     for e in &ev.episodes {
         let offset = |i: usize| csv_opt(e.steady_state_offset.map(|o| o[i]));
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             e.suite,
             e.seed,
             e.stream,
@@ -167,6 +169,8 @@ fn episodes_csv(ev: &Evaluation) -> String {
             offset(0),
             offset(1),
             offset(2),
+            csv_opt(e.body_rate_rms),
+            csv_opt(e.action_change),
         );
     }
     s
@@ -542,6 +546,33 @@ fn markdown(prov: &Provenance, ev: &Evaluation, command: &str, files: &[String])
             "\nThe paper: T_s/T_n of {}-{} over most of the grid, T_s about one natural period (2.0 s) at l = 1 m, e_ss close to 0.\n",
             PAPER_SETTLING_RATIO.0, PAPER_SETTLING_RATIO.1
         );
+    }
+    if !ev.tracking.is_empty() || !ev.hover.is_empty() {
+        let _ = writeln!(s, "## Smoothness\n");
+        let _ = writeln!(
+            s,
+            "How hard the airframe works while it holds or tracks the payload: the RMS body-rate norm ||Omega|| and the \
+             mean change of the raw action from one policy step to the next (actions in [-1, 1] per entry), over completed \
+             episodes after the start segment (the environment's `task.hover_start`, 5 s by default). The paper reports \
+             neither; a policy that chatters here can hold the payload well in simulation and still shake a real airframe.\n"
+        );
+        let _ = writeln!(
+            s,
+            "| suite | completed | body-rate RMS [rad/s] | mean action change |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|");
+        for g in ev.tracking.iter().chain(&ev.hover) {
+            let _ = writeln!(
+                s,
+                "| {} | {}/{} | {} | {} |",
+                g.suite,
+                g.completed,
+                g.episodes,
+                opt(g.body_rate_rms, 2),
+                opt(g.action_change, 3),
+            );
+        }
+        let _ = writeln!(s);
     }
     if !ev.grid_tracking.is_empty() {
         let _ = writeln!(s, "## The (m_P, l) grid\n");

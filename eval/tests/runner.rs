@@ -90,3 +90,75 @@ fn episodes_are_bitwise_the_same_for_any_thread_count_and_stop_interrupts() {
         .expect_err("stopped");
     assert!(e.to_string().contains("interrupted"), "{e}");
 }
+
+/// Alternates one action entry between −d and +d from step to step around the hover action
+/// (the others fixed): every action change is exactly 2d.
+struct Alternating {
+    d: f32,
+    sign: f32,
+}
+
+impl roverfly_common::rollout::EvalPolicy for Alternating {
+    fn act(&mut self, _obs: &[f32], n: usize, out: &mut Vec<f32>) -> anyhow::Result<()> {
+        out.clear();
+        for _ in 0..n {
+            out.extend_from_slice(&[0.0, self.sign * self.d, 0.0, 0.0]);
+        }
+        self.sign = -self.sign;
+        Ok(())
+    }
+}
+
+#[test]
+fn smoothness_series_measure_the_commands_and_the_body_rates() {
+    let env = Arc::new(roverfly_common::env::EnvConfig {
+        episode_steps: 40,
+        ..Default::default()
+    });
+    let spec = |d: f32| {
+        let factory: roverfly_common::rollout::PolicyFactory = Arc::new(move || {
+            Ok(Box::new(Alternating { d, sign: 1.0 })
+                as Box<dyn roverfly_common::rollout::EvalPolicy>)
+        });
+        let s = EpisodeSpec {
+            env: Arc::clone(&env),
+            seed: 7,
+            stream: 3,
+            overrides: EpisodeOverrides::default(),
+            trace: false,
+            group: 0,
+        };
+        let stop = AtomicBool::new(false);
+        run_episodes(&factory, &[s], Schedule::threads(1), &|_| {}, &stop)
+            .expect("runs")
+            .remove(0)
+    };
+    let steady = spec(0.0);
+    let shaken = spec(0.25);
+    for r in [&steady, &shaken] {
+        let n = r.stats.length as usize;
+        assert!(n > 2, "the episode flew {n} steps");
+        assert_eq!(
+            r.body_rate.len(),
+            n + 1,
+            "one sample per state, as the error"
+        );
+        assert_eq!(r.action_change.len(), n - 1, "one change per pair of steps");
+        assert!(r.body_rate.iter().all(|w| w.is_finite() && *w >= 0.0));
+    }
+    assert!(steady.action_change.iter().all(|&c| c == 0.0));
+    for &c in &shaken.action_change {
+        assert!((c - 0.5).abs() < 1e-6, "a change of {c}, not 2d = 0.5");
+    }
+    // Sample 0 is the start's body rate: the environment's own, on the same seed and stream.
+    let mut e = roverfly_common::env::Env::new(Arc::clone(&env), 7, 3).expect("env");
+    let mut obs = vec![0.0f32; e.obs_dim()];
+    e.reset_with(&EpisodeOverrides::default(), &mut obs)
+        .expect("reset");
+    let w0 = e.sim().state().omega_body.norm();
+    assert!(w0 > 0.0, "the start perturbs the body rates");
+    assert_eq!(steady.body_rate[0], w0);
+    assert_eq!(shaken.body_rate[0], w0);
+    // After the first step the commands differ, and so do the body rates.
+    assert_ne!(steady.body_rate[2], shaken.body_rate[2]);
+}

@@ -97,6 +97,11 @@ pub struct EpisodeResult {
     pub error: Vec<f64>,
     /// Per-axis payload error at every sample, m.
     pub error_axes: Vec<[f64; 3]>,
+    /// The quadrotor's body-rate norm ‖Ω‖ at every sample, rad/s: how hard it wobbles.
+    pub body_rate: Vec<f64>,
+    /// ‖a_k − a_{k−1}‖ of the policy's raw actions at every step k ≥ 1 (one fewer than the
+    /// steps flown): how much the commands chatter.
+    pub action_change: Vec<f64>,
     /// Positions, when asked for.
     pub trace: Option<Trace>,
     /// The episode's seed and stream.
@@ -231,6 +236,9 @@ struct Live {
     result: Option<EpisodeStats>,
     error: Vec<f64>,
     axes: Vec<[f64; 3]>,
+    body_rate: Vec<f64>,
+    action_change: Vec<f64>,
+    last_action: Vec<f32>,
     trace: Option<Trace>,
 }
 
@@ -239,6 +247,8 @@ impl Live {
         let e = self.env.payload_error();
         self.error.push(e.norm());
         self.axes.push([e.x, e.y, e.z]);
+        self.body_rate
+            .push(self.env.sim().state().omega_body.norm());
         if let Some(t) = &mut self.trace {
             let p = self.env.sim().state().payload_pos_world;
             let r = self.env.current_reference().x_p;
@@ -267,6 +277,9 @@ fn run_batch(
             result: None,
             error: Vec::with_capacity(cap),
             axes: Vec::with_capacity(cap),
+            body_rate: Vec::with_capacity(cap),
+            action_change: Vec::with_capacity(cap),
+            last_action: Vec::new(),
             trace: s.trace.then(|| Trace {
                 dt: s.env.policy_dt(),
                 ..Trace::default()
@@ -305,6 +318,16 @@ fn run_batch(
                 continue;
             }
             let a = &actions[k * act_dim..(k + 1) * act_dim];
+            if !l.last_action.is_empty() {
+                let d2: f64 = a
+                    .iter()
+                    .zip(&l.last_action)
+                    .map(|(x, y)| f64::from(x - y).powi(2))
+                    .sum();
+                l.action_change.push(d2.sqrt());
+            }
+            l.last_action.clear();
+            l.last_action.extend_from_slice(a);
             let mut o = std::mem::take(&mut l.obs);
             let step = l.env.step(a, &mut o)?;
             l.obs = o;
@@ -328,6 +351,8 @@ fn run_batch(
                 stats,
                 error: l.error,
                 error_axes: l.axes,
+                body_rate: l.body_rate,
+                action_change: l.action_change,
                 trace: l.trace,
                 seed: s.seed,
                 stream: s.stream,
