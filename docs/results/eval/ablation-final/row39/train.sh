@@ -7,6 +7,9 @@
 # H = 0 and 1 take the committed rows cut to their history (the learner does it). H = 10 reads
 # the three files replayed at history 10 (../default/demos/ and ../row38/demos/), which cut
 # back to H = 5 are the default's rows to the bit (../row38/check_cut.py).
+# `--config configs/default.toml` reads the file, not the copy compiled into the binary: a
+# binary built before row 39 was adopted still embeds row 38 (the first two runs of
+# 2026-12-24 trained row 38 that way; they are kept as row 38 replicates in ../row38/).
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
 bin=${BIN:-target/release}
@@ -14,7 +17,8 @@ mkdir -p runs/ablation39
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
-  "$bin/roverfly-learner" --local --runs-dir runs/ablation39 --set run_name="$name" \
+  "$bin/roverfly-learner" --local --config configs/default.toml --runs-dir runs/ablation39 \
+    --set run_name="$name" \
     --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
     > "runs/ablation39/$name.log" 2>&1
 }
