@@ -20,6 +20,24 @@ pub const MAX_PARAMETERS: usize = 1 << 24;
 /// The default configuration the README's first command trains (`configs/default.toml`).
 pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
 
+/// Where a run without `--config` could be fooled: `configs/default.toml` under `dir` (the
+/// working directory) exists and differs from the copy compiled into this binary (a binary
+/// built before the file last changed). Returns the warning to log; `None` where the file is
+/// absent, unreadable or the same.
+pub fn stale_default_warning(dir: &std::path::Path) -> Option<String> {
+    let path = dir.join("configs").join("default.toml");
+    let on_disk = std::fs::read_to_string(&path).ok()?;
+    (on_disk != DEFAULT_CONFIG).then(|| {
+        format!(
+            "{} differs from the default compiled into this binary, which this run trains \
+             (the binary predates the file's last change): pass --config {} to train the \
+             file, or rebuild",
+            path.display(),
+            path.display()
+        )
+    })
+}
+
 /// How experience is collected.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -476,6 +494,20 @@ mod tests {
     /// `configs/default.toml` (the README's first command) trains, less its behaviour-cloning
     /// term, whose files belong to the repository, not to the structs, and with the paper's
     /// network, which stays the structs' default, where the file flies the study's flat MLP.
+    #[test]
+    fn a_default_on_disk_that_differs_from_the_compiled_one_is_named() {
+        let dir = std::env::temp_dir().join(format!("roverfly-stale-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("configs")).expect("dir");
+        assert_eq!(stale_default_warning(&dir), None, "no file, no warning");
+        let path = dir.join("configs/default.toml");
+        std::fs::write(&path, DEFAULT_CONFIG).expect("write");
+        assert_eq!(stale_default_warning(&dir), None, "the same file");
+        std::fs::write(&path, format!("{DEFAULT_CONFIG}\n# edited\n")).expect("write");
+        let w = stale_default_warning(&dir).expect("an edited file is named");
+        assert!(w.contains("--config") && w.contains("default.toml"), "{w}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn the_built_in_defaults_are_the_embedded_default_file() {
         let empty = TrainConfig::from_toml_str("", &[]).expect("empty config");

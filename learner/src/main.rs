@@ -103,7 +103,15 @@ fn run(cli: Cli) -> Result<()> {
         None => {
             let cfg = match &cli.config {
                 Some(p) => TrainConfig::from_file(p, &sets)?,
-                None => TrainConfig::from_toml_str(DEFAULT_CONFIG, &sets)?,
+                None => {
+                    if let Some(w) = std::env::current_dir()
+                        .ok()
+                        .and_then(|d| roverfly_learner::config::stale_default_warning(&d))
+                    {
+                        warn!("{w}");
+                    }
+                    TrainConfig::from_toml_str(DEFAULT_CONFIG, &sets)?
+                }
             };
             let dir = cli.runs_dir.join(&cfg.run_name);
             if checkpoint::dir(&dir).join("latest").exists() {
