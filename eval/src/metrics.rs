@@ -43,6 +43,11 @@ pub fn settling_time(error: &[f64], dt: f64, eps: f64, tau: f64) -> Option<f64> 
     best.map(|k| k as f64 * dt)
 }
 
+/// The RMS of a series, sqrt(mean x²); `None` for an empty series.
+pub fn rms(xs: &[f64]) -> Option<f64> {
+    (!xs.is_empty()).then(|| (xs.iter().map(|x| x * x).sum::<f64>() / xs.len() as f64).sqrt())
+}
+
 /// The steady-state error e_ss: the mean |e| over the last `window` seconds of the series
 /// (at least one sample). `None` for an empty series.
 pub fn steady_state_error(error: &[f64], dt: f64, window: f64) -> Option<f64> {
@@ -133,6 +138,9 @@ mod tests {
         assert_relative_eq!(total, 13.5f64.sqrt());
         assert_relative_eq!(total * total, axes.iter().map(|a| a * a).sum::<f64>());
         assert!(rmse(&[]).is_none());
+        // The scalar RMS agrees with the per-axis one.
+        assert_relative_eq!(rms(&[3.0, 4.0]).expect("non-empty"), 12.5f64.sqrt());
+        assert!(rms(&[]).is_none());
     }
 
     #[test]

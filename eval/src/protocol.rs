@@ -571,24 +571,24 @@ fn row(
     let s = &r.stats;
     // Sample k is the state after k steps; the tracking phase starts after the hover segment.
     let first = (start_seconds / dt).round() as usize + 1;
-    let rmse_after_start = (!hover && s.end == EpisodeEnd::Truncated && first < r.error.len())
-        .then(|| {
-            let tail = &r.error[first..];
-            (tail.iter().map(|e| e * e).sum::<f64>() / tail.len() as f64).sqrt()
-        });
+    let completed = s.end == EpisodeEnd::Truncated;
+    let rmse_after_start = r
+        .error
+        .get(first..)
+        .filter(|_| !hover && completed)
+        .and_then(metrics::rms);
     // Smoothness over the same samples (hover episodes too: their start segment is where the
     // perturbation plays out). Action change j is between the actions of steps j and j + 1.
-    let completed = s.end == EpisodeEnd::Truncated;
     let body_rate_rms = r
         .body_rate
         .get(first..)
-        .filter(|t| completed && !t.is_empty())
-        .map(|t| (t.iter().map(|w| w * w).sum::<f64>() / t.len() as f64).sqrt());
+        .filter(|_| completed)
+        .and_then(metrics::rms);
     let action_change = r
         .action_change
         .get(first - 1..)
-        .filter(|t| completed && !t.is_empty())
-        .map(|t| t.iter().sum::<f64>() / t.len() as f64);
+        .filter(|_| completed)
+        .and_then(|t| metrics::mean_std(t).map(|m| m.0));
     // T_n belongs to the episode; the settling figures only to completed ones (a crash after
     // settling is not a settling).
     let tn =

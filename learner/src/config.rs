@@ -495,20 +495,6 @@ mod tests {
     /// term, whose files belong to the repository, not to the structs, and with the paper's
     /// network, which stays the structs' default, where the file flies the study's flat MLP.
     #[test]
-    fn a_default_on_disk_that_differs_from_the_compiled_one_is_named() {
-        let dir = std::env::temp_dir().join(format!("roverfly-stale-{}", std::process::id()));
-        std::fs::create_dir_all(dir.join("configs")).expect("dir");
-        assert_eq!(stale_default_warning(&dir), None, "no file, no warning");
-        let path = dir.join("configs/default.toml");
-        std::fs::write(&path, DEFAULT_CONFIG).expect("write");
-        assert_eq!(stale_default_warning(&dir), None, "the same file");
-        std::fs::write(&path, format!("{DEFAULT_CONFIG}\n# edited\n")).expect("write");
-        let w = stale_default_warning(&dir).expect("an edited file is named");
-        assert!(w.contains("--config") && w.contains("default.toml"), "{w}");
-        std::fs::remove_dir_all(&dir).ok();
-    }
-
-    #[test]
     fn the_built_in_defaults_are_the_embedded_default_file() {
         let empty = TrainConfig::from_toml_str("", &[]).expect("empty config");
         let mut file = TrainConfig::from_toml_str(DEFAULT_CONFIG, &[]).expect("default.toml");
@@ -561,6 +547,20 @@ mod tests {
             "configs/ppo.toml is not the default less its additions"
         );
         assert!(plain.env == plain.env.without_training_emphasis());
+    }
+
+    #[test]
+    fn a_default_on_disk_that_differs_from_the_compiled_one_is_named() {
+        let dir = std::env::temp_dir().join(format!("roverfly-stale-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("configs")).expect("dir");
+        assert_eq!(stale_default_warning(&dir), None, "no file, no warning");
+        let path = dir.join("configs/default.toml");
+        std::fs::write(&path, DEFAULT_CONFIG).expect("write");
+        assert_eq!(stale_default_warning(&dir), None, "the same file");
+        std::fs::write(&path, format!("{DEFAULT_CONFIG}\n# edited\n")).expect("write");
+        let w = stale_default_warning(&dir).expect("an edited file is named");
+        assert!(w.contains("--config") && w.contains("default.toml"), "{w}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
