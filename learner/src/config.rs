@@ -489,6 +489,7 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use roverfly_common::env::RewardTerm;
 
     /// One source of defaults: an empty configuration file trains exactly what the embedded
     /// `configs/default.toml` (the README's first command) trains, less its behaviour-cloning
@@ -519,6 +520,12 @@ mod tests {
             "the default's rate-loop integral"
         );
         file.env.sim.rate_controller = empty.env.sim.rate_controller.clone();
+        let scales = &file.env.reward.scales;
+        assert_eq!(
+            (scales[RewardTerm::ActionRate], scales[RewardTerm::BodyRate]),
+            (1.0, 0.5),
+            "the default's smoothness scales"
+        );
         assert_eq!(
             empty, file,
             "configs/default.toml and the structs' defaults differ"
@@ -526,12 +533,12 @@ mod tests {
         assert_eq!(empty.hash(), file.hash());
     }
 
-    /// `configs/ppo.toml` is the default recipe without the study's four additions (the
-    /// behaviour-cloning term, the no-payload emphasis, the flat MLP and the stronger rate-loop
-    /// integral): the plain recipe, for runs that change what the demonstrations were recorded
-    /// under.
+    /// `configs/ppo.toml` is the default recipe without the study's five additions (the
+    /// behaviour-cloning term, the no-payload emphasis, the flat MLP, the stronger rate-loop
+    /// integral and the unsaturated smoothness scales): the plain recipe, for runs that change
+    /// what the demonstrations were recorded under.
     #[test]
-    fn the_plain_recipe_is_the_default_less_its_four_additions() {
+    fn the_plain_recipe_is_the_default_less_its_five_additions() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
         let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
         let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
@@ -542,6 +549,10 @@ mod tests {
         assert_eq!(d.policy, PolicyConfig::reference());
         d.policy = PolicyConfig::default();
         d.env.sim.rate_controller = plain.env.sim.rate_controller.clone();
+        for term in [RewardTerm::ActionRate, RewardTerm::BodyRate] {
+            assert_ne!(d.env.reward.scales[term], plain.env.reward.scales[term]);
+            d.env.reward.scales[term] = plain.env.reward.scales[term];
+        }
         assert_eq!(
             plain, d,
             "configs/ppo.toml is not the default less its additions"

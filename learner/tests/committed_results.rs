@@ -90,7 +90,7 @@ fn the_study_recipes_still_train() {
 }
 
 /// The default configuration (`configs/default.toml`, the README's first command) trains what
-/// the study trained for row 39 at three seeds: the configuration its seed-1 run wrote, which
+/// the study trained for row 41 at three seeds: the configuration its seed-1 run wrote, which
 /// names the three committed demonstration files, read under its layout to the 235 776 rows
 /// those runs imitated.
 #[test]
@@ -98,7 +98,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
         .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
-    let used = results().join("study/screening/s-rateI38-s1/config.toml");
+    let used = results().join("study/screening/s-smooth39-s1/config.toml");
     let mut study = TrainConfig::from_file(&used, &["run_name=default".to_owned()])
         .unwrap_or_else(|e| panic!("{}: {e}", used.display()));
     // The study's runs ran with one update thread: threads change the order gradients are
@@ -106,15 +106,15 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     study.ppo.threads = preset.ppo.threads;
     assert_eq!(
         preset, study,
-        "configs/default.toml is not row 39's configuration"
+        "configs/default.toml is not row 41's configuration"
     );
     for n in [2, 3] {
-        let p = results().join(format!("study/screening/s-rateI38-s{n}/config.toml"));
+        let p = results().join(format!("study/screening/s-smooth39-s{n}/config.toml"));
         let mut other = TrainConfig::from_file(&p, &["run_name=default".to_owned()])
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         other.ppo.threads = preset.ppo.threads;
         other.seed = preset.seed;
-        assert_eq!(preset, other, "row 39's seed {n} trained another recipe");
+        assert_eq!(preset, other, "row 41's seed {n} trained another recipe");
     }
     let dc = preset
         .ppo
@@ -129,7 +129,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
     d.check_env(&preset.env)
         .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
-    assert_eq!(d.rows(), 235_776, "the rows row 39 imitated");
+    assert_eq!(d.rows(), 235_776, "the rows rows 39 and 41 imitated");
     // The rows fix what they were recorded under: the default with another history or
     // action filter is refused (such a run trains from configs/ppo.toml).
     for set in [

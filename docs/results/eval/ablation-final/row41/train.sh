@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The history ablation at row 41 of the accuracy study (configs/default.toml since
+# 2026-12-24): 8 M env steps per run, two runs at a time with ppo.threads=1 on the 2-core VM.
+# H = 5 is the default itself: the study's row 41 runs at training seeds 1 and 2
+# (docs/results/study/screening/s-smooth39-s1, -s2).
+#
+# H = 0 and 1 take the committed rows cut to their history (the learner does it). H = 10 reads
+# the three files replayed at history 10 (../default/demos/ and ../row38/demos/), which cut
+# back to H = 5 are the default's rows to the bit (../row38/check_cut.py).
+# `--config configs/default.toml` reads the file, not the copy compiled into the binary (a
+# binary built before the default last changed embeds an older recipe; the learner warns).
+# The runs of 2026-12-24 were started before configs/default.toml held row 41's two reward
+# scales and passed them on the command line (--set env.reward.scales.action_rate=1.0 --set
+# env.reward.scales.body_rate=0.5); their config.toml is what this script writes.
+set -euo pipefail
+cd "$(dirname "$0")/../../../../.."
+bin=${BIN:-target/release}
+mkdir -p runs/ablation41
+train() { # name seed history [--set ...]
+  local name=$1 seed=$2 h=$3
+  shift 3
+  "$bin/roverfly-learner" --local --config configs/default.toml --runs-dir runs/ablation41 \
+    --set run_name="$name" \
+    --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
+    > "runs/ablation41/$name.log" 2>&1
+}
+a=docs/results/eval/ablation-final
+h10=(--set ppo.demonstrations.file=$a/default/demos/recipe-s1-seed7200001-h10.safetensors.gz
+  --set "ppo.demonstrations.more_files=[\"$a/default/demos/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"$a/row38/demos/track-s1-seed7600001-h10.safetensors.gz\"]")
+train c-h0-s1 1 0 & train c-h1-s1 1 1 & wait
+train c-h0-s2 2 0 & train c-h10-s1 1 10 "${h10[@]}" & wait
+train c-h1-s2 2 1 & train c-h10-s2 2 10 "${h10[@]}" & wait
