@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The in-training evaluation (`eval/payload_rmse`: 16 held-out episodes of the training
 distribution, deterministic policy, every 10 updates) of several runs against env steps and
-against wall-clock seconds, in one PNG; each curve is a moving mean over 5 evaluations.
+against wall-clock seconds, in one PNG; each curve is a moving mean over 5 evaluations. The
+wall clock leaves out the time a run stood stopped before a `--resume`.
 
     python3 docs/results/study/curves.py OUT.png LABEL=RUN_DIR_OR_METRICS_CSV_GZ ...
 
@@ -11,6 +12,9 @@ import gzip
 import os
 import sys
 
+# Longer than this without a metrics row, a run was stopped (and later resumed).
+PAUSE_SECONDS = 120
+
 
 def read(src):
     path = src if src.endswith((".csv", ".csv.gz")) else os.path.join(src, "metrics.csv")
@@ -18,13 +22,20 @@ def read(src):
         path += ".gz"
     opener = gzip.open if path.endswith(".gz") else open
     t0 = None
+    prev = None
+    paused = 0.0
     pts = []
     with opener(path, "rt") as f:
         for row in csv.DictReader(f):
             t = float(row["wall_time"])
             t0 = t if t0 is None else t0
+            # A run stopped and resumed later writes nothing in between: the gap is not
+            # training time (rows come several times a second while a run trains).
+            if prev is not None and t - prev > PAUSE_SECONDS:
+                paused += t - prev
+            prev = t
             if row["tag"] == "eval/payload_rmse":
-                pts.append((int(row["step"]), t - t0, float(row["value"])))
+                pts.append((int(row["step"]), t - t0 - paused, float(row["value"])))
     return pts
 
 
