@@ -519,7 +519,6 @@ mod tests {
             ([1.0, 1.0, 0.2], [0.5, 0.5, 0.1]),
             "the default's rate-loop integral"
         );
-        file.env.sim.rate_controller = empty.env.sim.rate_controller.clone();
         let scales = &file.env.reward.scales;
         assert_eq!(
             (scales[RewardTerm::ActionRate], scales[RewardTerm::BodyRate]),
@@ -548,6 +547,7 @@ mod tests {
         d.env.randomization.no_payload_fraction = 0.0;
         assert_eq!(d.policy, PolicyConfig::reference());
         d.policy = PolicyConfig::default();
+        assert_ne!(d.env.sim.rate_controller, plain.env.sim.rate_controller);
         d.env.sim.rate_controller = plain.env.sim.rate_controller.clone();
         for term in [RewardTerm::ActionRate, RewardTerm::BodyRate] {
             assert_ne!(d.env.reward.scales[term], plain.env.reward.scales[term]);
