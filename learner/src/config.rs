@@ -525,6 +525,7 @@ mod tests {
             (1.0, 0.5),
             "the default's smoothness scales"
         );
+        assert_eq!(file.env.observation.history, 1, "the default's history");
         assert_eq!(
             empty, file,
             "configs/default.toml and the structs' defaults differ"
@@ -532,12 +533,12 @@ mod tests {
         assert_eq!(empty.hash(), file.hash());
     }
 
-    /// `configs/ppo.toml` is the default recipe without the study's five additions (the
+    /// `configs/ppo.toml` is the default recipe without the study's six additions (the
     /// behaviour-cloning term, the no-payload emphasis, the flat MLP, the stronger rate-loop
-    /// integral and the unsaturated smoothness scales): the plain recipe, for runs that change
-    /// what the demonstrations were recorded under.
+    /// integral, the unsaturated smoothness scales and one step of history): the plain recipe,
+    /// for runs that change what the demonstrations were recorded under.
     #[test]
-    fn the_plain_recipe_is_the_default_less_its_five_additions() {
+    fn the_plain_recipe_is_the_default_less_its_six_additions() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
         let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
         let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
@@ -553,6 +554,11 @@ mod tests {
             assert_ne!(d.env.reward.scales[term], plain.env.reward.scales[term]);
             d.env.reward.scales[term] = plain.env.reward.scales[term];
         }
+        assert_eq!(
+            (d.env.observation.history, plain.env.observation.history),
+            (1, 5)
+        );
+        d.env.observation.history = plain.env.observation.history;
         assert_eq!(
             plain, d,
             "configs/ppo.toml is not the default less its additions"
@@ -709,7 +715,7 @@ mod tests {
         let layout = ok.env.layout();
         ok.check_message_sizes(&layout, 300_000)
             .expect("the default run fits");
-        // 64 envs × 64 steps of a 372-entry observation are about 3.9 MB.
+        // 64 envs × 64 steps of the default's 204-entry observation are megabytes.
         let small = cfg(&["net.max_message_bytes=1000000"]);
         let e = small
             .check_message_sizes(&layout, 1_000)

@@ -90,15 +90,15 @@ fn the_study_recipes_still_train() {
 }
 
 /// The default configuration (`configs/default.toml`, the README's first command) trains what
-/// the study trained for row 41 at three seeds: the configuration its seed-1 run wrote, which
-/// names the three committed demonstration files, read under its layout to the 235 776 rows
-/// those runs imitated.
+/// the study trained for row 42 at three seeds (the history ablation's H = 1 runs): the
+/// configuration its seed-1 run wrote, which names the three committed demonstration files,
+/// read under its layout to the 235 776 rows those runs imitated.
 #[test]
 fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
         .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
-    let used = results().join("study/screening/s-smooth39-s1/config.toml");
+    let used = results().join("eval/ablation-final/row41/runs/c-h1-s1/config.toml");
     let mut study = TrainConfig::from_file(&used, &["run_name=default".to_owned()])
         .unwrap_or_else(|e| panic!("{}: {e}", used.display()));
     // The study's runs ran with one update thread: threads change the order gradients are
@@ -106,15 +106,17 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     study.ppo.threads = preset.ppo.threads;
     assert_eq!(
         preset, study,
-        "configs/default.toml is not row 41's configuration"
+        "configs/default.toml is not row 42's configuration"
     );
     for n in [2, 3] {
-        let p = results().join(format!("study/screening/s-smooth39-s{n}/config.toml"));
+        let p = results().join(format!(
+            "eval/ablation-final/row41/runs/c-h1-s{n}/config.toml"
+        ));
         let mut other = TrainConfig::from_file(&p, &["run_name=default".to_owned()])
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         other.ppo.threads = preset.ppo.threads;
         other.seed = preset.seed;
-        assert_eq!(preset, other, "row 41's seed {n} trained another recipe");
+        assert_eq!(preset, other, "row 42's seed {n} trained another recipe");
     }
     let dc = preset
         .ppo
@@ -127,11 +129,19 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
         roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
     )
     .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
-    d.check_env(&preset.env)
+    assert_eq!(
+        (d.rows(), d.layout().history),
+        (235_776, 5),
+        "the rows rows 39, 41 and 42 imitated, recorded at H = 5"
+    );
+    // The learner reads them cut to the default's one step of history.
+    let cut = d
+        .clone()
+        .for_env(&preset.env)
         .unwrap_or_else(|e| panic!("configs/default.toml's demonstrations: {e}"));
-    assert_eq!(d.rows(), 235_776, "the rows rows 39 and 41 imitated");
-    // The rows fix what they were recorded under: the default with another history or
-    // action filter is refused (such a run trains from configs/ppo.toml).
+    assert_eq!((cut.rows(), cut.layout().history), (235_776, 1));
+    // The rows fix what they were recorded under: the default with a longer history than
+    // theirs or another action filter is refused (such a run trains from configs/ppo.toml).
     for set in [
         "env.observation.history=10",
         "env.action.filter_cutoff_hz=10.0",
@@ -145,9 +155,9 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
             "{set} was not refused"
         );
     }
-    // A shorter history takes the rows cut to it: the history ablation at the default recipe
-    // (`docs/results/eval/ablation-final/`).
-    for h in [0, 1] {
+    // A history up to the recorded one takes the rows cut to it: the history ablation at the
+    // default recipe (`docs/results/eval/ablation-final/row41/`); at H = 5 they are read whole.
+    for h in [0, 1, 5] {
         let other = TrainConfig::from_toml_str(
             roverfly_learner::config::DEFAULT_CONFIG,
             &[format!("env.observation.history={h}")],
