@@ -30,3 +30,5 @@ h10=(--set ppo.demonstrations.file=$a/default/demos/recipe-s1-seed7200001-h10.sa
 train c-h0-s1 1 0 & train c-h1-s1 1 1 & wait
 train c-h0-s2 2 0 & train c-h10-s1 1 10 "${h10[@]}" & wait
 train c-h1-s2 2 1 & train c-h10-s2 2 10 "${h10[@]}" & wait
+# A third training seed of H = 1 (STUDY row 42), trained beside c-h10-s2's resumption:
+train c-h1-s3 3 1
