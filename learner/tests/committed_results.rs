@@ -132,7 +132,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     assert_eq!(
         (d.rows(), d.layout().history),
         (235_776, 5),
-        "the rows rows 39, 41 and 42 imitated, recorded at H = 5"
+        "the rows that rows 39, 41 and 42 imitated, recorded at H = 5"
     );
     // The learner reads them cut to the default's one step of history.
     let cut = d
