@@ -331,3 +331,80 @@ fn rows_cut_to_a_shorter_history_are_the_rows_recorded_with_it() {
     other.observation.preview = 3;
     assert!(long.for_env(&other).is_err(), "another preview is refused");
 }
+
+/// Files recorded with different histories are imitated together by a policy whose history
+/// none of them is shorter than: each is cut as it is read (the learner's path), in order, to
+/// the rows joining and then cutting gives where the histories agree; a file recorded with a
+/// shorter history than the policy's, or in another environment, is refused by its name.
+#[test]
+fn files_recorded_with_different_histories_are_joined_cut_to_the_policys() {
+    let dir = std::env::temp_dir().join(format!("roverfly-demos-hist-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let with = |h: usize| {
+        let mut cfg = EnvConfig::paper();
+        cfg.observation.history = h;
+        cfg
+    };
+    let record = |h: usize, seed: u64| {
+        let cfg = with(h);
+        let mut env = Env::new(Arc::new(cfg.clone()), seed, 0).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let mut d = Demonstrations::new(&cfg, &format!("flight {seed} at H {h}"));
+        for k in 0..6 {
+            let a = [0.1 * k as f32 - 0.2, 0.05, -0.3, 0.2];
+            d.push(&obs, &a).expect("row");
+            env.step(&a, &mut obs).expect("step");
+        }
+        d
+    };
+    let (five, one) = (record(5, 3), record(1, 4));
+    let (f5, f1) = (dir.join("h5.safetensors.gz"), dir.join("h1.safetensors"));
+    five.write(&f5).expect("write");
+    one.write(&f1).expect("write");
+    let files = [f5.clone(), f1.clone(), f5.clone()];
+    // `read_joined` refuses the mix; cut as read, the three files serve an H = 1 policy.
+    assert!(Demonstrations::read_joined(&files, MAX_DEMONSTRATION_BYTES).is_err());
+    let (d, recorded) =
+        Demonstrations::read_joined_for_env(&files, MAX_DEMONSTRATION_BYTES, &with(1))
+            .expect("a mix of H 5 and H 1 for H 1");
+    assert_eq!(recorded, vec![5, 1, 5]);
+    assert_eq!(d.layout(), &with(1).layout());
+    d.check_env(&with(1)).expect("the policy's contract");
+    let cut = five.with_history(1).expect("cut");
+    assert_eq!(d.rows(), 18);
+    for i in 0..6 {
+        assert_eq!(d.row(i), cut.row(i));
+        assert_eq!(d.row(6 + i), one.row(i));
+        assert_eq!(d.row(12 + i), cut.row(i));
+    }
+    // Where the files agree, the rows and their digest are those of joining, then cutting.
+    let same = [f5.clone(), f5.clone()];
+    let (a, _) = Demonstrations::read_joined_for_env(&same, MAX_DEMONSTRATION_BYTES, &with(1))
+        .expect("same");
+    let b = Demonstrations::read_joined(&same, MAX_DEMONSTRATION_BYTES)
+        .expect("joined")
+        .for_env(&with(1))
+        .expect("cut");
+    assert_eq!(a, b);
+    assert_eq!(a.digest().expect("digest"), b.digest().expect("digest"));
+    // An H = 5 policy cannot use the H = 1 file: refused by its name, with the way out.
+    let e = Demonstrations::read_joined_for_env(&files, MAX_DEMONSTRATION_BYTES, &with(5))
+        .expect_err("H 1 rows for an H 5 policy")
+        .to_string();
+    assert!(
+        e.contains("h1.safetensors") && e.contains("--record-history 5"),
+        "{e}"
+    );
+    // Another environment, and too many rows, are refused as `read_joined` refuses them.
+    let mut other = with(1);
+    other.observation.preview = 3;
+    let e = Demonstrations::read_joined_for_env(&files, MAX_DEMONSTRATION_BYTES, &other)
+        .expect_err("another preview")
+        .to_string();
+    assert!(e.contains("h5.safetensors"), "{e}");
+    let e = Demonstrations::read_joined_for_env(&files, 100, &with(1)).expect_err("too large");
+    assert!(matches!(e, DemonstrationError::TooLarge { .. }), "{e}");
+    assert!(Demonstrations::read_joined_for_env(&[], MAX_DEMONSTRATION_BYTES, &with(1)).is_err());
+    std::fs::remove_dir_all(&dir).ok();
+}

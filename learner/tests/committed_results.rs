@@ -60,15 +60,14 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
             );
         }
         let files: Vec<_> = dc.files().iter().map(|f| root.join(f)).collect();
-        let d = roverfly_common::policy::Demonstrations::read_joined(
+        // As the learner reads them: each file's rows, recorded with a longer history, cut
+        // to the run's as the file is read.
+        let (d, _) = roverfly_common::policy::Demonstrations::read_joined_for_env(
             &files,
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
+            &cfg.env,
         )
         .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-        // As the learner reads them: rows recorded with a longer history cut to the run's.
-        let d = d
-            .for_env(&cfg.env)
-            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         assert!(d.rows() > 0, "{}: no rows", p.display());
         imitating += 1;
     }

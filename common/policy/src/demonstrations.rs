@@ -511,6 +511,63 @@ impl Demonstrations {
         }
         Ok(joined)
     }
+
+    /// [`Self::read_joined`] for `env`: each file is made fit for `env` by [`Self::for_env`]
+    /// as it is read, before it is joined, so files recorded with different histories (each
+    /// at least `env`'s) serve one policy together, e.g. an H = 1 policy's own DAgger round
+    /// beside rows recorded at H = 5. Where every file has the same layout, the rows (and
+    /// their [`Self::digest`]) are `read_joined(files)?.for_env(env)`'s. Also returns the
+    /// history each file was recorded with, in order. Refused as `read_joined` is, and a file
+    /// `for_env` refuses, by name.
+    pub fn read_joined_for_env(
+        files: &[std::path::PathBuf],
+        max_bytes: u64,
+        env: &EnvConfig,
+    ) -> Result<(Self, Vec<usize>), DemonstrationError> {
+        let max_bytes = max_bytes.min(MAX_DEMONSTRATION_BYTES);
+        let Some((first, rest)) = files.split_first() else {
+            return Err(DemonstrationError::Mismatch(
+                "no demonstration files to read".to_owned(),
+            ));
+        };
+        let bounded = |joined: &Self, f: &Path| {
+            let tensors = 4 * (joined.observations.len() + joined.actions.len()) as u64;
+            if tensors > max_bytes {
+                return Err(DemonstrationError::TooLarge {
+                    path: f.display().to_string(),
+                    bytes: Some(tensors),
+                    what: format!("with this file the rows read hold {tensors} bytes,"),
+                });
+            }
+            Ok(())
+        };
+        let mut recorded = Vec::with_capacity(files.len());
+        let mut fit = |f: &Path| -> Result<Self, DemonstrationError> {
+            let d = Self::read(f)?;
+            recorded.push(d.layout.history);
+            d.for_env(env).map_err(|e| match e {
+                DemonstrationError::Mismatch(why) => {
+                    DemonstrationError::Mismatch(format!("{}: {why}", f.display()))
+                }
+                other => other,
+            })
+        };
+        let mut joined = fit(first)?;
+        bounded(&joined, first)?;
+        for f in rest {
+            let d = fit(f)?;
+            joined.extend(&d).map_err(|_| {
+                DemonstrationError::Mismatch(format!(
+                    "{} was recorded under another environment contract than {}",
+                    f.display(),
+                    first.display()
+                ))
+            })?;
+            bounded(&joined, f)?;
+        }
+        Ok((joined, recorded))
+    }
+
     /// Refuses demonstrations recorded under another observation layout than `layout`.
     pub fn check_layout(&self, layout: &ObsLayout) -> Result<(), DemonstrationError> {
         if self.layout != *layout {

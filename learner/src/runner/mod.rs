@@ -200,13 +200,14 @@ fn build_learner(
                 missing.display()
             );
         }
-        let d = roverfly_common::policy::Demonstrations::read_joined(
+        // Each file is cut to the policy's history as it is read, so files recorded with
+        // different histories (each at least the policy's) are imitated together.
+        let (d, recorded) = roverfly_common::policy::Demonstrations::read_joined_for_env(
             &files,
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
+            &cfg.env,
         )
-        .with_context(|| format!("ppo.demonstrations.file {file}"))?;
-        let recorded = d.layout().history;
-        let d = d.for_env(&cfg.env).map_err(|e| {
+        .map_err(|e| {
             anyhow!(
                 "ppo.demonstrations.file {file}: {e} (the rows fix the observation layout, \
                  [env.action] and [env.observation], except that rows recorded with a longer \
@@ -215,11 +216,18 @@ fn build_learner(
                  `roverfly-eval recover --demonstrations`)"
             )
         })?;
-        if d.layout().history != recorded {
+        let cut: Vec<String> = files
+            .iter()
+            .zip(&recorded)
+            .filter(|(_, &h)| h != d.layout().history)
+            .map(|(f, h)| format!("{} (H {h})", f.display()))
+            .collect();
+        if !cut.is_empty() {
             info!(
-                "ppo.demonstrations: rows recorded with history H {recorded}, cut to the \
-                 policy's H {} (the newest rows of each history block)",
-                d.layout().history
+                "ppo.demonstrations: rows recorded with a longer history, cut to the policy's \
+                 H {} (the newest rows of each history block): {}",
+                d.layout().history,
+                cut.join(", ")
             );
         }
         let digest = d
