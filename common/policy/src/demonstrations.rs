@@ -479,37 +479,7 @@ impl Demonstrations {
         files: &[std::path::PathBuf],
         max_bytes: u64,
     ) -> Result<Self, DemonstrationError> {
-        let max_bytes = max_bytes.min(MAX_DEMONSTRATION_BYTES);
-        let Some((first, rest)) = files.split_first() else {
-            return Err(DemonstrationError::Mismatch(
-                "no demonstration files to read".to_owned(),
-            ));
-        };
-        let bounded = |joined: &Self, f: &Path| {
-            let tensors = 4 * (joined.observations.len() + joined.actions.len()) as u64;
-            if tensors > max_bytes {
-                return Err(DemonstrationError::TooLarge {
-                    path: f.display().to_string(),
-                    bytes: Some(tensors),
-                    what: format!("with this file the rows read hold {tensors} bytes,"),
-                });
-            }
-            Ok(())
-        };
-        let mut joined = Self::read(first)?;
-        bounded(&joined, first)?;
-        for f in rest {
-            joined.extend(&Self::read(f)?).map_err(|_| {
-                DemonstrationError::Mismatch(format!(
-                    "{} was recorded under another observation layout or environment contract \
-                     than {}",
-                    f.display(),
-                    first.display()
-                ))
-            })?;
-            bounded(&joined, f)?;
-        }
-        Ok(joined)
+        Self::join_read(files, max_bytes, Self::read)
     }
 
     /// [`Self::read_joined`] for `env`: each file is made fit for `env` by [`Self::for_env`]
@@ -524,6 +494,28 @@ impl Demonstrations {
         max_bytes: u64,
         env: &EnvConfig,
     ) -> Result<(Self, Vec<usize>), DemonstrationError> {
+        let mut recorded = Vec::with_capacity(files.len());
+        let joined = Self::join_read(files, max_bytes, |f| {
+            let d = Self::read(f)?;
+            recorded.push(d.layout.history);
+            d.for_env(env).map_err(|e| match e {
+                DemonstrationError::Mismatch(why) => {
+                    DemonstrationError::Mismatch(format!("{}: {why}", f.display()))
+                }
+                other => other,
+            })
+        })?;
+        Ok((joined, recorded))
+    }
+
+    /// Reads each of `files` with `read` and joins the rows in order, bounding them by
+    /// `max_bytes` (at most [`MAX_DEMONSTRATION_BYTES`]) as soon as they pass it, before the
+    /// next file is read.
+    fn join_read(
+        files: &[std::path::PathBuf],
+        max_bytes: u64,
+        mut read: impl FnMut(&Path) -> Result<Self, DemonstrationError>,
+    ) -> Result<Self, DemonstrationError> {
         let max_bytes = max_bytes.min(MAX_DEMONSTRATION_BYTES);
         let Some((first, rest)) = files.split_first() else {
             return Err(DemonstrationError::Mismatch(
@@ -541,31 +533,20 @@ impl Demonstrations {
             }
             Ok(())
         };
-        let mut recorded = Vec::with_capacity(files.len());
-        let mut fit = |f: &Path| -> Result<Self, DemonstrationError> {
-            let d = Self::read(f)?;
-            recorded.push(d.layout.history);
-            d.for_env(env).map_err(|e| match e {
-                DemonstrationError::Mismatch(why) => {
-                    DemonstrationError::Mismatch(format!("{}: {why}", f.display()))
-                }
-                other => other,
-            })
-        };
-        let mut joined = fit(first)?;
+        let mut joined = read(first)?;
         bounded(&joined, first)?;
         for f in rest {
-            let d = fit(f)?;
-            joined.extend(&d).map_err(|_| {
+            joined.extend(&read(f)?).map_err(|_| {
                 DemonstrationError::Mismatch(format!(
-                    "{} was recorded under another environment contract than {}",
+                    "{} was recorded under another observation layout or environment contract \
+                     than {}",
                     f.display(),
                     first.display()
                 ))
             })?;
             bounded(&joined, f)?;
         }
-        Ok((joined, recorded))
+        Ok(joined)
     }
 
     /// Refuses demonstrations recorded under another observation layout than `layout`.
