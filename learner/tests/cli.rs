@@ -656,6 +656,22 @@ fn demonstrations_drive_the_imitation_term_and_bad_files_are_refused() {
     let mut h1 = env_cfg.clone();
     h1.observation.history = 1;
     record(h1, -1.0).write(&other).expect("write");
+    // Files recorded with different histories serve a run whose history none of them is
+    // shorter than: an H = 1 run imitates the H = 5 rows beside the H = 1 ones, each file cut
+    // as it is read; the H = 5 smoke run refuses the H = 1 file by name (below, "other").
+    let mixed = format!("ppo.demonstrations.more_files=[\"{}\"]", other.display());
+    let o = train_with(
+        "mixed",
+        &good,
+        &["--set", "env.observation.history=1", "--set", &mixed],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("cut to the policy's H 1")
+            && text(&o).contains("demos.safetensors.gz (H 5)"),
+        "{}",
+        text(&o)
+    );
     let filtered = tmp.join("filtered-action.safetensors");
     let mut f = env_cfg;
     f.action.filter_cutoff_hz = Some(10.0);

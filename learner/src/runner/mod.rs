@@ -207,14 +207,17 @@ fn build_learner(
             roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
             &cfg.env,
         )
-        .map_err(|e| {
-            anyhow!(
+        .map_err(|e| match e {
+            // Rows that read but do not fit this run: say what they fix and the ways out.
+            roverfly_common::policy::DemonstrationError::Mismatch(_) => anyhow!(
                 "ppo.demonstrations.file {file}: {e} (the rows fix the observation layout, \
                  [env.action] and [env.observation], except that rows recorded with a longer \
                  history serve a shorter one: to change the rest, train without behaviour \
                  cloning from configs/ppo.toml, or record rows under the new settings with \
                  `roverfly-eval recover --demonstrations`)"
-            )
+            ),
+            // A file that cannot be read, or is no demonstration file: the error says which.
+            _ => anyhow!("ppo.demonstrations.file {file}: {e}"),
         })?;
         let cut: Vec<String> = files
             .iter()
