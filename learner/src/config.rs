@@ -369,6 +369,16 @@ impl TrainConfig {
             ));
         }
         self.ppo.validate()?;
+        if let Some(dc) = &self.ppo.demonstrations {
+            let a = self.env.action.dim();
+            if !dc.action_weights.is_empty() && dc.action_weights.len() != a {
+                return Err(ConfigError::invalid(
+                    "ppo.demonstrations.action_weights",
+                    format!("{} entries", dc.action_weights.len()),
+                    format!("one per action entry ({a} for env.action.kind)"),
+                ));
+            }
+        }
         self.policy.validate()?;
         self.env.validate()
     }
@@ -703,6 +713,41 @@ mod tests {
         .expect_err("an empty entry")
         .to_string();
         assert!(e.contains("ppo.demonstrations.more_files"), "{e}");
+    }
+
+    /// `action_weights` round-trips, is left out of the written file when empty, and is refused
+    /// with a message naming it when it does not fit the action or weighs nothing.
+    #[test]
+    fn demonstration_action_weights_round_trip_and_are_checked() {
+        let base = "[ppo.demonstrations]\nfile = \"a.gz\"\n";
+        let cfg = TrainConfig::from_toml_str(base, &[]).expect("no weights");
+        let dc = cfg.ppo.demonstrations.clone().expect("the table");
+        assert!(dc.action_weights.is_empty());
+        assert!(!cfg.to_toml().expect("toml").contains("action_weights"));
+        let w = TrainConfig::from_toml_str(
+            &format!("{base}action_weights = [1.0, 0.0, 0.0, 0.0]\n"),
+            &[],
+        )
+        .expect("one weight per CTBR entry");
+        let text = w.to_toml().expect("toml");
+        let back = TrainConfig::from_toml_str(&text, &[]).expect("reads back");
+        assert_eq!(
+            back.ppo.demonstrations.expect("the table").action_weights,
+            vec![1.0, 0.0, 0.0, 0.0]
+        );
+        for (weights, why) in [
+            ("[1.0, 0.0, 0.0]", "3 entries"),
+            ("[1.0, -1.0, 0.0, 0.0]", "finite weights >= 0"),
+            ("[0.0, 0.0, 0.0, 0.0]", "at least one above 0"),
+        ] {
+            let e = TrainConfig::from_toml_str(&format!("{base}action_weights = {weights}\n"), &[])
+                .expect_err(weights)
+                .to_string();
+            assert!(
+                e.contains("ppo.demonstrations.action_weights") && e.contains(why),
+                "{weights}: {e}"
+            );
+        }
     }
 
     #[test]

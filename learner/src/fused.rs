@@ -584,9 +584,11 @@ impl FusedNet {
     }
 
     /// Adds to `grads` the gradient of the behaviour-cloning term
-    /// `coef · (1/b) Σ_i ‖μ(x_i) − t_i‖²` over `b` rows of normalised observations `x` and
-    /// target actions `targets` `[b, a]`, and returns the term's mean squared error (before
-    /// `coef`; refused unless `x` and `targets` hold the same number of whole rows). A mean
+    /// `coef · (1/b) Σ_i Σ_k w_k (μ_k(x_i) − t_ik)²` over `b` rows of normalised observations `x`
+    /// and target actions `targets` `[b, a]`, with `weights` `w` one per action entry (empty:
+    /// 1 each), and returns the term's weighted mean squared error (before `coef`; refused
+    /// unless `x` and `targets` hold the same number of whole rows and `weights` is empty or
+    /// one per action entry). A mean
     /// beyond the action bound that its target sits at is flown as that bound,
     /// so it counts as no error there. Only the actor's mean is reached (f32 arithmetic on
     /// either path: the rows are few next to a PPO minibatch).
@@ -596,9 +598,16 @@ impl FusedNet {
         p: &[Vec<f32>],
         x: &[f32],
         targets: &[f32],
+        weights: &[f32],
         coef: f64,
     ) -> Result<f64, String> {
         let a = self.a;
+        if !weights.is_empty() && weights.len() != a {
+            return Err(format!(
+                "imitation weights: {} entries for an action of {a}",
+                weights.len()
+            ));
+        }
         let b = targets.len() / a.max(1);
         if targets.len() != b * a || x.len() != b * self.d {
             return Err(format!(
@@ -618,15 +627,17 @@ impl FusedNet {
         let dmean: Vec<f32> = mean
             .iter()
             .zip(targets)
-            .map(|(&m, &t)| {
+            .enumerate()
+            .map(|(k, (&m, &t))| {
                 let (m, t) = (f64::from(m), f64::from(t));
+                let w = weights.get(k % a).map_or(1.0, |&w| f64::from(w));
                 let e = if (t >= 1.0 && m > t) || (t <= -1.0 && m < t) {
                     0.0
                 } else {
                     m - t
                 };
-                sq += e * e;
-                (scale * e) as f32
+                sq += w * e * e;
+                (scale * w * e) as f32
             })
             .collect();
         self.head_backward(p, grads, &self.actor, &cache, x, b, dmean);

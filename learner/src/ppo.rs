@@ -132,7 +132,8 @@ pub struct PpoConfig {
 }
 
 /// `[ppo.demonstrations]`: every minibatch step adds
-/// `coef · mean over a demonstration minibatch of ‖μ(o) − a‖²` to the PPO loss, where
+/// `coef · mean over a demonstration minibatch of Σ_k w_k (μ_k(o) − a_k)²` to the PPO loss
+/// (`w` = `action_weights`, 1 each by default), where
 /// `(o, a)` are rows of `file` (written by `roverfly-eval recover --demonstrations`), `o`
 /// normalised with the learner's running normaliser (and not folded into it), and μ the
 /// actor's mean; an entry whose demonstrated action sits at a bound (±1) counts as no error
@@ -162,6 +163,11 @@ pub struct DemoConfig {
     /// Demonstration rows per minibatch step, drawn with replacement.
     #[serde(default = "DemoConfig::default_minibatch_size")]
     pub minibatch_size: usize,
+    /// A weight per action entry on the squared error (empty: 1 each), e.g. `[1, 0, 0, 0]`
+    /// imitates only the collective thrust of a CTBR action. One entry per action entry of
+    /// the environment, each finite and >= 0, at least one above 0.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_weights: Vec<f64>,
 }
 
 impl DemoConfig {
@@ -302,6 +308,19 @@ impl PpoConfig {
                     "ppo.demonstrations.more_files",
                     "an entry \"\"",
                     "files",
+                ));
+            }
+            if !dc.action_weights.is_empty()
+                && (dc
+                    .action_weights
+                    .iter()
+                    .any(|w| !(w.is_finite() && *w >= 0.0))
+                    || dc.action_weights.iter().all(|w| *w == 0.0))
+            {
+                return Err(E::invalid(
+                    "ppo.demonstrations.action_weights",
+                    format!("{:?}", dc.action_weights),
+                    "finite weights >= 0, at least one above 0",
                 ));
             }
             if self.backend != Backend::Fused {
@@ -662,6 +681,9 @@ impl Ppo {
             .demonstrations
             .as_ref()
             .map(|dc| (dc.schedule.at(dc.coef, progress), dc.minibatch_size));
+        let imitation_weights: Vec<f32> = cfg.demonstrations.as_ref().map_or_else(Vec::new, |dc| {
+            dc.action_weights.iter().map(|&w| w as f32).collect()
+        });
         let mut demo_x = Vec::new();
         let mut demo_n = Vec::new();
         let mut demo_t = Vec::new();
@@ -753,7 +775,14 @@ impl Ppo {
                             self.normalizer.normalize_into(&demo_x, &mut demo_n);
                             st.imitation_error += self
                                 .fused
-                                .add_imitation_grads(&mut g, &self.params, &demo_n, &demo_t, coef)
+                                .add_imitation_grads(
+                                    &mut g,
+                                    &self.params,
+                                    &demo_n,
+                                    &demo_t,
+                                    &imitation_weights,
+                                    coef,
+                                )
                                 .map_err(candle_core::Error::Msg)?;
                         }
                         // Clipping is a factor on the gradients inside the Adam step.

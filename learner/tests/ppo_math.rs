@@ -766,7 +766,7 @@ fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is
     let fused = FusedNet::new(&cfg, &layout);
     let mut g: Vec<Vec<f32>> = params.iter().map(|p| vec![0.0; p.len()]).collect();
     let error = fused
-        .add_imitation_grads(&mut g, &params, &x, &t, coef)
+        .add_imitation_grads(&mut g, &params, &x, &t, &[], coef)
         .expect("whole rows");
     assert!(
         (error - want_error).abs() < 1e-5 * (1.0 + want_error),
@@ -790,15 +790,96 @@ fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is
     // Adding is adding: a second call doubles the gradient.
     let once = g.clone();
     fused
-        .add_imitation_grads(&mut g, &params, &x, &t, coef)
+        .add_imitation_grads(&mut g, &params, &x, &t, &[], coef)
         .expect("whole rows");
     // Rows that do not match are refused, not a panic.
     assert!(fused
-        .add_imitation_grads(&mut g, &params, &x[1..], &t, coef)
+        .add_imitation_grads(&mut g, &params, &x[1..], &t, &[], coef)
         .is_err());
     for (a, b) in g.iter().flatten().zip(once.iter().flatten()) {
         assert!((a - 2.0 * b).abs() <= 1e-6 + 1e-5 * b.abs());
     }
+}
+
+/// `ppo.demonstrations.action_weights` weighs each action entry's squared error: the fused
+/// gradient equals candle's autograd of `coef/b · Σ w_k (μ_k − t_k)²`, an entry of weight 0
+/// teaches nothing (its targets can be anything), and weights of 1 are the unweighted term.
+#[test]
+fn weighted_imitation_gradients_equal_candle_autograd() {
+    use roverfly_learner::fused::FusedNet;
+    let layout = ObsLayout::new(2, 3, 4);
+    let cfg = tiny_cfg();
+    let (net, vars) = ActorCritic::init(&cfg, &layout, 43).expect("init");
+    let b = 9;
+    let (x, t) = batch(&layout, b, 44);
+    let params: Vec<Vec<f32>> = vars
+        .iter()
+        .map(|(_, v)| v.flatten_all().and_then(|t| t.to_vec1()).expect("p"))
+        .collect();
+    let w = [0.5f32, 0.0, 1.0, 2.0];
+    let coef = 0.3;
+    let dev = Device::Cpu;
+    let xt = Tensor::from_slice(&x, (b, layout.dim), &dev).expect("x");
+    let tt = Tensor::from_slice(&t, (b, layout.action_dim), &dev).expect("t");
+    let wt = Tensor::from_slice(&w, (1, layout.action_dim), &dev).expect("w");
+    let sq = net
+        .actor_mean(&xt)
+        .and_then(|m| m.sub(&tt))
+        .and_then(|e| e.sqr())
+        .and_then(|e| e.broadcast_mul(&wt))
+        .and_then(|e| e.sum_all())
+        .expect("sq");
+    let grads = (sq.clone() * (coef / b as f64))
+        .and_then(|l| l.backward())
+        .expect("backward");
+    let want_error = f64::from(sq.to_scalar::<f32>().expect("scalar")) / b as f64;
+    let fused = FusedNet::new(&cfg, &layout);
+    let zeros = || -> Vec<Vec<f32>> { params.iter().map(|p| vec![0.0; p.len()]).collect() };
+    let mut g = zeros();
+    let error = fused
+        .add_imitation_grads(&mut g, &params, &x, &t, &w, coef)
+        .expect("whole rows");
+    assert!(
+        (error - want_error).abs() < 1e-5 * (1.0 + want_error),
+        "error {error} vs {want_error}"
+    );
+    for ((name, var), g) in vars.iter().zip(&g) {
+        let want: Vec<f32> = match grads.get(var.as_tensor()) {
+            Some(t) => t.flatten_all().and_then(|t| t.to_vec1()).expect("grad"),
+            None => vec![0.0; g.len()],
+        };
+        for (i, (a, f)) in want.iter().zip(g).enumerate() {
+            assert!(
+                (a - f).abs() <= 1e-5 + 1e-4 * a.abs(),
+                "{name}[{i}]: candle {a}, fused {f}"
+            );
+        }
+    }
+    // The weight-0 entry's targets change nothing, to the bit.
+    let mut t2 = t.clone();
+    for r in 0..b {
+        t2[r * layout.action_dim + 1] = 0.9 - t2[r * layout.action_dim + 1];
+    }
+    let mut g2 = zeros();
+    let error2 = fused
+        .add_imitation_grads(&mut g2, &params, &x, &t2, &w, coef)
+        .expect("whole rows");
+    assert_eq!(error.to_bits(), error2.to_bits());
+    assert_eq!(g, g2);
+    // Weights of 1 are the unweighted term, to the bit.
+    let (mut g3, mut g4) = (zeros(), zeros());
+    let e3 = fused
+        .add_imitation_grads(&mut g3, &params, &x, &t, &[1.0; 4], coef)
+        .expect("whole rows");
+    let e4 = fused
+        .add_imitation_grads(&mut g4, &params, &x, &t, &[], coef)
+        .expect("whole rows");
+    assert_eq!((e3.to_bits(), &g3), (e4.to_bits(), &g4));
+    // A weight list that does not fit the action is refused, not a panic.
+    let e = fused
+        .add_imitation_grads(&mut g3, &params, &x, &t, &[1.0; 3], coef)
+        .expect_err("three weights for four entries");
+    assert!(e.contains("3 entries for an action of 4"), "{e}");
 }
 
 /// PPO with `[ppo.demonstrations]` moves the deterministic action towards the demonstrated
@@ -832,6 +913,7 @@ fn the_imitation_term_teaches_the_demonstrated_action() {
                 coef: 2.0,
                 schedule: Schedule::Constant,
                 minibatch_size: 64,
+                action_weights: Vec::new(),
             }),
             ..PpoConfig::default()
         };
@@ -881,6 +963,52 @@ fn the_imitation_term_teaches_the_demonstrated_action() {
     );
 }
 
+/// `action_weights` reach the update: weights that do not fit the action stop it with an
+/// error naming them (`TrainConfig` refuses them before a run starts), and a weight of 1 on
+/// the only entry trains exactly as no weights.
+#[test]
+fn the_update_uses_the_configured_action_weights() {
+    use roverfly_common::policy::Demonstrations;
+    use roverfly_learner::ppo::DemoConfig;
+    let layout = ObsLayout::new(0, 1, 1);
+    let policy = point_mass_policy();
+    let mut demos = Demonstrations::with_layout(layout.clone(), "test");
+    for i in 0..50 {
+        let mut o = vec![0.0f32; layout.dim];
+        o[0] = 0.5 + 0.01 * i as f32;
+        demos.push(&o, &[1.0]).expect("row");
+    }
+    let update = |weights: Vec<f64>| {
+        let cfg = PpoConfig {
+            minibatch_size: 256,
+            epochs: 1,
+            demonstrations: Some(DemoConfig {
+                file: "unused-by-this-test.safetensors".into(),
+                more_files: Vec::new(),
+                coef: 1.0,
+                schedule: Schedule::Constant,
+                minibatch_size: 16,
+                action_weights: weights,
+            }),
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(cfg, &policy, &layout, 5, "test").expect("ppo");
+        ppo.set_demonstrations(demos.clone())
+            .expect("demonstrations");
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut p = ActingPolicy::from_snapshot(&ppo.snapshot().expect("snap")).expect("policy");
+        let (chunk, _) = point_mass_rollout(&mut p, &layout, 8, 40, &mut rng, false);
+        ppo.update(&[chunk], 0.0)
+            .map(|st| (st.imitation_error, ppo.params().to_vec()))
+    };
+    let e = update(vec![1.0, 1.0]).expect_err("two weights for one action entry");
+    assert!(e.to_string().contains("imitation weights"), "{e}");
+    let (e1, p1) = update(vec![1.0]).expect("weight 1");
+    let (e0, p0) = update(Vec::new()).expect("no weights");
+    assert!(e1 > 0.0);
+    assert_eq!((e1.to_bits(), p1), (e0.to_bits(), p0));
+}
+
 /// The term is refused where it cannot run, and a configured term needs its rows.
 #[test]
 fn demonstrations_are_refused_where_they_cannot_apply() {
@@ -892,6 +1020,7 @@ fn demonstrations_are_refused_where_they_cannot_apply() {
         coef: 1.0,
         schedule: Schedule::Linear,
         minibatch_size: 32,
+        action_weights: Vec::new(),
     };
     let with = |f: &dyn Fn(&mut PpoConfig)| {
         let mut c = PpoConfig {

@@ -265,9 +265,15 @@ fn build_learner(
         ppo.set_demonstrations(d)
             .map_err(|e| anyhow!("ppo.demonstrations.file {file}: {e}"))?;
         info!(
-            "behaviour cloning toward {rows} demonstration rows from {file} (coef {}, {:?}, \
+            "behaviour cloning toward {rows} demonstration rows from {file} (coef {}, {:?}{}, \
              SHA-256 {digest})",
-            dc.coef, dc.schedule
+            dc.coef,
+            dc.schedule,
+            if dc.action_weights.is_empty() {
+                String::new()
+            } else {
+                format!(", action weights {:?}", dc.action_weights)
+            }
         );
         demo_digest = Some((digest, names));
     }
