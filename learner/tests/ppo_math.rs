@@ -709,6 +709,36 @@ fn a_non_finite_gradient_skips_the_step_and_is_counted() {
 
 /// The behaviour-cloning term's gradient equals Candle's autograd of
 /// `coef · (1/b) Σ ‖μ − t‖²`, and a mean past the bound its target sits at adds nothing.
+/// The fused imitation term's error and gradients `g` against candle's autograd of the same
+/// loss (`grads`, `want_error`); the critic and the log-std are never reached.
+fn assert_imitation_matches_autograd(
+    vars: &[(String, candle_core::Var)],
+    grads: &candle_core::backprop::GradStore,
+    g: &[Vec<f32>],
+    error: f64,
+    want_error: f64,
+) {
+    assert!(
+        (error - want_error).abs() < 1e-5 * (1.0 + want_error),
+        "error {error} vs {want_error}"
+    );
+    for ((name, var), g) in vars.iter().zip(g) {
+        let want: Vec<f32> = match grads.get(var.as_tensor()) {
+            Some(t) => t.flatten_all().and_then(|t| t.to_vec1()).expect("grad"),
+            None => vec![0.0; g.len()],
+        };
+        if name.starts_with("critic") || name == "actor.log_std" {
+            assert!(g.iter().all(|&v| v == 0.0), "{name} is not reached");
+        }
+        for (i, (w, f)) in want.iter().zip(g).enumerate() {
+            assert!(
+                (w - f).abs() <= 1e-5 + 1e-4 * w.abs(),
+                "{name}[{i}]: candle {w}, fused {f}"
+            );
+        }
+    }
+}
+
 #[test]
 fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is_no_error() {
     use roverfly_learner::fused::FusedNet;
@@ -768,25 +798,7 @@ fn imitation_gradients_equal_candle_autograd_and_a_mean_past_its_bound_target_is
     let error = fused
         .add_imitation_grads(&mut g, &params, &x, &t, &[], coef)
         .expect("whole rows");
-    assert!(
-        (error - want_error).abs() < 1e-5 * (1.0 + want_error),
-        "error {error} vs {want_error}"
-    );
-    for ((name, var), g) in vars.iter().zip(&g) {
-        let want: Vec<f32> = match grads.get(var.as_tensor()) {
-            Some(t) => t.flatten_all().and_then(|t| t.to_vec1()).expect("grad"),
-            None => vec![0.0; g.len()],
-        };
-        if name.starts_with("critic") || name == "actor.log_std" {
-            assert!(g.iter().all(|&v| v == 0.0), "{name} is not reached");
-        }
-        for (i, (w, f)) in want.iter().zip(g).enumerate() {
-            assert!(
-                (w - f).abs() <= 1e-5 + 1e-4 * w.abs(),
-                "{name}[{i}]: candle {w}, fused {f}"
-            );
-        }
-    }
+    assert_imitation_matches_autograd(&vars, &grads, &g, error, want_error);
     // Adding is adding: a second call doubles the gradient.
     let once = g.clone();
     fused
@@ -839,22 +851,7 @@ fn weighted_imitation_gradients_equal_candle_autograd() {
     let error = fused
         .add_imitation_grads(&mut g, &params, &x, &t, &w, coef)
         .expect("whole rows");
-    assert!(
-        (error - want_error).abs() < 1e-5 * (1.0 + want_error),
-        "error {error} vs {want_error}"
-    );
-    for ((name, var), g) in vars.iter().zip(&g) {
-        let want: Vec<f32> = match grads.get(var.as_tensor()) {
-            Some(t) => t.flatten_all().and_then(|t| t.to_vec1()).expect("grad"),
-            None => vec![0.0; g.len()],
-        };
-        for (i, (a, f)) in want.iter().zip(g).enumerate() {
-            assert!(
-                (a - f).abs() <= 1e-5 + 1e-4 * a.abs(),
-                "{name}[{i}]: candle {a}, fused {f}"
-            );
-        }
-    }
+    assert_imitation_matches_autograd(&vars, &grads, &g, error, want_error);
     // The weight-0 entry's targets change nothing, to the bit.
     let mut t2 = t.clone();
     for r in 0..b {
