@@ -310,13 +310,9 @@ impl PpoConfig {
                     "files",
                 ));
             }
-            if !dc.action_weights.is_empty()
-                && (dc
-                    .action_weights
-                    .iter()
-                    .any(|w| !(w.is_finite() && *w >= 0.0))
-                    || dc.action_weights.iter().all(|w| *w == 0.0))
-            {
+            let w = &dc.action_weights;
+            let negative_or_not_finite = w.iter().any(|w| !(w.is_finite() && *w >= 0.0));
+            if negative_or_not_finite || (!w.is_empty() && w.iter().all(|w| *w == 0.0)) {
                 return Err(E::invalid(
                     "ppo.demonstrations.action_weights",
                     format!("{:?}", dc.action_weights),
@@ -677,12 +673,13 @@ impl Ppo {
         let bf16 = cfg.backend == Backend::Fused && self.fused.kernel().is_some();
         obs_b.resize(if bf16 { obs_n.len() } else { 0 }, 0);
         roverfly_kernels::bf16::convert_slice(&obs_n[..obs_b.len()], &mut obs_b);
-        let imitation = cfg
-            .demonstrations
-            .as_ref()
-            .map(|dc| (dc.schedule.at(dc.coef, progress), dc.minibatch_size));
-        let imitation_weights: Vec<f32> = cfg.demonstrations.as_ref().map_or_else(Vec::new, |dc| {
-            dc.action_weights.iter().map(|&w| w as f32).collect()
+        let imitation = cfg.demonstrations.as_ref().map(|dc| {
+            let weights: Vec<f32> = dc.action_weights.iter().map(|&w| w as f32).collect();
+            (
+                dc.schedule.at(dc.coef, progress),
+                dc.minibatch_size,
+                weights,
+            )
         });
         let mut demo_x = Vec::new();
         let mut demo_n = Vec::new();
@@ -695,7 +692,7 @@ impl Ppo {
             lr,
             clip,
             samples: n,
-            imitation_coef: imitation.map_or(0.0, |(c, _)| c),
+            imitation_coef: imitation.as_ref().map_or(0.0, |(c, _, _)| *c),
             ..UpdateStats::default()
         };
         let mut steps = 0usize;
@@ -757,13 +754,15 @@ impl Ppo {
                         if steps == 0 {
                             st.first_ratio_dev = (fs.ratio_dev_mean, fs.ratio_dev_max);
                         }
-                        if let (Some((coef, rows)), Some(demos)) = (imitation, &self.demos) {
+                        if let (Some((coef, rows, weights)), Some(demos)) =
+                            (&imitation, &self.demos)
+                        {
                             // At coef 0 (a linear schedule's end) the error is still measured;
                             // its gradient adds nothing.
                             use rand::Rng;
                             demo_x.clear();
                             demo_t.clear();
-                            for _ in 0..rows {
+                            for _ in 0..*rows {
                                 let i = self.rng.random_range(0..demos.rows());
                                 let (o, t) = demos.row(i).ok_or_else(|| {
                                     candle_core::Error::Msg(format!("demonstration row {i}"))
@@ -780,8 +779,8 @@ impl Ppo {
                                     &self.params,
                                     &demo_n,
                                     &demo_t,
-                                    &imitation_weights,
-                                    coef,
+                                    weights,
+                                    *coef,
                                 )
                                 .map_err(candle_core::Error::Msg)?;
                         }
