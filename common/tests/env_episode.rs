@@ -714,6 +714,7 @@ fn impulse_disturbances_push_the_quadrotor() {
             attitude: 0.0,
             body_rate: 0.0,
             cable_tilt: 0.0,
+            cable_tilt_min: 0.0,
             cable_slack: 0.0,
         };
         cfg.task.kind = TaskKind::Hover;
@@ -968,4 +969,142 @@ fn training_flies_a_failed_start_again_up_to_the_retry_limit() {
         let e = EnvConfig::from_toml_str(text).expect_err(text).to_string();
         assert!(e.contains(field), "{text}: {e}");
     }
+}
+
+#[test]
+fn a_termination_penalty_lowers_only_the_terminating_step_and_only_in_training() {
+    // The same start flown with zero thrust (it fails on the velocity bound after 18–26 steps)
+    // and with the hover action (it reaches the time limit): with the penalty, the step that
+    // terminates earns exactly `penalty` less, every other step and every truncation the same.
+    let fly = |cfg: &EnvConfig, action: &[f32]| {
+        let mut env = Env::new(Arc::new(cfg.clone()), 4, 1).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).expect("reset");
+        let act = if action.is_empty() {
+            env.hover_action()
+        } else {
+            action.to_vec()
+        };
+        let mut rewards = Vec::new();
+        loop {
+            let out = env.step(&act, &mut obs).expect("step");
+            rewards.push(out.reward);
+            if let Some(stats) = out.finished {
+                return (rewards, out.terminated, stats.episode_return);
+            }
+        }
+    };
+    let mut plain = EnvConfig::paper();
+    plain.episode_steps = 60;
+    let mut penalised = plain.clone();
+    penalised.training.termination_penalty = Some(25.0);
+    penalised.validate().expect("valid");
+
+    let fall = [-1.0f32, 0.0, 0.0, 0.0];
+    let (r0, end0, ret0) = fly(&plain, &fall);
+    let (r1, end1, ret1) = fly(&penalised, &fall);
+    assert!(end0.is_some() && end0 == end1, "both fall the same way");
+    assert_eq!(r0.len(), r1.len());
+    let n = r0.len();
+    assert_eq!(
+        r0[..n - 1],
+        r1[..n - 1],
+        "the steps before the end are untouched"
+    );
+    assert_eq!(r1[n - 1], r0[n - 1] - 25.0);
+    assert!((ret1 - (ret0 - 25.0)).abs() < 1e-9, "{ret0} {ret1}");
+
+    let (h0, hend0, _) = fly(&plain, &[]);
+    let (h1, hend1, _) = fly(&penalised, &[]);
+    assert!(
+        hend0.is_none() && hend1.is_none(),
+        "the hover reaches the time limit"
+    );
+    assert_eq!(h0, h1, "a truncation is not penalised");
+
+    // Evaluations fly without it.
+    let (e, _, _) = fly(&penalised.without_training_emphasis(), &fall);
+    assert_eq!(e, r0);
+
+    for text in [
+        "[training]\ntermination_penalty = -1.0",
+        "[training]\ntermination_penalty = nan",
+        "[training]\ntermination_penalty = 1e7",
+    ] {
+        let err = EnvConfig::from_toml_str(text).expect_err(text).to_string();
+        assert!(
+            err.contains("training.termination_penalty"),
+            "{text}: {err}"
+        );
+    }
+}
+
+#[test]
+fn training_starts_can_be_drawn_from_the_hard_end_of_the_cable_tilt() {
+    // The cable's tilt at the start, from the payload to the hook (where the sampler puts
+    // the quadrotor a cable length away), of `n` training starts of stream 1.
+    let tilts = |cfg: &EnvConfig, n: usize| {
+        let mut env = Env::new(Arc::new(cfg.clone()), 11, 1).expect("env");
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        let mut out = Vec::new();
+        for _ in 0..n {
+            env.reset(&mut obs).expect("reset");
+            let ep = env.episode();
+            let s = &ep.initial;
+            let hook = s.pos_world + s.rotation() * ep.params.hook_from_com_body();
+            let d = hook - s.payload_pos_world;
+            if d.norm() > 0.05 {
+                out.push(d.x.hypot(d.y).atan2(d.z));
+            }
+        }
+        out
+    };
+    let plain = EnvConfig::paper();
+    let max = plain.initial.cable_tilt;
+    let mut hard = plain.clone();
+    hard.training.cable_tilt_min = Some(0.4);
+    hard.validate().expect("valid");
+
+    let t = tilts(&hard, 300);
+    assert!(t.len() > 250, "most starts have a cable: {}", t.len());
+    assert!(
+        t.iter().all(|&x| (0.4 - 1e-9..=max + 1e-9).contains(&x)),
+        "every tilt in [0.4, π/6]: {t:?}"
+    );
+    let plain_t = tilts(&plain, 300);
+    assert!(
+        plain_t.iter().filter(|&&x| x < 0.4).count() > 150,
+        "the plain draw is U(0, π/6)"
+    );
+    // The same number of draws: everything but the tilt is the plain run's.
+    let first = |cfg: &EnvConfig| {
+        Env::new(Arc::new(cfg.clone()), 11, 1)
+            .expect("env")
+            .episode()
+            .clone()
+    };
+    let (a, b) = (first(&plain), first(&hard));
+    assert_eq!(a.params, b.params);
+    assert_eq!(a.trajectory, b.trajectory);
+    assert_eq!(a.initial.payload_pos_world, b.initial.payload_pos_world);
+    assert_ne!(a.initial.pos_world, b.initial.pos_world);
+    // A zero minimum is the plain draw to the bit, and evaluations fly without the setting.
+    let mut zero = plain.clone();
+    zero.training.cable_tilt_min = Some(0.0);
+    assert_eq!(first(&zero), a);
+    assert_eq!(first(&hard.without_training_emphasis()), a);
+
+    for text in [
+        "[training]\ncable_tilt_min = -0.1",
+        "[training]\ncable_tilt_min = 0.6",
+        "[training]\ncable_tilt = 0.3\ncable_tilt_min = 0.4",
+        "[initial]\ncable_tilt_min = 0.4\n[training]\ncable_tilt = 0.3",
+    ] {
+        let err = EnvConfig::from_toml_str(text).expect_err(text).to_string();
+        assert!(err.contains("training.cable_tilt_min"), "{text}: {err}");
+    }
+    let err = EnvConfig::from_toml_str("[initial]\ncable_tilt_min = 0.6")
+        .expect_err("above the largest tilt")
+        .to_string();
+    assert!(err.contains("initial.cable_tilt_min"), "{err}");
 }

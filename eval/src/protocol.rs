@@ -717,6 +717,7 @@ impl Variants {
         hover.episode_steps = (p.hover_seconds / dt).round() as u32;
         // The paper's hover protocol perturbs quadrotor and payload together (no cable tilt).
         hover.initial.cable_tilt = 0.0;
+        hover.initial.cable_tilt_min = 0.0;
         for e in [&tracking, &impulses, &hover] {
             e.validate()?;
         }

@@ -158,6 +158,9 @@ pub struct TrainingConfig {
     pub max_payload_velocity_error: Option<f64>,
     /// In place of `initial.cable_tilt`, rad.
     pub cable_tilt: Option<f64>,
+    /// In place of `initial.cable_tilt_min`, rad: training starts drawn with at least this
+    /// cable tilt (the hard end of the start distribution, where the policies fail).
+    pub cable_tilt_min: Option<f64>,
     /// Hard starts flown again: a training episode that fails (any termination but a
     /// numerical fault) within `retry_failures_within` seconds is flown again from the same
     /// start (the same plant, reference and initial state; fresh sensor noise and, under the
@@ -168,6 +171,11 @@ pub struct TrainingConfig {
     /// The window for `failed_start_retries`, s from the episode's start (unset: the whole
     /// episode).
     pub retry_failures_within: Option<f64>,
+    /// Subtracted from the reward of the step that ends an episode by termination (any bound,
+    /// a ground contact or a numerical fault; never a truncation at the time limit), on top
+    /// of the return the ended episode no longer earns. Like `failed_start_retries` it names
+    /// no field and only acts in training.
+    pub termination_penalty: Option<f64>,
 }
 
 /// [`TrainingConfig::failed_start_retries`] as an environment flies it.
@@ -641,6 +649,10 @@ pub struct InitialStateConfig {
     /// Largest tilt of the cable from vertical, rad (the reference: π/6; the paper's hover
     /// protocol: 0).
     pub cable_tilt: f64,
+    /// Smallest tilt, rad: the tilt is U(cable_tilt_min, cable_tilt) (0, the paper's and the
+    /// reference's U(0, cable_tilt), is left out of written configurations).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub cable_tilt_min: f64,
     /// Largest slack: the quadrotor starts l − U(0, h) from the payload, m.
     pub cable_slack: f64,
 }
@@ -653,6 +665,7 @@ impl Default for InitialStateConfig {
             attitude: PI / 12.0,
             body_rate: PI / 12.0,
             cable_tilt: PI / 6.0,
+            cable_tilt_min: 0.0,
             cable_slack: 0.01,
         }
     }
@@ -832,6 +845,9 @@ impl EnvConfig {
         }
         if let Some(v) = t.cable_tilt {
             env.initial.cable_tilt = v;
+        }
+        if let Some(v) = t.cable_tilt_min {
+            env.initial.cable_tilt_min = v;
         }
         env
     }
@@ -1027,6 +1043,13 @@ impl EnvConfig {
                 "0..=π rad",
             ));
         }
+        if !(i.cable_tilt_min.is_finite() && (0.0..=i.cable_tilt).contains(&i.cable_tilt_min)) {
+            return Err(ConfigError::invalid(
+                "initial.cable_tilt_min",
+                i.cable_tilt_min,
+                "0..=initial.cable_tilt rad",
+            ));
+        }
         non_negative("initial.cable_slack", i.cable_slack)?;
 
         self.disturbances.validate()?;
@@ -1052,12 +1075,32 @@ impl EnvConfig {
                 return Err(ConfigError::invalid("training.cable_tilt", v, "0..=π rad"));
             }
         }
+        let trained_tilt = tr.cable_tilt.unwrap_or(i.cable_tilt);
+        if tr.cable_tilt_min.is_some() || tr.cable_tilt.is_some() {
+            let v = tr.cable_tilt_min.unwrap_or(i.cable_tilt_min);
+            if !(v.is_finite() && (0.0..=trained_tilt).contains(&v)) {
+                return Err(ConfigError::invalid(
+                    "training.cable_tilt_min (else initial.cable_tilt_min)",
+                    v,
+                    "0..= the trained cable tilt (training.cable_tilt, else initial.cable_tilt) rad",
+                ));
+            }
+        }
         if let Some(v) = tr.failed_start_retries {
             if v > 1000 {
                 return Err(ConfigError::invalid(
                     "training.failed_start_retries",
                     v,
                     "0..=1000",
+                ));
+            }
+        }
+        if let Some(v) = tr.termination_penalty {
+            if !(v.is_finite() && (0.0..=1.0e6).contains(&v)) {
+                return Err(ConfigError::invalid(
+                    "training.termination_penalty",
+                    v,
+                    "0..=1e6 (a finite reward)",
                 ));
             }
         }

@@ -239,6 +239,9 @@ pub struct Env {
     retry_pending: bool,
     /// How many times in a row the current start has been flown again.
     retried: u32,
+    /// [`TrainingConfig::termination_penalty`] (0 when unset), read before the table is
+    /// applied.
+    termination_penalty: f64,
 }
 
 impl Env {
@@ -251,6 +254,7 @@ impl Env {
     pub fn new(cfg: Arc<EnvConfig>, seed: u64, stream: u64) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let retry = cfg.start_retry();
+        let termination_penalty = cfg.training.termination_penalty.unwrap_or(0.0);
         let cfg = if cfg.training.is_empty() {
             cfg
         } else {
@@ -318,6 +322,7 @@ impl Env {
             retry,
             retry_pending: false,
             retried: 0,
+            termination_penalty,
         };
         env.begin_episode_state();
         Ok(env)
@@ -835,6 +840,10 @@ impl Env {
             Some(TerminationCause::NumericalFault)
         } else {
             check_termination(&self.cfg.termination, &s, &cur, &euler, self.contact, time)
+        };
+        let reward = match terminated {
+            Some(_) => reward - self.termination_penalty,
+            None => reward,
         };
         let truncated = terminated.is_none() && self.step >= self.cfg.episode_steps;
         if let (Some(r), Some(cause)) = (self.retry, terminated) {

@@ -162,7 +162,7 @@ fn sample_initial_state<R: Rng + ?Sized>(
     let start = trajectory.point(0.0, p.gravity, cable_length);
     let x_p = start.x_p + sym3(rng, i.position);
     let psi = std::f64::consts::TAU * rng.random::<f64>();
-    let tilt = i.cable_tilt * rng.random::<f64>();
+    let tilt = i.cable_tilt_min + (i.cable_tilt - i.cable_tilt_min) * rng.random::<f64>();
     let dist = (cable_length - i.cable_slack * rng.random::<f64>()).max(0.0);
     let dir = Vector3::new(psi.cos() * tilt.sin(), psi.sin() * tilt.sin(), tilt.cos());
     let roll = sym(rng, i.attitude);
