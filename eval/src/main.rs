@@ -291,6 +291,11 @@ enum Cmd {
         /// journal is kept.
         #[arg(long, conflicts_with = "fresh")]
         replay: Option<PathBuf>,
+        /// Fly every recovered episode again with its correction times each of these
+        /// factors, comma-separated (e.g. `0,0.25,0.5,0.75,1`; 0 is the policy alone), into
+        /// `scaled.csv`: is the way from the policy's flight to the saving one downhill?
+        #[arg(long, value_delimiter = ',')]
+        correction_scales: Vec<f64>,
         #[command(flatten)]
         protocol: ProtocolArgs,
     },
@@ -477,6 +482,7 @@ fn run(cli: Cli) -> Result<()> {
             demonstrations,
             record_history,
             replay,
+            correction_scales,
             protocol,
         } => {
             let p = protocol.protocol(None, 16)?;
@@ -498,6 +504,7 @@ fn run(cli: Cli) -> Result<()> {
                 threads: p.threads,
                 demonstrations: demonstrations.is_some(),
                 record_history,
+                correction_scales,
                 ..Default::default()
             };
             let out = out.unwrap_or_else(|| {

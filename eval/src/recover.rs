@@ -112,6 +112,28 @@ pub struct OracleConfig {
     /// does alone), observed as an environment with this history observes them. `None`: the
     /// policy's own.
     pub record_history: Option<usize>,
+    /// Fly each recovered episode again with its correction scaled by each of these factors
+    /// (0: the policy alone, 1: the saving correction; [`Recovery::scaled`]): whether the
+    /// way from the policy's flight to the saving one is downhill, which is what a
+    /// gradient-following learner needs. Empty: none.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub correction_scales: Vec<f64>,
+}
+
+/// The most [`OracleConfig::correction_scales`].
+pub const MAX_CORRECTION_SCALES: usize = 32;
+
+/// A recovered episode flown with its correction scaled ([`OracleConfig::correction_scales`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScaledFlight {
+    /// The factor on the correction.
+    pub scale: f64,
+    /// The flight completed the episode.
+    pub completed: bool,
+    /// When it ended, s (the episode's length if it completed).
+    pub end_time: f64,
+    /// Largest ratio of a termination quantity to its bound over the correction window.
+    pub window_margin: f64,
 }
 
 impl Default for OracleConfig {
@@ -132,6 +154,7 @@ impl Default for OracleConfig {
             threads: std::thread::available_parallelism().map_or(1, usize::from),
             demonstrations: false,
             record_history: None,
+            correction_scales: Vec::new(),
         }
     }
 }
@@ -171,6 +194,17 @@ impl OracleConfig {
             ensure!(
                 window_seconds.is_finite() && window_seconds > 0.0,
                 "oracle window_seconds {window_seconds}: a positive number of seconds"
+            );
+        }
+        ensure!(
+            self.correction_scales.len() <= MAX_CORRECTION_SCALES,
+            "oracle correction_scales: {} factors, at most {MAX_CORRECTION_SCALES}",
+            self.correction_scales.len()
+        );
+        for &a in &self.correction_scales {
+            ensure!(
+                a.is_finite() && (0.0..=4.0).contains(&a),
+                "oracle correction_scales {a}: a factor in 0..=4"
             );
         }
         if let Some(h) = self.record_history {
@@ -278,6 +312,10 @@ pub struct Recovery {
     /// of the report).
     #[serde(skip)]
     pub demonstration: Option<Demonstrations>,
+    /// For a recovered episode, when [`OracleConfig::correction_scales`] asks: the episode
+    /// flown with its correction times each factor, in the factors' order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scaled: Vec<ScaledFlight>,
 }
 
 /// Every failure of `policy` under the protocol `p`, with the searched recovery; in the
@@ -543,10 +581,15 @@ fn recover(
                                 spec,
                                 &r.correction,
                                 oracle,
-                                window,
+                                window.clone(),
                             )
                             .with_context(context)?;
                             r.demonstration = oracle.demonstrations.then_some(d);
+                        }
+                        if r.recovered && !oracle.correction_scales.is_empty() {
+                            r.scaled =
+                                scaled_flights(pol.as_mut(), spec, &r.correction, oracle, window)
+                                    .with_context(context)?;
                         }
                         mine.push((i, r));
                         progress(done.fetch_add(1, Ordering::Relaxed) + 1, failed.len());
@@ -628,7 +671,12 @@ fn policy_probe(policy: &LoadedPolicy) -> Result<Vec<f64>> {
 /// Protocol fields that change nothing a search finds.
 const PROTOCOL_INCIDENTAL: &[&str] = &["threads", "traces"];
 /// Search settings that change nothing it finds (what it records is not what it finds).
-const ORACLE_INCIDENTAL: &[&str] = &["threads", "demonstrations", "record_history"];
+const ORACLE_INCIDENTAL: &[&str] = &[
+    "threads",
+    "demonstrations",
+    "record_history",
+    "correction_scales",
+];
 
 /// `v` (a JSON object) without the `incidental` fields.
 fn decisive(mut v: serde_json::Value, incidental: &[&str]) -> serde_json::Value {
@@ -1116,6 +1164,75 @@ fn record_flight(
     Ok(if want < own { d.with_history(want)? } else { d })
 }
 
+/// The episode of `spec` flown to its end with `correction` (over `window`) times each of
+/// [`OracleConfig::correction_scales`], all in lockstep.
+fn scaled_flights(
+    policy: &mut dyn EvalPolicy,
+    spec: &EpisodeSpec,
+    correction: &[f32],
+    oracle: &OracleConfig,
+    window: Range<usize>,
+) -> Result<Vec<ScaledFlight>> {
+    let corrections: Vec<Vec<f32>> = oracle
+        .correction_scales
+        .iter()
+        .map(|&a| {
+            correction
+                .iter()
+                .map(|&c| (f64::from(c) * a) as f32)
+                .collect()
+        })
+        .collect();
+    let flights = fly(
+        policy,
+        spec,
+        &corrections,
+        knot_steps(spec, oracle),
+        window,
+        spec.env.episode_steps as usize,
+        Keep::Nothing,
+    )?;
+    let dt = spec.env.policy_dt();
+    Ok(oracle
+        .correction_scales
+        .iter()
+        .zip(&flights)
+        .map(|(&scale, f)| ScaledFlight {
+            scale,
+            completed: !f.failed(),
+            end_time: f.steps as f64 * dt,
+            window_margin: f.window_margin,
+        })
+        .collect())
+}
+
+/// [`Recovery::scaled`] as CSV: one row per recovered episode and factor.
+fn scaled_csv(recoveries: &[Recovery]) -> String {
+    use std::fmt::Write as _;
+    let mut csv = String::from(
+        "suite,seed,stream,cable_tilt_deg,quad_horizontal_offset,scale,completed,end_time,\
+         window_margin\n",
+    );
+    for r in recoveries {
+        for f in &r.scaled {
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{},{},{},{}",
+                r.suite,
+                r.seed,
+                r.stream,
+                r.start.cable_tilt_deg,
+                r.start.quad_horizontal_offset,
+                f.scale,
+                f.completed,
+                f.end_time,
+                f.window_margin
+            );
+        }
+    }
+    csv
+}
+
 /// What a flown candidate did.
 #[derive(Debug, Clone)]
 struct Flight {
@@ -1587,6 +1704,7 @@ fn search(
             corrected_terms: corrected.reward_terms,
         }),
         demonstration: None,
+        scaled: Vec::new(),
     };
     Ok((recovery, window))
 }
@@ -1864,6 +1982,9 @@ pub fn write_report(
         );
     }
     write_file(dir, "recoveries.csv", csv.as_bytes())?;
+    if recoveries.iter().any(|r| !r.scaled.is_empty()) {
+        write_file(dir, "scaled.csv", scaled_csv(recoveries).as_bytes())?;
+    }
     let splits = split_by_suite(ev, recoveries);
     let transient = match oracle.objective {
         Objective::Survive => None,

@@ -186,6 +186,64 @@ fn refining_goes_on_past_the_first_completed_episode_and_keeps_only_completed_on
 }
 
 #[test]
+fn a_recovered_episode_is_flown_again_along_the_way_from_the_policy_to_its_correction() {
+    let p = reference_policy();
+    let scales = vec![0.0, 0.5, 1.0];
+    let o = OracleConfig {
+        iterations: 12,
+        demonstrations: false,
+        correction_scales: scales.clone(),
+        ..oracle(2)
+    };
+    let (_, recs) = recover_failures(&p, &protocol(2), &o, &|_, _| {}).expect("search");
+    let horizon = 1.5;
+    let mut saved = 0;
+    for r in &recs {
+        if !r.recovered {
+            assert!(r.scaled.is_empty(), "only recovered episodes: {r:?}");
+            continue;
+        }
+        saved += 1;
+        assert_eq!(r.scaled.iter().map(|f| f.scale).collect::<Vec<_>>(), scales);
+        // Scale 0 is the policy alone: it fails where the evaluation's episode failed.
+        let alone = &r.scaled[0];
+        assert!(!alone.completed, "{r:?}");
+        assert!(
+            (alone.end_time - r.end_time).abs() < 1e-9,
+            "{alone:?} against {r:?}"
+        );
+        assert!(alone.window_margin > 1.0, "{alone:?}");
+        // Scale 1 is the saving correction: it completes, inside the bounds.
+        let full = &r.scaled[2];
+        assert!(full.completed, "{r:?}");
+        assert!((full.end_time - horizon).abs() < 1e-9, "{full:?}");
+        assert!(
+            (full.window_margin - r.corrected_window_margin).abs() < 1e-12,
+            "{full:?} against {r:?}"
+        );
+    }
+    assert!(saved > 0, "some start is recovered");
+    // Without the setting nothing is flown again, and the search's results are the same.
+    let (_, plain) = recover_failures(
+        &p,
+        &protocol(2),
+        &OracleConfig {
+            correction_scales: Vec::new(),
+            ..o.clone()
+        },
+        &|_, _| {},
+    )
+    .expect("search");
+    for (a, b) in recs.iter().zip(&plain) {
+        assert!(b.scaled.is_empty());
+        assert_eq!(
+            (a.stream, a.recovered, &a.correction),
+            (b.stream, b.recovered, &b.correction)
+        );
+    }
+}
+
+#[test]
 fn a_start_already_outside_the_bounds_is_not_recovered() {
     let mut p = reference_policy();
     // The payload starts up to 17 cm from its reference: a 1 mm bound is broken before any
@@ -224,6 +282,27 @@ fn nonsense_search_settings_are_refused_by_name() {
                 ..oracle(1)
             },
             "sigma",
+        ),
+        (
+            OracleConfig {
+                correction_scales: vec![0.5, -1.0],
+                ..oracle(1)
+            },
+            "correction_scales",
+        ),
+        (
+            OracleConfig {
+                correction_scales: vec![f64::NAN],
+                ..oracle(1)
+            },
+            "correction_scales",
+        ),
+        (
+            OracleConfig {
+                correction_scales: vec![1.0; 33],
+                ..oracle(1)
+            },
+            "correction_scales",
         ),
     ] {
         let e = recover_failures(&p, &protocol(1), &bad, &|_, _| {}).expect_err("refused");
@@ -838,7 +917,9 @@ fn the_default_search_settings_serialise_as_before() {
         .map(String::as_str)
         .collect();
     assert!(
-        !keys.contains(&"objective") && !keys.contains(&"only"),
+        !keys.contains(&"objective")
+            && !keys.contains(&"only")
+            && !keys.contains(&"correction_scales"),
         "{keys:?}"
     );
     assert!(keys.contains(&"margin_seconds"), "{keys:?}");
