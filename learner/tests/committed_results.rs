@@ -89,15 +89,15 @@ fn the_study_recipes_still_train() {
 }
 
 /// The default configuration (`configs/default.toml`, the README's first command) trains what
-/// the study trained for row 42 at three seeds (the history ablation's H = 1 runs): the
-/// configuration its seed-1 run wrote, which names the three committed demonstration files,
-/// read under its layout to the 235 776 rows those runs imitated.
+/// the study trained for row 59 at three seeds (`screening/s-hc-s{1,2,3}`): the configuration
+/// its seed-1 run wrote, which names the three committed demonstration files, read under its
+/// layout to the 235 776 rows those runs imitated.
 #[test]
 fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
         .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
-    let used = results().join("eval/ablation-final/row41/runs/c-h1-s1/config.toml");
+    let used = results().join("study/screening/s-hc-s1/config.toml");
     let mut study = TrainConfig::from_file(&used, &["run_name=default".to_owned()])
         .unwrap_or_else(|e| panic!("{}: {e}", used.display()));
     // The study's runs ran with one update thread: threads change the order gradients are
@@ -105,17 +105,15 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     study.ppo.threads = preset.ppo.threads;
     assert_eq!(
         preset, study,
-        "configs/default.toml is not row 42's configuration"
+        "configs/default.toml is not row 59's configuration"
     );
     for n in [2, 3] {
-        let p = results().join(format!(
-            "eval/ablation-final/row41/runs/c-h1-s{n}/config.toml"
-        ));
+        let p = results().join(format!("study/screening/s-hc-s{n}/config.toml"));
         let mut other = TrainConfig::from_file(&p, &["run_name=default".to_owned()])
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         other.ppo.threads = preset.ppo.threads;
         other.seed = preset.seed;
-        assert_eq!(preset, other, "row 42's seed {n} trained another recipe");
+        assert_eq!(preset, other, "row 59's seed {n} trained another recipe");
     }
     let dc = preset
         .ppo
@@ -131,7 +129,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     assert_eq!(
         (d.rows(), d.layout().history),
         (235_776, 5),
-        "the rows that rows 39, 41 and 42 imitated, recorded at H = 5"
+        "the rows that rows 39, 41, 42 and 59 imitated, recorded at H = 5"
     );
     // The learner reads them cut to the default's one step of history.
     let cut = d
