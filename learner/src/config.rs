@@ -543,12 +543,13 @@ mod tests {
         assert_eq!(empty.hash(), file.hash());
     }
 
-    /// `configs/ppo.toml` is the default recipe without the study's six additions (the
+    /// `configs/ppo.toml` is the default recipe without the study's seven additions (the
     /// behaviour-cloning term, the no-payload emphasis, the flat MLP, the stronger rate-loop
-    /// integral, the unsaturated smoothness scales and one step of history): the plain recipe,
-    /// for runs that change what the demonstrations were recorded under.
+    /// integral, the unsaturated smoothness scales, one step of history, and the corner and
+    /// start-tilt emphasis): the plain recipe, for runs that change what the demonstrations
+    /// were recorded under.
     #[test]
-    fn the_plain_recipe_is_the_default_less_its_six_additions() {
+    fn the_plain_recipe_is_the_default_less_its_seven_additions() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
         let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
         let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
@@ -569,6 +570,15 @@ mod tests {
             (1, 5)
         );
         d.env.observation.history = plain.env.observation.history;
+        assert_eq!(
+            (
+                d.env.randomization.payload_corner_fraction,
+                d.env.training.cable_tilt_min
+            ),
+            (0.5, Some(0.436))
+        );
+        d.env.randomization.payload_corner_fraction = 0.0;
+        d.env.training = Default::default();
         assert_eq!(
             plain, d,
             "configs/ppo.toml is not the default less its additions"
