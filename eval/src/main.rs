@@ -296,8 +296,51 @@ enum Cmd {
         /// `scaled.csv`: is the way from the policy's flight to the saving one downhill?
         #[arg(long, value_delimiter = ',')]
         correction_scales: Vec<f64>,
+        /// Also write the recovered episodes' corrected flights for backplay (each
+        /// episode's draws and the actions flown from its first step to the end of the
+        /// correction) to this gzip-compressed file, for `env.training.backplay_file`.
+        /// Record them at evaluation seeds that no policy is judged by (`--seed`).
+        #[arg(long)]
+        backplay: Option<PathBuf>,
         #[command(flatten)]
         protocol: ProtocolArgs,
+    },
+    /// From how far along recorded saving flights (`recover --backplay`) can a policy take
+    /// over and still finish them? For every flight and hand-over fraction of its recorded
+    /// steps: the recorded actions up to there, then the policy alone (deterministic) to the
+    /// episode's end; completions per fraction, and `handover.csv` with every flight.
+    Handover {
+        /// Run folder, checkpoint folder, policy.safetensors or .onnx file.
+        source: PathBuf,
+        /// Take the run's `checkpoints/best/` instead of its latest checkpoint.
+        #[arg(long)]
+        best: bool,
+        /// The backplay file.
+        #[arg(long)]
+        backplay: PathBuf,
+        /// Hand-over points, fractions of each flight's recorded steps, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "0,0.25,0.5,0.75,1")]
+        fractions: Vec<f64>,
+        /// Count a flight as finished this long after the hand-over, s (default: the
+        /// episode's end).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Worker threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Folder for `handover.csv` (default: print the summary only).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Merge backplay files (`recover --backplay` at several seeds, or of successive
+    /// policies) into one, for `env.training.backplay_file`: the flights in the order given.
+    MergeBackplay {
+        /// The files to merge, two or more.
+        #[arg(required = true, num_args = 2..)]
+        files: Vec<PathBuf>,
+        /// The file to write; it must not be one of the inputs.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Export a policy's deterministic action to ONNX (observation in, action and value out,
     /// the normaliser folded in as the first operation), and check the written file against
@@ -483,6 +526,7 @@ fn run(cli: Cli) -> Result<()> {
             record_history,
             replay,
             correction_scales,
+            backplay,
             protocol,
         } => {
             let p = protocol.protocol(None, 16)?;
@@ -505,6 +549,7 @@ fn run(cli: Cli) -> Result<()> {
                 demonstrations: demonstrations.is_some(),
                 record_history,
                 correction_scales,
+                backplay: backplay.is_some(),
                 ..Default::default()
             };
             let out = out.unwrap_or_else(|| {
@@ -598,6 +643,91 @@ fn run(cli: Cli) -> Result<()> {
                     None => println!("demonstrations: none (no searched episode completed)"),
                 }
             }
+            if let Some(file) = backplay {
+                match roverfly_eval::recover::backplay(&recs, &policy.env)? {
+                    Some(b) => {
+                        b.write(&file)?;
+                        println!(
+                            "backplay: {} flights of {} recorded steps in {} (SHA-256 {})",
+                            b.len(),
+                            b.steps(),
+                            file.display(),
+                            b.digest()
+                        );
+                    }
+                    None => println!("backplay: none (no failure was recovered)"),
+                }
+            }
+        }
+        Cmd::Handover {
+            source,
+            best,
+            backplay,
+            fractions,
+            seconds,
+            threads,
+            out,
+        } => {
+            let policy = policy::from_path(&source, best)?;
+            let b = roverfly_common::env::Backplay::read(&backplay)?;
+            let rows = roverfly_eval::recover::handover(&policy, &b, &fractions, seconds, threads)?;
+            println!(
+                "{} flights of {} ({} recorded steps), flown by {}:",
+                b.len(),
+                backplay.display(),
+                b.steps(),
+                source.display()
+            );
+            for &f in &fractions {
+                let of: Vec<_> = rows.iter().filter(|r| r.fraction == f).collect();
+                let done = of.iter().filter(|r| r.completed).count();
+                println!(
+                    "  handed over at {f:>4} of the flight: {done} of {} finished",
+                    of.len()
+                );
+            }
+            if let Some(dir) = out {
+                std::fs::create_dir_all(&dir)
+                    .with_context(|| format!("cannot create {}", dir.display()))?;
+                let mut csv = String::from("flight,source,fraction,step,completed,end,end_time\n");
+                for r in &rows {
+                    csv.push_str(&format!(
+                        "{},{},{},{},{},{},{}\n",
+                        r.flight,
+                        r.source.replace(',', ";"),
+                        r.fraction,
+                        r.step,
+                        r.completed,
+                        r.end,
+                        r.end_time
+                    ));
+                }
+                let path = dir.join("handover.csv");
+                std::fs::write(&path, csv)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                println!("every flight: {}", path.display());
+            }
+        }
+        Cmd::MergeBackplay { files, out } => {
+            ensure!(
+                !files.iter().any(|f| f == &out),
+                "--out {} is one of the inputs",
+                out.display()
+            );
+            let parts = files
+                .iter()
+                .map(|f| roverfly_common::env::Backplay::read(f))
+                .collect::<Result<Vec<_>, _>>()?;
+            let b = roverfly_common::env::Backplay::merged(&parts)?;
+            b.write(&out)?;
+            println!(
+                "{} flights of {} steps from {} files -> {} (SHA-256 {})",
+                b.len(),
+                b.steps(),
+                files.len(),
+                out.display(),
+                b.digest()
+            );
         }
         Cmd::MergeDemonstrations { files, out } => {
             let d = roverfly_common::policy::Demonstrations::merge_files(&files, &out)?;

@@ -32,7 +32,9 @@ use std::sync::{Arc, Mutex};
 use anyhow::{bail, ensure, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roverfly_common::env::{Env, EpisodeEnd, EpisodeStats, RewardTerm, RewardTerms};
+use roverfly_common::env::{
+    Backplay, BackplayFlight, Env, EpisodeEnd, EpisodeStats, RewardTerm, RewardTerms,
+};
 use roverfly_common::policy::Demonstrations;
 use serde::{Deserialize, Serialize};
 
@@ -118,6 +120,10 @@ pub struct OracleConfig {
     /// gradient-following learner needs. Empty: none.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub correction_scales: Vec<f64>,
+    /// Record each recovered episode's corrected flight for backplay ([`Recovery::backplay`]):
+    /// its draws and the actions flown from its first step to the correction window's end.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub backplay: bool,
 }
 
 /// The most [`OracleConfig::correction_scales`].
@@ -155,6 +161,7 @@ impl Default for OracleConfig {
             demonstrations: false,
             record_history: None,
             correction_scales: Vec::new(),
+            backplay: false,
         }
     }
 }
@@ -312,6 +319,11 @@ pub struct Recovery {
     /// of the report).
     #[serde(skip)]
     pub demonstration: Option<Demonstrations>,
+    /// For a recovered episode, when [`OracleConfig::backplay`] asks, the corrected flight
+    /// from its first step to the correction window's end, for `env.training.backplay_file`
+    /// (written by `recover --backplay`, not part of the report).
+    #[serde(skip)]
+    pub backplay: Option<BackplayFlight>,
     /// For a recovered episode, when [`OracleConfig::correction_scales`] asks: the episode
     /// flown with its correction times each factor, in the factors' order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -459,6 +471,13 @@ fn recover(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<(Evaluation, Vec<Recovery>, JournalResume)> {
     oracle.validate()?;
+    ensure!(
+        !oracle.backplay
+            || policy.env.action.delay != roverfly_common::env::DelayModel::ReferenceQueue,
+        "--backplay: this policy's environment delays actions through the reference queue, which \
+         redraws its delays at every step, so a recorded flight would not fly again as recorded \
+         (backplay needs action.delay = \"clean\")"
+    );
     let own = policy.env.observation.history;
     if let Some(h) = oracle.record_history.filter(|&h| h > own) {
         ensure!(
@@ -586,6 +605,19 @@ fn recover(
                             .with_context(context)?;
                             r.demonstration = oracle.demonstrations.then_some(d);
                         }
+                        if r.recovered && oracle.backplay {
+                            r.backplay = Some(
+                                record_backplay(
+                                    pol.as_mut(),
+                                    suite,
+                                    spec,
+                                    &r.correction,
+                                    oracle,
+                                    window.clone(),
+                                )
+                                .with_context(context)?,
+                            );
+                        }
                         if r.recovered && !oracle.correction_scales.is_empty() {
                             r.scaled =
                                 scaled_flights(pol.as_mut(), spec, &r.correction, oracle, window)
@@ -676,6 +708,7 @@ const ORACLE_INCIDENTAL: &[&str] = &[
     "demonstrations",
     "record_history",
     "correction_scales",
+    "backplay",
 ];
 
 /// `v` (a JSON object) without the `incidental` fields.
@@ -1151,7 +1184,13 @@ fn record_flight(
         spec.env.episode_steps as usize,
         Keep::Flight(&mut d),
     )?;
-    // Flown to the episode's end, the corrected flight must complete as the search found.
+    flown_again_completes(&flights)?;
+    Ok(if want < own { d.with_history(want)? } else { d })
+}
+
+/// Flown to the episode's end, a recovered episode's corrected flight must complete as the
+/// search found.
+fn flown_again_completes(flights: &[Flight]) -> Result<()> {
     let end = flights
         .first()
         .and_then(|f| f.finished.as_ref())
@@ -1161,7 +1200,53 @@ fn record_flight(
         "the recovered episode flown again ends {}, not as the search found (completed)",
         end.as_deref().unwrap_or("unfinished")
     );
-    Ok(if want < own { d.with_history(want)? } else { d })
+    Ok(())
+}
+
+/// The corrected flight for backplay: the episode's draws and every action flown from its
+/// first step to the end of `window`, flown again from the start and checked to complete.
+fn record_backplay(
+    policy: &mut dyn EvalPolicy,
+    suite: &str,
+    spec: &EpisodeSpec,
+    correction: &[f32],
+    oracle: &OracleConfig,
+    window: Range<usize>,
+) -> Result<BackplayFlight> {
+    let mut o = Vec::new();
+    let episode = new_env(spec, &mut o)?.episode().clone();
+    let mut actions = Vec::new();
+    let flights = fly(
+        policy,
+        spec,
+        &[correction.to_vec()],
+        knot_steps(spec, oracle),
+        window,
+        spec.env.episode_steps as usize,
+        Keep::Actions(&mut actions),
+    )?;
+    flown_again_completes(&flights)?;
+    Ok(BackplayFlight::new(
+        &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
+        &episode,
+        actions,
+    ))
+}
+
+/// The recovered episodes' backplay flights, in the recoveries' order, under `env` (`None`
+/// when nothing was recovered).
+pub fn backplay(
+    recoveries: &[Recovery],
+    env: &roverfly_common::env::EnvConfig,
+) -> Result<Option<Backplay>> {
+    let flights: Vec<BackplayFlight> = recoveries
+        .iter()
+        .filter_map(|r| r.backplay.clone())
+        .collect();
+    if flights.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(Backplay::new(env, flights)?))
 }
 
 /// The episode of `spec` flown to its end with `correction` (over `window`) times each of
@@ -1325,6 +1410,8 @@ enum Keep<'a> {
     Errors,
     /// The first candidate's flight over the window, as demonstrations.
     Flight(&'a mut Demonstrations),
+    /// The first candidate's flown actions from the first step to the window's end.
+    Actions(&'a mut Vec<f32>),
 }
 
 /// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
@@ -1343,9 +1430,10 @@ fn fly(
     keep: Keep<'_>,
 ) -> Result<Vec<Flight>> {
     let keep_errors = matches!(keep, Keep::Errors);
-    let mut record = match keep {
-        Keep::Flight(d) => Some(d),
-        Keep::Nothing | Keep::Errors => None,
+    let (mut record, mut flown) = match keep {
+        Keep::Flight(d) => (Some(d), None),
+        Keep::Actions(a) => (None, Some(a)),
+        Keep::Nothing | Keep::Errors => (None, None),
     };
     let tm = spec.env.termination.clone();
     let mut envs = Vec::with_capacity(corrections.len());
@@ -1407,6 +1495,10 @@ fn fly(
             if let (true, 0, Some(rec)) = (inside, i, record.as_deref_mut()) {
                 rec.push(&obs_of[i], &a)
                     .with_context(|| format!("step {t} of the corrected flight"))?;
+            }
+            if let (true, 0, Some(out)) = (t < window.end, i, flown.as_deref_mut()) {
+                // The action as the environment flies it (it clips what the policy asks).
+                out.extend(a.iter().map(|x| x.clamp(-1.0, 1.0)));
             }
             let mut o = std::mem::take(&mut obs_of[i]);
             let step = envs[i].step(&a, &mut o)?;
@@ -1704,6 +1796,7 @@ fn search(
             corrected_terms: corrected.reward_terms,
         }),
         demonstration: None,
+        backplay: None,
         scaled: Vec::new(),
     };
     Ok((recovery, window))
@@ -2299,4 +2392,255 @@ fn write_transient_report(
     }
     write_file(dir, "recoveries.md", md.as_bytes())?;
     Ok(dir.join("recoveries.md"))
+}
+
+/// One flight of a backplay file handed to the policy at one point ([`handover`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Handover {
+    /// The flight's index in the file.
+    pub flight: usize,
+    /// Where it came from.
+    pub source: String,
+    /// The hand-over point as a fraction of the flight's recorded steps.
+    pub fraction: f64,
+    /// The recorded steps flown before the hand-over.
+    pub step: usize,
+    /// The episode completed (truncated at its end, or `seconds` after the hand-over).
+    pub completed: bool,
+    /// How it ended.
+    pub end: String,
+    /// When, s from the episode's start.
+    pub end_time: f64,
+}
+
+/// From how far along a recorded saving flight can the policy take over and still finish
+/// it? For every flight of `b` and every fraction `f` of its recorded steps, the recorded
+/// actions are flown up to `round(f · steps)` in the policy's environment as evaluations fly
+/// it (no training settings, no impulse disturbances), then the policy's deterministic
+/// action to the episode's end, or `seconds` past the hand-over. The flights of one fraction
+/// fly in lockstep, one batched policy call per step, split over `threads`.
+pub fn handover(
+    policy: &LoadedPolicy,
+    b: &Backplay,
+    fractions: &[f64],
+    seconds: Option<f64>,
+    threads: usize,
+) -> Result<Vec<Handover>> {
+    ensure!(!fractions.is_empty(), "handover: no fractions");
+    for &f in fractions {
+        ensure!(
+            f.is_finite() && (0.0..=1.0).contains(&f),
+            "handover fraction {f}: a fraction in 0..=1"
+        );
+    }
+    if let Some(t) = seconds {
+        ensure!(
+            t.is_finite() && t > 0.0,
+            "handover seconds {t}: a positive time"
+        );
+    }
+    let mut env_cfg = policy.env.without_training_emphasis();
+    env_cfg.disturbances.enabled = false;
+    b.check_env(&env_cfg, "handover")?;
+    let env_cfg = Arc::new(env_cfg);
+    let dt = env_cfg.policy_dt();
+    let limit = seconds.map(|t| (t / dt).round() as usize);
+    let jobs: Vec<(usize, f64)> = fractions
+        .iter()
+        .flat_map(|&f| (0..b.len()).map(move |i| (i, f)))
+        .collect();
+    let threads = threads.clamp(1, jobs.len().max(1));
+    let per = jobs.len().div_ceil(threads);
+    let out: Vec<Result<Vec<Handover>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = jobs
+            .chunks(per.max(1))
+            .map(|chunk| {
+                let env_cfg = Arc::clone(&env_cfg);
+                scope.spawn(move || -> Result<Vec<Handover>> {
+                    let mut pol = (policy.factory)()?;
+                    let mut envs = Vec::with_capacity(chunk.len());
+                    let mut obs_of = Vec::with_capacity(chunk.len());
+                    let mut rows = Vec::with_capacity(chunk.len());
+                    for &(i, f) in chunk {
+                        let mut env = Env::new(Arc::clone(&env_cfg), 0, i as u64)
+                            .context("the evaluation environment")?;
+                        let mut o = vec![0.0; env.obs_dim()];
+                        let (flight, _) = b.flight(i).context("no such flight")?;
+                        let steps = flight.actions.len() / b.action_dim();
+                        let k = (f * steps as f64).round() as usize;
+                        let alive = env.start_along(b, i, k, &mut o)?;
+                        rows.push(Handover {
+                            flight: i,
+                            source: flight.source.clone(),
+                            fraction: f,
+                            step: k,
+                            completed: false,
+                            end: if alive {
+                                String::new()
+                            } else {
+                                "replay".to_owned()
+                            },
+                            end_time: env.steps() as f64 * dt,
+                        });
+                        envs.push(env);
+                        obs_of.push(o);
+                    }
+                    let mut active: Vec<usize> = (0..envs.len())
+                        .filter(|&j| rows[j].end.is_empty())
+                        .collect();
+                    let mut obs = Vec::new();
+                    let mut actions = Vec::new();
+                    while !active.is_empty() {
+                        obs.clear();
+                        for &j in &active {
+                            obs.extend_from_slice(&obs_of[j]);
+                        }
+                        pol.act(&obs, active.len(), &mut actions)?;
+                        let a = b.action_dim();
+                        ensure!(
+                            actions.len() == active.len() * a,
+                            "the policy returned {} values for {} actions of {a}",
+                            actions.len(),
+                            active.len()
+                        );
+                        for (n, &j) in active.iter().enumerate() {
+                            let step =
+                                envs[j].step(&actions[n * a..(n + 1) * a], &mut obs_of[j])?;
+                            let t = envs[j].steps() as usize;
+                            let row = &mut rows[j];
+                            if let Some(done) = step.finished {
+                                row.end = end_name(done.end);
+                                row.completed = row.end == "truncated";
+                                row.end_time = t as f64 * dt;
+                            } else if limit.is_some_and(|l| t >= row.step + l) {
+                                row.end = "handover_limit".to_owned();
+                                row.completed = true;
+                                row.end_time = t as f64 * dt;
+                            }
+                        }
+                        active.retain(|&j| rows[j].end.is_empty());
+                    }
+                    Ok(rows)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a handover thread panicked")))
+            })
+            .collect()
+    });
+    let mut all = Vec::with_capacity(jobs.len());
+    for r in out {
+        all.extend(r?);
+    }
+    Ok(all)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `recover --backplay`: each recovered episode's flight is recorded from its first step
+    /// to the correction window's end, and it is the saving flight to the bit: its draws are
+    /// the evaluation episode's, and its actions flown open-loop in that episode's own
+    /// environment (the same sensor noise), then the policy alone, complete the episode.
+    #[test]
+    fn a_flight_recorded_for_backplay_is_the_saving_flight() {
+        let p = crate::policy::from_path(
+            &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/results/study/final-s1/run"),
+            false,
+        )
+        .expect("the study's final-s1 policy");
+        let proto = ProtocolConfig {
+            episodes: 24,
+            suites: vec!["tracking".to_owned()],
+            tracking_seconds: Some(1.0),
+            seed: 7_200_001,
+            threads: 2,
+            ..ProtocolConfig::default()
+        };
+        let search = OracleConfig {
+            population: 12,
+            elites: 3,
+            iterations: 4,
+            margin_seconds: 0.3,
+            settle_seconds: 0.3,
+            threads: 2,
+            backplay: true,
+            ..OracleConfig::default()
+        };
+        let (_, recs) = recover_failures(&p, &proto, &search, &|_, _| {}).expect("search");
+        let saved: Vec<&Recovery> = recs.iter().filter(|r| r.recovered).collect();
+        assert!(!saved.is_empty(), "a saved start to record: {recs:?}");
+        for r in &recs {
+            assert_eq!(r.backplay.is_some(), r.recovered, "stream {}", r.stream);
+        }
+        let b = backplay(&recs, &p.env)
+            .expect("the flights")
+            .expect("some flights");
+        assert_eq!(b.len(), saved.len());
+        let batches = protocol::plan(&p.env, &proto).expect("plan");
+        let mut pol = (p.factory)().expect("policy");
+        let dt = p.env.policy_dt();
+        for (i, r) in saved.iter().enumerate() {
+            let (f, episode) = b.flight(i).expect("flight");
+            let spec = batches
+                .iter()
+                .filter(|x| x.group.name == r.suite)
+                .flat_map(|x| &x.specs)
+                .find(|s| s.stream == r.stream)
+                .expect("the episode's spec");
+            let mut obs = Vec::new();
+            let mut env = new_env(spec, &mut obs).expect("env");
+            assert_eq!(env.episode(), episode, "stream {}", r.stream);
+            let steps = f.actions.len() / env.action_dim();
+            assert!(
+                steps as f64 * dt + 1e-9 >= r.end_time,
+                "the flight covers the policy's failure at {} s ({steps} steps)",
+                r.end_time
+            );
+            let mut out = Vec::new();
+            let mut end = None;
+            for t in 0..spec.env.episode_steps as usize {
+                let a: Vec<f32> = if t < steps {
+                    f.actions[t * 4..(t + 1) * 4].to_vec()
+                } else {
+                    pol.act(&obs, 1, &mut out).expect("act");
+                    out.clone()
+                };
+                let step = env.step(&a, &mut obs).expect("step");
+                if let Some(done) = step.finished {
+                    end = Some(end_name(done.end));
+                    break;
+                }
+            }
+            assert_eq!(end.as_deref(), Some("truncated"), "stream {}", r.stream);
+        }
+        // The hand-over probe flies every flight at every fraction from the asked step.
+        let rows = handover(&p, &b, &[0.0, 0.5, 1.0], Some(0.5), 2).expect("handover");
+        assert_eq!(rows.len(), 3 * b.len());
+        for r in &rows {
+            let (f, _) = b.flight(r.flight).expect("flight");
+            let steps = f.actions.len() / 4;
+            assert_eq!(r.step, (r.fraction * steps as f64).round() as usize);
+            assert!(r.end_time + 1e-9 >= r.step as f64 * dt, "{r:?}");
+            assert!(r.end_time <= r.step as f64 * dt + 0.5 + 1e-9, "{r:?}");
+            assert_eq!(
+                r.completed,
+                r.end == "handover_limit" || r.end == "truncated"
+            );
+        }
+        for bad in [-0.1, 1.5, f64::NAN] {
+            assert!(handover(&p, &b, &[bad], None, 1).is_err(), "{bad}");
+        }
+        assert!(handover(&p, &b, &[0.5], Some(0.0), 1).is_err());
+        // What was recorded under the reference queue could not be flown again as recorded.
+        let mut queue = p.env.clone();
+        queue.action.delay = roverfly_common::env::DelayModel::ReferenceQueue;
+        let e = b.check_env(&queue, "test").expect_err("queue").to_string();
+        assert!(e.contains("clean"), "{e}");
+    }
 }

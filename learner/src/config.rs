@@ -191,12 +191,18 @@ pub struct TrainConfig {
     pub env: EnvConfig,
 }
 
-/// The `[env]` table of the embedded `configs/default.toml`.
+/// The `[env]` table of the embedded `configs/default.toml`, without its backplay settings:
+/// like `[ppo.demonstrations]`, the default's flights are not what a file of its own asks for
+/// unless it names them.
 fn default_env_table() -> Result<toml::Table, ConfigError> {
-    match config::parse_table(DEFAULT_CONFIG)?.remove("env") {
-        Some(toml::Value::Table(t)) => Ok(t),
-        _ => Ok(toml::Table::new()),
+    let mut t = match config::parse_table(DEFAULT_CONFIG)?.remove("env") {
+        Some(toml::Value::Table(t)) => t,
+        _ => toml::Table::new(),
+    };
+    if let Some(toml::Value::Table(tr)) = t.get_mut("training") {
+        tr.retain(|k, _| !k.starts_with("backplay_"));
     }
+    Ok(t)
 }
 
 /// Prefixes the field (or override) an error names with where it sits.
@@ -503,7 +509,8 @@ mod tests {
 
     /// One source of defaults: an empty configuration file trains exactly what the embedded
     /// `configs/default.toml` (the README's first command) trains, less its behaviour-cloning
-    /// term, whose files belong to the repository, not to the structs, and with the paper's
+    /// term and its backplay flights, whose files belong to the repository, not to the
+    /// structs, and with the paper's
     /// network, which stays the structs' default, where the file flies the study's flat MLP.
     #[test]
     fn the_built_in_defaults_are_the_embedded_default_file() {
@@ -514,6 +521,11 @@ mod tests {
             file.ppo.demonstrations.take().is_some(),
             "the default imitates the study's demonstrations"
         );
+        // Nor does it start from the default's backplay flights.
+        assert_eq!(empty.env.training.backplay_file, None);
+        let tr = &mut file.env.training;
+        assert!(tr.backplay_file.take().is_some(), "the default backplays");
+        (tr.backplay_fraction, tr.backplay_seconds) = (None, None);
         assert_eq!(empty.policy, PolicyConfig::default());
         assert_eq!(
             file.policy,
@@ -549,7 +561,7 @@ mod tests {
     /// start-tilt emphasis): the plain recipe, for runs that change what the demonstrations
     /// were recorded under.
     #[test]
-    fn the_plain_recipe_is_the_default_less_its_seven_additions() {
+    fn the_plain_recipe_is_the_default_less_its_eight_additions() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/ppo.toml");
         let plain = TrainConfig::from_file(std::path::Path::new(path), &[]).expect("ppo.toml");
         let mut d = TrainConfig::from_toml_str(DEFAULT_CONFIG, &["run_name=ppo".to_owned()])
@@ -578,6 +590,19 @@ mod tests {
             (0.5, Some(0.436))
         );
         d.env.randomization.payload_corner_fraction = 0.0;
+        let tr = &d.env.training;
+        assert_eq!(
+            (
+                tr.backplay_file.as_deref(),
+                tr.backplay_fraction,
+                tr.backplay_seconds
+            ),
+            (
+                Some("docs/results/study/demos/merged4.backplay.json.gz"),
+                Some(0.8),
+                Some(2.0)
+            )
+        );
         d.env.training = Default::default();
         assert_eq!(
             plain, d,

@@ -89,15 +89,16 @@ fn the_study_recipes_still_train() {
 }
 
 /// The default configuration (`configs/default.toml`, the README's first command) trains what
-/// the study trained for row 59 at three seeds (`screening/s-hc-s{1,2,3}`): the configuration
+/// the study trained for row 61 at three seeds (`screening/s-bpM-s{1,2,3}`): the configuration
 /// its seed-1 run wrote, which names the three committed demonstration files, read under its
-/// layout to the 235 776 rows those runs imitated.
+/// layout to the 235 776 rows those runs imitated, and the committed backplay file of 927
+/// flights those runs started from.
 #[test]
 fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
         .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
-    let used = results().join("study/screening/s-hc-s1/config.toml");
+    let used = results().join("study/screening/s-bpM-s1/config.toml");
     let mut study = TrainConfig::from_file(&used, &["run_name=default".to_owned()])
         .unwrap_or_else(|e| panic!("{}: {e}", used.display()));
     // The study's runs ran with one update thread: threads change the order gradients are
@@ -105,16 +106,35 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     study.ppo.threads = preset.ppo.threads;
     assert_eq!(
         preset, study,
-        "configs/default.toml is not row 59's configuration"
+        "configs/default.toml is not row 61's configuration"
     );
     for n in [2, 3] {
-        let p = results().join(format!("study/screening/s-hc-s{n}/config.toml"));
+        let p = results().join(format!("study/screening/s-bpM-s{n}/config.toml"));
         let mut other = TrainConfig::from_file(&p, &["run_name=default".to_owned()])
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         other.ppo.threads = preset.ppo.threads;
         other.seed = preset.seed;
-        assert_eq!(preset, other, "row 59's seed {n} trained another recipe");
+        assert_eq!(preset, other, "row 61's seed {n} trained another recipe");
     }
+    let mut env = preset.env.clone();
+    let file = env
+        .training
+        .backplay_file
+        .clone()
+        .expect("the default backplays");
+    env.training.backplay_file = Some(root.join(&file).display().to_string());
+    let b = roverfly_common::env::Backplay::for_env(&env)
+        .unwrap_or_else(|e| panic!("configs/default.toml's backplay file: {e}"))
+        .expect("read");
+    assert_eq!(
+        (b.len(), b.steps(), b.digest()),
+        (
+            927,
+            197_985,
+            "1b43b6830fe14a35df040c35da422e02b7e7d7ebe17d88cdf0ecf6bb1b0cc228"
+        ),
+        "the flights rows 61's runs started from"
+    );
     let dc = preset
         .ppo
         .demonstrations

@@ -23,6 +23,8 @@ fn every_target_runs_clean_on_a_short_budget() {
         "progress",
         "checkpoint",
         "onnx",
+        "demonstrations",
+        "backplay",
     ] {
         assert!(
             text.lines()

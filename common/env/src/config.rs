@@ -176,6 +176,26 @@ pub struct TrainingConfig {
     /// of the return the ended episode no longer earns. Like `failed_start_retries` it names
     /// no field and only acts in training.
     pub termination_penalty: Option<f64>,
+    /// Backplay (a reverse curriculum): a file of recorded flights (`roverfly-eval recover
+    /// --backplay`, the search's saving flights from hard starts) from which
+    /// `backplay_fraction` of the training episodes start part of the way along: a flight
+    /// and a step `k` uniform over its recorded steps are drawn, the recorded actions are
+    /// flown up to `k`, and the policy takes over there ([`crate::Backplay`]). Relative paths
+    /// are taken from the working directory of every process that runs environments. Like
+    /// `failed_start_retries` it names no field and only acts in training.
+    pub backplay_file: Option<String>,
+    /// The fraction of training episodes that start from `backplay_file`, in (0, 1].
+    pub backplay_fraction: Option<f64>,
+    /// A backplay episode ends (truncated, so its value is bootstrapped) this long after the
+    /// hand-over, s: the rescue is what it trains, and short backplay episodes let many more
+    /// hand-overs into a batch. Unset: it runs to the episode's end as any other.
+    pub backplay_seconds: Option<f64>,
+    /// The hand-over step is drawn uniform over the first this fraction of a flight's
+    /// recorded steps, in (0, 1] (unset: 1, the whole flight): where the rescue is decided.
+    pub backplay_until: Option<f64>,
+    /// The backplay file's SHA-256 (hex), checked wherever it is read (every actor host);
+    /// unset: any file that fits the environment.
+    pub backplay_sha256: Option<String>,
 }
 
 /// [`TrainingConfig::failed_start_retries`] as an environment flies it.
@@ -1101,6 +1121,79 @@ impl EnvConfig {
                     "training.termination_penalty",
                     v,
                     "0..=1e6 (a finite reward)",
+                ));
+            }
+        }
+        match (&tr.backplay_file, tr.backplay_fraction) {
+            (None, None) => {}
+            (Some(_), Some(v)) if v.is_finite() && v > 0.0 && v <= 1.0 => {}
+            (Some(_), Some(v)) => {
+                return Err(ConfigError::invalid(
+                    "training.backplay_fraction",
+                    v,
+                    "a fraction in (0, 1]",
+                ))
+            }
+            (Some(f), None) => {
+                return Err(ConfigError::invalid(
+                    "training.backplay_file",
+                    f,
+                    "only with training.backplay_fraction",
+                ))
+            }
+            (None, Some(v)) => {
+                return Err(ConfigError::invalid(
+                    "training.backplay_fraction",
+                    v,
+                    "only with training.backplay_file",
+                ))
+            }
+        }
+        if let Some(f) = &tr.backplay_file {
+            if f.is_empty() || f.len() > 4096 {
+                return Err(ConfigError::invalid(
+                    "training.backplay_file",
+                    f,
+                    "a path of 1..=4096 bytes",
+                ));
+            }
+            if self.action.delay == DelayModel::ReferenceQueue {
+                return Err(ConfigError::invalid(
+                    "training.backplay_file",
+                    f,
+                    "only under action.delay = \"clean\" (the reference queue redraws its \
+                     delays at every step, so a recorded flight would not fly again as recorded)",
+                ));
+            }
+        }
+        if let Some(v) = tr.backplay_seconds {
+            positive("training.backplay_seconds", v)?;
+            if tr.backplay_file.is_none() {
+                return Err(ConfigError::invalid(
+                    "training.backplay_seconds",
+                    v,
+                    "only with training.backplay_file",
+                ));
+            }
+        }
+        if let Some(v) = tr.backplay_until {
+            if !(v.is_finite() && v > 0.0 && v <= 1.0) || tr.backplay_file.is_none() {
+                return Err(ConfigError::invalid(
+                    "training.backplay_until",
+                    v,
+                    "a fraction in (0, 1], with training.backplay_file",
+                ));
+            }
+        }
+        if let Some(d) = &tr.backplay_sha256 {
+            if tr.backplay_file.is_none()
+                || d.len() != 64
+                || !d.bytes().all(|b| b.is_ascii_hexdigit())
+            {
+                return Err(ConfigError::invalid(
+                    "training.backplay_sha256",
+                    d,
+                    "64 hexadecimal digits, with training.backplay_file",
                 ));
             }
         }

@@ -42,6 +42,9 @@ pub enum ConfigError {
     /// The simulator section (`sim`) is refused.
     #[error("`sim`: {0}")]
     Sim(#[from] ParamsError),
+    /// `training.backplay_file` could not be used.
+    #[error("`training.backplay_file`: {0}")]
+    Backplay(#[from] crate::backplay::BackplayError),
 }
 
 impl ConfigError {

@@ -20,6 +20,7 @@
 //! noisy one.
 
 mod action;
+mod backplay;
 mod config;
 mod disturbance;
 pub mod error;
@@ -43,6 +44,10 @@ use serde::{Deserialize, Serialize};
 pub use action::{
     dual_tanh, euler_zyx, tvec_force, ActionVec, Butterworth, ReferenceQueue, TvecController,
     MAX_ACTION_DIM,
+};
+pub use backplay::{
+    write_replacing, Backplay, BackplayError, BackplayFlight, BACKPLAY_FORMAT, MAX_BACKPLAY_BYTES,
+    MAX_BACKPLAY_FLIGHTS, MAX_BACKPLAY_STEPS,
 };
 pub use config::{
     ActionConfig, ActionKind, ClippedGaussian, DelayModel, EnvConfig, InitialStateConfig,
@@ -242,6 +247,17 @@ pub struct Env {
     /// [`TrainingConfig::termination_penalty`] (0 when unset), read before the table is
     /// applied.
     termination_penalty: f64,
+    /// [`TrainingConfig::backplay_file`], read once, and its fraction.
+    backplay: Option<(Arc<Backplay>, f64)>,
+    /// [`TrainingConfig::backplay_seconds`] in policy steps (`u32::MAX` when unset).
+    backplay_steps: u32,
+    /// [`TrainingConfig::backplay_until`] (1 when unset).
+    backplay_until: f64,
+    /// Flying a recorded flight's actions ([`Env::reset`] under backplay): no impulse is drawn.
+    replaying: bool,
+    /// This episode started from a backplay flight: which flight, and the step it was handed
+    /// over at.
+    backplayed: Option<(usize, u32)>,
 }
 
 impl Env {
@@ -252,7 +268,38 @@ impl Env {
     /// The environment flies `cfg` as training does ([`EnvConfig::as_trained`]): an evaluation
     /// passes a configuration without its training settings.
     pub fn new(cfg: Arc<EnvConfig>, seed: u64, stream: u64) -> Result<Self, ConfigError> {
+        Self::with_backplay(cfg, seed, stream, None)
+    }
+
+    /// [`Env::new`] with `training.backplay_file`'s flights already read (a batch reads the
+    /// file once for all its environments, [`VecEnv`]); `None` reads it here if the
+    /// configuration names one. Refused: flights given to a configuration without backplay.
+    pub fn with_backplay(
+        cfg: Arc<EnvConfig>,
+        seed: u64,
+        stream: u64,
+        backplay: Option<Arc<Backplay>>,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
+        let backplay = match (cfg.training.backplay_fraction, backplay) {
+            (Some(f), Some(b)) => Some((b, f)),
+            (Some(f), None) => Backplay::for_env(&cfg)?.map(|b| (Arc::new(b), f)),
+            (None, Some(_)) => {
+                return Err(ConfigError::invalid(
+                    "training.backplay_file",
+                    "unset",
+                    "set, when backplay flights are given",
+                ))
+            }
+            (None, None) => None,
+        };
+        let backplay_steps = match cfg.training.backplay_seconds {
+            Some(t) => (t / cfg.policy_dt())
+                .round()
+                .clamp(1.0, f64::from(u32::MAX)) as u32,
+            None => u32::MAX,
+        };
+        let backplay_until = cfg.training.backplay_until.unwrap_or(1.0);
         let retry = cfg.start_retry();
         let termination_penalty = cfg.training.termination_penalty.unwrap_or(0.0);
         let cfg = if cfg.training.is_empty() {
@@ -323,6 +370,11 @@ impl Env {
             retry_pending: false,
             retried: 0,
             termination_penalty,
+            backplay,
+            backplay_steps,
+            backplay_until,
+            replaying: false,
+            backplayed: None,
         };
         env.begin_episode_state();
         Ok(env)
@@ -389,6 +441,13 @@ impl Env {
 
     /// Starts a new randomised episode and writes its first observation into `obs`. Under
     /// [`TrainingConfig::failed_start_retries`] a start that just failed is flown again instead.
+    ///
+    /// Under [`TrainingConfig::backplay_file`], a fraction of the resets starts instead part of
+    /// the way along a recorded flight: a flight and a step `k` uniform over `0..=steps` are
+    /// drawn, its start is flown with the recorded actions up to `k` (without impulse
+    /// disturbances; the observations carry their usual noise), and `obs` is the observation
+    /// at step `k`. A replay that ends the episode (it cannot, for a flight that completed
+    /// under the same physics) falls back to a fresh draw.
     pub fn reset(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
         if self.retry_pending {
             self.check_obs(obs)?;
@@ -397,7 +456,86 @@ impl Env {
             let episode = self.episode.clone();
             return self.start(episode, obs);
         }
+        if let Some((b, fraction)) = self.backplay.clone() {
+            if self.rng.random::<f64>() < fraction {
+                self.check_obs(obs)?;
+                self.retried = 0;
+                if self.backplay_start(&b, obs)? {
+                    return Ok(());
+                }
+            }
+        }
         self.reset_with(&EpisodeOverrides::default(), obs)
+    }
+
+    /// Starts a backplay episode; `false` if its replay ended the episode.
+    fn backplay_start(&mut self, b: &Backplay, obs: &mut [f32]) -> Result<bool, EnvError> {
+        let i = self.rng.random_range(0..b.len());
+        let steps = b
+            .flight(i)
+            .map_or(0, |(f, _)| f.actions.len() / b.action_dim());
+        let last = ((steps as f64) * self.backplay_until).round() as usize;
+        let k = self.rng.random_range(0..=last.min(steps));
+        self.start_along(b, i, k, obs)
+    }
+
+    /// Starts flight `i` of `b` and flies its recorded actions up to step `k` (at most its
+    /// recorded steps), as a backplay reset does ([`Env::reset`]); `obs` is the observation at
+    /// the hand-over. `false` (and the episode is then over) if the replay ended it first.
+    /// Refused: a flight recorded under another action space, or an index past the file.
+    pub fn start_along(
+        &mut self,
+        b: &Backplay,
+        i: usize,
+        k: usize,
+        obs: &mut [f32],
+    ) -> Result<bool, EnvError> {
+        let a = b.action_dim();
+        if a != self.action_dim() {
+            return Err(EnvError::ActionLength {
+                expected: self.action_dim(),
+                got: a,
+            });
+        }
+        let Some((flight, episode)) = b.flight(i) else {
+            return Err(EnvError::Params(format!(
+                "backplay flight {i}: the file holds {}",
+                b.len()
+            )));
+        };
+        let k = k.min(flight.actions.len() / a);
+        self.start(episode.clone(), obs)?;
+        self.replaying = true;
+        let mut ended = false;
+        for row in flight.actions.chunks_exact(a).take(k) {
+            let out = self.step(row, obs);
+            match out {
+                Ok(o) if o.finished.is_none() => {}
+                Ok(_) => {
+                    ended = true;
+                    break;
+                }
+                Err(e) => {
+                    self.replaying = false;
+                    return Err(e);
+                }
+            }
+        }
+        self.replaying = false;
+        // Impulses resume at the hand-over as they start at an episode's first step.
+        self.next_impulse_tick = self.sim.tick();
+        self.retry_pending = false;
+        if ended {
+            return Ok(false);
+        }
+        self.backplayed = Some((i, k as u32));
+        Ok(true)
+    }
+
+    /// For an episode started from a backplay flight ([`TrainingConfig::backplay_file`]):
+    /// the flight's index in the file and the step the policy took over at.
+    pub fn backplayed(&self) -> Option<(usize, u32)> {
+        self.backplayed
     }
 
     /// Starts a new episode with some draws pinned (evaluation grids, held-out trajectories).
@@ -419,6 +557,7 @@ impl Env {
     }
 
     fn start(&mut self, episode: Episode, obs: &mut [f32]) -> Result<(), EnvError> {
+        self.backplayed = None;
         self.sim = Simulator::with_mixer(episode.params.clone(), self.nominal_mixer.clone())
             .map_err(|e| EnvError::Params(e.to_string()))?;
         self.episode = episode;
@@ -845,8 +984,12 @@ impl Env {
             Some(_) => reward - self.termination_penalty,
             None => reward,
         };
-        let truncated = terminated.is_none() && self.step >= self.cfg.episode_steps;
-        if let (Some(r), Some(cause)) = (self.retry, terminated) {
+        let truncated = terminated.is_none()
+            && (self.step >= self.cfg.episode_steps
+                || self
+                    .backplayed
+                    .is_some_and(|(_, k)| self.step >= k.saturating_add(self.backplay_steps)));
+        if let (Some(r), Some(cause), None) = (self.retry, terminated, self.backplayed) {
             self.retry_pending = cause != TerminationCause::NumericalFault
                 && self.step <= r.within_steps
                 && self.retried < r.max;
@@ -919,7 +1062,7 @@ impl Env {
             ));
         }
         let ds = &cfg.disturbances;
-        if ds.enabled && tick0 >= self.next_impulse_tick {
+        if ds.enabled && !self.replaying && tick0 >= self.next_impulse_tick {
             let (impulse, ticks) = ds.draw(&mut self.rng, self.sim.time(), dt);
             self.sim.schedule_impulse(impulse);
             self.next_impulse_tick = tick0 + ticks;

@@ -112,6 +112,39 @@ impl Trajectory {
         }
     }
 
+    /// Refuses a trajectory that cannot be evaluated (one read from a file): every number
+    /// finite, amplitudes and offsets within 1 km, frequencies within 1000 rad/s and a positive
+    /// ramp (a short episode's motion may start after it ends: it is all hover).
+    pub fn check(&self) -> Result<(), String> {
+        let all = self
+            .amplitude
+            .iter()
+            .chain(&self.angular_frequency)
+            .chain(&self.phase)
+            .chain(&self.offset)
+            .chain([&self.t_start, &self.t_end, &self.ramp]);
+        if let Some(x) = all.clone().find(|x| !x.is_finite()) {
+            return Err(format!("a number that is not finite ({x})"));
+        }
+        if let Some(x) = self
+            .amplitude
+            .iter()
+            .chain(&self.offset)
+            .find(|x| x.abs() > 1000.0)
+        {
+            return Err(format!("an amplitude or offset of {x} m, at most 1000 m"));
+        }
+        if let Some(w) = self.angular_frequency.iter().find(|w| w.abs() > 1000.0) {
+            return Err(format!(
+                "an angular frequency of {w} rad/s, at most 1000 in size"
+            ));
+        }
+        if self.ramp <= 0.0 {
+            return Err(format!("ramp {} s: a positive ramp", self.ramp));
+        }
+        Ok(())
+    }
+
     /// Draws a trajectory of `task`'s family for an episode of `horizon` seconds.
     pub fn sample<R: Rng + ?Sized>(task: &TaskConfig, horizon: f64, rng: &mut R) -> Self {
         let mut amplitude = [0.0; 3];

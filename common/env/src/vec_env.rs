@@ -66,8 +66,10 @@ impl VecEnv {
         streams: std::ops::Range<u64>,
         threads: usize,
     ) -> Result<Self, ConfigError> {
+        // The backplay file, read once for the whole batch.
+        let backplay = crate::Backplay::for_env(&cfg)?.map(Arc::new);
         let envs = streams
-            .map(|s| Env::new(Arc::clone(&cfg), seed, s))
+            .map(|s| Env::with_backplay(Arc::clone(&cfg), seed, s, backplay.clone()))
             .collect::<Result<Vec<_>, _>>()?;
         if envs.is_empty() {
             return Err(ConfigError::invalid("num_envs", 0, ">= 1"));

@@ -352,21 +352,8 @@ impl Demonstrations {
             z.write_all(&bytes).map_err(io)?;
             bytes = z.finish().map_err(io)?;
         }
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = std::path::PathBuf::from(tmp);
-        let written = (|| {
-            use std::io::Write as _;
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&bytes)?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, path)
-        })();
-        if written.is_err() {
-            // Nothing half-written is left under either name.
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written.map_err(io)
+        // Nothing half-written is left under either name.
+        roverfly_env::write_replacing(path, &bytes).map_err(io)
     }
 
     /// Reads and checks the file at `path` (gzip-compressed if it ends in `.gz`), refusing one

@@ -80,7 +80,7 @@ fn oversized(size: usize) -> ! {
     std::process::abort()
 }
 
-const TARGETS: [&str; 8] = [
+const TARGETS: [&str; 9] = [
     "chunk",
     "weights-header",
     "snapshot",
@@ -89,6 +89,7 @@ const TARGETS: [&str; 8] = [
     "checkpoint",
     "onnx",
     "demonstrations",
+    "backplay",
 ];
 
 /// A small network (the decoders' work does not depend on its size).
@@ -119,6 +120,29 @@ fn demonstration_seeds() -> Vec<Vec<u8>> {
         let obs: Vec<f32> = (0..dim).map(|i| (i + k) as f32 * 0.01).collect();
         d.push(&obs, &[-1.0, 0.5, 0.0, 1.0]).expect("row");
         out.push(d.to_bytes().expect("bytes"));
+    }
+    out
+}
+
+fn backplay_seeds() -> Vec<Vec<u8>> {
+    use roverfly_common::env::{Backplay, BackplayFlight, Env, EpisodeOverrides};
+    let env = EnvConfig::paper();
+    let mut e = Env::new(std::sync::Arc::new(env.clone()), 3, 1).expect("env");
+    let mut obs = vec![0.0; e.obs_dim()];
+    let mut out = Vec::new();
+    for (k, steps) in [(1usize, 1usize), (2, 5)] {
+        let mut flights = Vec::new();
+        for i in 0..k {
+            let m = EpisodeOverrides {
+                payload_mass: Some(0.05 * i as f64),
+                ..EpisodeOverrides::default()
+            };
+            e.reset_with(&m, &mut obs).expect("reset");
+            let actions: Vec<f32> = (0..steps * 4).map(|j| (j as f32 * 0.1).sin()).collect();
+            flights.push(BackplayFlight::new("fuzz", e.episode(), actions));
+        }
+        let b = Backplay::new(&env, flights).expect("flights");
+        out.push(b.to_bytes().expect("bytes"));
     }
     out
 }
@@ -307,6 +331,13 @@ fn decode(target: usize, b: &[u8]) {
                 let _ = m.metadata_value("obs_layout");
             }
         }
+        "backplay" => {
+            if let Ok(bp) = roverfly_common::env::Backplay::from_bytes("fuzz", b) {
+                // What an environment does next with accepted flights.
+                let _ = bp.check_env(&EnvConfig::paper(), "fuzz");
+                let _ = bp.flight(bp.len().saturating_sub(1));
+            }
+        }
         "demonstrations" => {
             if let Ok(d) = roverfly_common::policy::Demonstrations::from_bytes(b) {
                 // What the learner does next with accepted rows.
@@ -441,6 +472,7 @@ fn main() -> std::process::ExitCode {
             "progress" => progress_seeds(),
             "checkpoint" => checkpoint_seeds(),
             "demonstrations" => demonstration_seeds(),
+            "backplay" => backplay_seeds(),
             _ => onnx_seeds(),
         };
         // The seeds themselves decode (else the target tests nothing).
