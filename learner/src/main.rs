@@ -170,21 +170,6 @@ fn run(cli: Cli) -> Result<()> {
         cfg.ppo.epochs,
         cfg.ppo.minibatch_size
     );
-    if let Some(file) = &cfg.env.training.backplay_file {
-        // Read here once to refuse a file that does not fit before anything starts (every
-        // process that runs environments reads and checks it again).
-        let b = roverfly_common::env::Backplay::for_env(&cfg.env)
-            .map_err(|e| anyhow::anyhow!("env.training.backplay_file: {e}"))?
-            .with_context(|| format!("env.training.backplay_file {file}: not read"))?;
-        info!(
-            "backplay: {} of the training episodes start along {} recorded flights ({} steps) \
-             from {file} (SHA-256 {})",
-            cfg.env.training.backplay_fraction.unwrap_or(0.0),
-            b.len(),
-            b.steps(),
-            b.digest()
-        );
-    }
     let progress = !cli.quiet && cfg.log.progress_bar;
     let transport = if cli.local && cli.publish {
         runner::Transport::LocalPublished(cfg.net.clone())

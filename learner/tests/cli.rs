@@ -724,5 +724,29 @@ fn the_default_away_from_the_repository_names_its_demonstrations_and_the_way_out
     }
     assert!(!t.contains("panicked"), "{t}");
     assert!(!tmp.join("runs").exists(), "a refused run leaves no folder");
+    // From the repository root the rows are there; a backplay file that is not is named with
+    // the same way out.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let o = Command::new(bin())
+        .args(["--local", "--quiet", "--runs-dir"])
+        .arg(tmp.join("runs"))
+        .args([
+            "--set",
+            "env.training.backplay_file=docs/results/study/demos/absent.backplay.json.gz",
+        ])
+        .current_dir(&root)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("the learner binary runs");
+    assert!(!o.status.success());
+    let t = text(&o);
+    for want in [
+        "env.training.backplay_file",
+        "absent.backplay.json.gz",
+        "configs/ppo.toml",
+    ] {
+        assert!(t.contains(want), "{want}: {t}");
+    }
+    assert!(!tmp.join("runs").exists(), "a refused run leaves no folder");
     std::fs::remove_dir_all(&tmp).ok();
 }

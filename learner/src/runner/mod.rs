@@ -277,6 +277,28 @@ fn build_learner(
         );
         demo_digest = Some((digest, names));
     }
+    if let Some(file) = &cfg.env.training.backplay_file {
+        // Read here once to refuse a file that does not fit before anything starts (every
+        // process that runs environments reads and checks it again).
+        let hint = if file.starts_with("docs/results/study/demos") {
+            ". The default configuration starts training episodes from flights committed in \
+             the repository under docs/results/study/demos/: run from the repository root, or \
+             train without backplay from configs/ppo.toml"
+        } else {
+            ""
+        };
+        let b = roverfly_common::env::Backplay::for_env(&cfg.env)
+            .map_err(|e| anyhow!("env.training.backplay_file: {e}{hint}"))?
+            .with_context(|| format!("env.training.backplay_file {file}: not read"))?;
+        info!(
+            "backplay: {} of the training episodes start along {} recorded flights ({} steps) \
+             from {file} (SHA-256 {})",
+            cfg.env.training.backplay_fraction.unwrap_or(0.0),
+            b.len(),
+            b.steps(),
+            b.digest()
+        );
+    }
     let Some(ck) = resume else {
         let mut state = TrainState::fresh(RngState::of(ppo.rng()), hash);
         state.record_demonstrations(demo_digest);
