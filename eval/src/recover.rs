@@ -592,8 +592,12 @@ fn recover(
                             }
                         };
                         // A replayed correction is flown again whether or not it is
-                        // recorded: it must still complete.
-                        if r.recovered && (oracle.demonstrations || prior.is_some()) {
+                        // recorded: it must still complete. One flight records both the
+                        // demonstration rows and the backplay actions.
+                        if r.recovered
+                            && (oracle.demonstrations || oracle.backplay || prior.is_some())
+                        {
+                            let mut actions = oracle.backplay.then(Vec::new);
                             let d = record_flight(
                                 pol.as_mut(),
                                 suite,
@@ -601,22 +605,16 @@ fn recover(
                                 &r.correction,
                                 oracle,
                                 window.clone(),
+                                actions.as_mut(),
                             )
                             .with_context(context)?;
+                            if let Some(actions) = actions {
+                                let mut o = Vec::new();
+                                let episode = new_env(spec, &mut o)?.episode().clone();
+                                r.backplay =
+                                    Some(BackplayFlight::new(d.source(), &episode, actions));
+                            }
                             r.demonstration = oracle.demonstrations.then_some(d);
-                        }
-                        if r.recovered && oracle.backplay {
-                            r.backplay = Some(
-                                record_backplay(
-                                    pol.as_mut(),
-                                    suite,
-                                    spec,
-                                    &r.correction,
-                                    oracle,
-                                    window.clone(),
-                                )
-                                .with_context(context)?,
-                            );
                         }
                         if r.recovered && !oracle.correction_scales.is_empty() {
                             r.scaled =
@@ -1140,7 +1138,9 @@ impl EvalPolicy for ShorterHistory<'_> {
 /// The corrected flight over `window` (each step's observation and the action flown there),
 /// flown again from the episode's start: the episode is deterministic given its draws. With
 /// [`OracleConfig::record_history`], flown in an environment with the longer of the two
-/// histories (the policy reading its own cut from it) and recorded with the asked one.
+/// histories (the policy reading its own cut from it) and recorded with the asked one. With
+/// `actions`, every action flown from the first step to the window's end is appended there
+/// too (for backplay: the same flight at any history).
 fn record_flight(
     policy: &mut dyn EvalPolicy,
     suite: &str,
@@ -1148,6 +1148,7 @@ fn record_flight(
     correction: &[f32],
     oracle: &OracleConfig,
     window: Range<usize>,
+    actions: Option<&mut Vec<f32>>,
 ) -> Result<Demonstrations> {
     let own = spec.env.observation.history;
     let want = oracle.record_history.unwrap_or(own);
@@ -1182,7 +1183,10 @@ fn record_flight(
         knot_steps(spec, oracle),
         window.clone(),
         spec.env.episode_steps as usize,
-        Keep::Flight(&mut d),
+        Keep::Flight {
+            rows: &mut d,
+            actions,
+        },
     )?;
     flown_again_completes(&flights)?;
     Ok(if want < own { d.with_history(want)? } else { d })
@@ -1201,36 +1205,6 @@ fn flown_again_completes(flights: &[Flight]) -> Result<()> {
         end.as_deref().unwrap_or("unfinished")
     );
     Ok(())
-}
-
-/// The corrected flight for backplay: the episode's draws and every action flown from its
-/// first step to the end of `window`, flown again from the start and checked to complete.
-fn record_backplay(
-    policy: &mut dyn EvalPolicy,
-    suite: &str,
-    spec: &EpisodeSpec,
-    correction: &[f32],
-    oracle: &OracleConfig,
-    window: Range<usize>,
-) -> Result<BackplayFlight> {
-    let mut o = Vec::new();
-    let episode = new_env(spec, &mut o)?.episode().clone();
-    let mut actions = Vec::new();
-    let flights = fly(
-        policy,
-        spec,
-        &[correction.to_vec()],
-        knot_steps(spec, oracle),
-        window,
-        spec.env.episode_steps as usize,
-        Keep::Actions(&mut actions),
-    )?;
-    flown_again_completes(&flights)?;
-    Ok(BackplayFlight::new(
-        &format!("{suite} seed {} stream {}", spec.seed, spec.stream),
-        &episode,
-        actions,
-    ))
 }
 
 /// The recovered episodes' backplay flights, in the recoveries' order, under `env` (`None`
@@ -1408,18 +1382,21 @@ enum Keep<'a> {
     Nothing,
     /// Each flight's error series ([`Flight::errors`]).
     Errors,
-    /// The first candidate's flight over the window, as demonstrations.
-    Flight(&'a mut Demonstrations),
-    /// The first candidate's flown actions from the first step to the window's end.
-    Actions(&'a mut Vec<f32>),
+    /// The first candidate's flight over the window, as demonstrations, and, with
+    /// `actions`, its flown actions from the first step to the window's end.
+    Flight {
+        rows: &'a mut Demonstrations,
+        actions: Option<&'a mut Vec<f32>>,
+    },
 }
 
 /// Flies `n` candidates of one episode in lockstep (one batched policy call per step), each
 /// with its correction (`knots × action_dim`, row-major; knot `k` covers steps
 /// `window.start + k·knot_steps ..`, within `window`), for at most `horizon` steps. With
 /// [`Keep::Flight`], the first candidate's observation and flown action at each step inside
-/// the window are appended to the demonstrations; with [`Keep::Errors`], each flight keeps
-/// its error series.
+/// the window are appended to the demonstrations (and, with its `actions`, every action it
+/// flies before the window's end to those); with [`Keep::Errors`], each flight keeps its error
+/// series.
 fn fly(
     policy: &mut dyn EvalPolicy,
     spec: &EpisodeSpec,
@@ -1431,8 +1408,7 @@ fn fly(
 ) -> Result<Vec<Flight>> {
     let keep_errors = matches!(keep, Keep::Errors);
     let (mut record, mut flown) = match keep {
-        Keep::Flight(d) => (Some(d), None),
-        Keep::Actions(a) => (None, Some(a)),
+        Keep::Flight { rows, actions } => (Some(rows), actions),
         Keep::Nothing | Keep::Errors => (None, None),
     };
     let tm = spec.env.termination.clone();
@@ -2466,8 +2442,7 @@ pub fn handover(
                             .context("the evaluation environment")?;
                         let mut o = vec![0.0; env.obs_dim()];
                         let (flight, _) = b.flight(i).context("no such flight")?;
-                        let steps = flight.actions.len() / b.action_dim();
-                        let k = (f * steps as f64).round() as usize;
+                        let k = (f * b.flight_steps(i) as f64).round() as usize;
                         let alive = env.start_along(b, i, k, &mut o)?;
                         rows.push(Handover {
                             flight: i,
@@ -2569,6 +2544,7 @@ mod tests {
             margin_seconds: 0.3,
             settle_seconds: 0.3,
             threads: 2,
+            demonstrations: true,
             backplay: true,
             ..OracleConfig::default()
         };
@@ -2596,6 +2572,11 @@ mod tests {
             let mut obs = Vec::new();
             let mut env = new_env(spec, &mut obs).expect("env");
             assert_eq!(env.episode(), episode, "stream {}", r.stream);
+            // The same flight recorded both: the demonstration's actions are the backplay
+            // flight's over the correction window.
+            let d = r.demonstration.as_ref().expect("the demonstration rows");
+            let from = (r.correction_from / dt).round() as usize * 4;
+            assert_eq!(d.actions(), &f.actions[from..from + d.actions().len()]);
             let steps = f.actions.len() / env.action_dim();
             assert!(
                 steps as f64 * dt + 1e-9 >= r.end_time,

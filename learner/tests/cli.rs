@@ -706,47 +706,48 @@ fn the_default_away_from_the_repository_names_its_demonstrations_and_the_way_out
     // The message names the working directory as the process sees it (symbolic links
     // resolved).
     let tmp = std::fs::canonicalize(&tmp).expect("canonical");
-    let o = Command::new(bin())
-        .args(["--local", "--quiet", "--runs-dir", "runs"])
-        .current_dir(&tmp)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .expect("the learner binary runs");
-    assert!(!o.status.success());
-    let t = text(&o);
-    for want in [
-        "ppo.demonstrations.file",
-        "recipe-s1-seed7200001.safetensors.gz does not exist",
-        "configs/ppo.toml",
-        &tmp.display().to_string(),
-    ] {
-        assert!(t.contains(want), "{want}: {t}");
-    }
-    assert!(!t.contains("panicked"), "{t}");
-    assert!(!tmp.join("runs").exists(), "a refused run leaves no folder");
+    // The default refused from `cwd` with `sets`: its whole output, checked for `wants`, and
+    // no run folder left in `tmp`.
+    let refused = |cwd: &Path, sets: &[&str], wants: &[&str]| {
+        let mut c = Command::new(bin());
+        c.args(["--local", "--quiet", "--runs-dir"])
+            .arg(tmp.join("runs"));
+        for set in sets {
+            c.args(["--set", set]);
+        }
+        let o = c
+            .current_dir(cwd)
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .expect("the learner binary runs");
+        assert!(!o.status.success());
+        let t = text(&o);
+        for want in wants {
+            assert!(t.contains(want), "{want}: {t}");
+        }
+        assert!(!t.contains("panicked"), "{t}");
+        assert!(!tmp.join("runs").exists(), "a refused run leaves no folder");
+    };
+    refused(
+        &tmp,
+        &[],
+        &[
+            "ppo.demonstrations.file",
+            "recipe-s1-seed7200001.safetensors.gz does not exist",
+            "configs/ppo.toml",
+            &tmp.display().to_string(),
+        ],
+    );
     // From the repository root the rows are there; a backplay file that is not is named with
     // the same way out.
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let o = Command::new(bin())
-        .args(["--local", "--quiet", "--runs-dir"])
-        .arg(tmp.join("runs"))
-        .args([
-            "--set",
-            "env.training.backplay_file=docs/results/study/demos/absent.backplay.json.gz",
-        ])
-        .current_dir(&root)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .expect("the learner binary runs");
-    assert!(!o.status.success());
-    let t = text(&o);
-    for want in [
-        "env.training.backplay_file",
-        "absent.backplay.json.gz",
-        "configs/ppo.toml",
-    ] {
-        assert!(t.contains(want), "{want}: {t}");
-    }
-    assert!(!tmp.join("runs").exists(), "a refused run leaves no folder");
+    refused(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join(".."),
+        &["env.training.backplay_file=docs/results/study/demos/absent.backplay.json.gz"],
+        &[
+            "env.training.backplay_file",
+            "absent.backplay.json.gz",
+            "configs/ppo.toml",
+        ],
+    );
     std::fs::remove_dir_all(&tmp).ok();
 }

@@ -249,10 +249,16 @@ impl Backplay {
         Some((self.flights.get(i)?, self.episodes.get(i)?))
     }
 
+    /// Recorded steps of flight `i` (0 past the file).
+    pub fn flight_steps(&self, i: usize) -> usize {
+        self.flights
+            .get(i)
+            .map_or(0, |f| f.actions.len() / self.action_dim())
+    }
+
     /// Recorded steps of every flight together.
     pub fn steps(&self) -> usize {
-        let a = self.action_dim();
-        self.flights.iter().map(|f| f.actions.len() / a).sum()
+        (0..self.flights.len()).map(|i| self.flight_steps(i)).sum()
     }
 
     /// Action entries per step.

@@ -98,4 +98,12 @@ pub enum EnvError {
     /// configuration that reaches outside physical sense).
     #[error("randomised simulator parameters refused: {0}")]
     Params(String),
+    /// A backplay flight asked for past the end of its file.
+    #[error("backplay flight {index}: the file holds {flights}")]
+    NoBackplayFlight {
+        /// The index asked for.
+        index: usize,
+        /// Flights in the file.
+        flights: usize,
+    },
 }

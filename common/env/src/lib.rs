@@ -247,17 +247,28 @@ pub struct Env {
     /// [`TrainingConfig::termination_penalty`] (0 when unset), read before the table is
     /// applied.
     termination_penalty: f64,
-    /// [`TrainingConfig::backplay_file`], read once, and its fraction.
-    backplay: Option<(Arc<Backplay>, f64)>,
-    /// [`TrainingConfig::backplay_seconds`] in policy steps (`u32::MAX` when unset).
-    backplay_steps: u32,
-    /// [`TrainingConfig::backplay_until`] (1 when unset).
-    backplay_until: f64,
+    /// [`TrainingConfig::backplay_file`] and its settings, read before the table is applied.
+    backplay: Option<BackplayDraw>,
     /// Flying a recorded flight's actions ([`Env::reset`] under backplay): no impulse is drawn.
     replaying: bool,
     /// This episode started from a backplay flight: which flight, and the step it was handed
     /// over at.
     backplayed: Option<(usize, u32)>,
+    /// The step this episode is truncated at: `episode_steps`, or earlier for a backplay
+    /// episode ([`TrainingConfig::backplay_seconds`]).
+    end_step: u32,
+}
+
+/// [`TrainingConfig::backplay_file`] as an environment draws from it.
+#[derive(Debug, Clone)]
+struct BackplayDraw {
+    flights: Arc<Backplay>,
+    /// [`TrainingConfig::backplay_fraction`].
+    fraction: f64,
+    /// [`TrainingConfig::backplay_until`] (1 when unset).
+    until: f64,
+    /// [`TrainingConfig::backplay_seconds`] in policy steps (`u32::MAX` when unset).
+    steps_after: u32,
 }
 
 impl Env {
@@ -281,9 +292,9 @@ impl Env {
         backplay: Option<Arc<Backplay>>,
     ) -> Result<Self, ConfigError> {
         cfg.validate()?;
-        let backplay = match (cfg.training.backplay_fraction, backplay) {
-            (Some(f), Some(b)) => Some((b, f)),
-            (Some(f), None) => Backplay::for_env(&cfg)?.map(|b| (Arc::new(b), f)),
+        let flights = match (cfg.training.backplay_fraction, backplay) {
+            (Some(_), Some(b)) => Some(b),
+            (Some(_), None) => Backplay::for_env(&cfg)?.map(Arc::new),
             (None, Some(_)) => {
                 return Err(ConfigError::invalid(
                     "training.backplay_file",
@@ -293,13 +304,17 @@ impl Env {
             }
             (None, None) => None,
         };
-        let backplay_steps = match cfg.training.backplay_seconds {
-            Some(t) => (t / cfg.policy_dt())
-                .round()
-                .clamp(1.0, f64::from(u32::MAX)) as u32,
-            None => u32::MAX,
-        };
-        let backplay_until = cfg.training.backplay_until.unwrap_or(1.0);
+        let tr = &cfg.training;
+        let backplay = flights.map(|flights| BackplayDraw {
+            flights,
+            fraction: tr.backplay_fraction.unwrap_or(0.0),
+            until: tr.backplay_until.unwrap_or(1.0),
+            steps_after: tr.backplay_seconds.map_or(u32::MAX, |t| {
+                (t / cfg.policy_dt())
+                    .round()
+                    .clamp(1.0, f64::from(u32::MAX)) as u32
+            }),
+        });
         let retry = cfg.start_retry();
         let termination_penalty = cfg.training.termination_penalty.unwrap_or(0.0);
         let cfg = if cfg.training.is_empty() {
@@ -371,10 +386,9 @@ impl Env {
             retried: 0,
             termination_penalty,
             backplay,
-            backplay_steps,
-            backplay_until,
             replaying: false,
             backplayed: None,
+            end_step: 0,
         };
         env.begin_episode_state();
         Ok(env)
@@ -456,27 +470,21 @@ impl Env {
             let episode = self.episode.clone();
             return self.start(episode, obs);
         }
-        if let Some((b, fraction)) = self.backplay.clone() {
-            if self.rng.random::<f64>() < fraction {
+        if let Some(draw) = self.backplay.clone() {
+            if self.rng.random::<f64>() < draw.fraction {
                 self.check_obs(obs)?;
                 self.retried = 0;
-                if self.backplay_start(&b, obs)? {
+                let b = &draw.flights;
+                let i = self.rng.random_range(0..b.len());
+                let steps = b.flight_steps(i);
+                let last = ((steps as f64) * draw.until).round() as usize;
+                let k = self.rng.random_range(0..=last.min(steps));
+                if self.start_along(b, i, k, obs)? {
                     return Ok(());
                 }
             }
         }
         self.reset_with(&EpisodeOverrides::default(), obs)
-    }
-
-    /// Starts a backplay episode; `false` if its replay ended the episode.
-    fn backplay_start(&mut self, b: &Backplay, obs: &mut [f32]) -> Result<bool, EnvError> {
-        let i = self.rng.random_range(0..b.len());
-        let steps = b
-            .flight(i)
-            .map_or(0, |(f, _)| f.actions.len() / b.action_dim());
-        let last = ((steps as f64) * self.backplay_until).round() as usize;
-        let k = self.rng.random_range(0..=last.min(steps));
-        self.start_along(b, i, k, obs)
     }
 
     /// Starts flight `i` of `b` and flies its recorded actions up to step `k` (at most its
@@ -498,26 +506,21 @@ impl Env {
             });
         }
         let Some((flight, episode)) = b.flight(i) else {
-            return Err(EnvError::Params(format!(
-                "backplay flight {i}: the file holds {}",
-                b.len()
-            )));
+            return Err(EnvError::NoBackplayFlight {
+                index: i,
+                flights: b.len(),
+            });
         };
-        let k = k.min(flight.actions.len() / a);
+        let k = k.min(b.flight_steps(i));
         self.start(episode.clone(), obs)?;
         self.replaying = true;
-        let mut ended = false;
+        let mut replay = Ok(true);
         for row in flight.actions.chunks_exact(a).take(k) {
-            let out = self.step(row, obs);
-            match out {
+            match self.step(row, obs) {
                 Ok(o) if o.finished.is_none() => {}
-                Ok(_) => {
-                    ended = true;
+                other => {
+                    replay = other.map(|_| false);
                     break;
-                }
-                Err(e) => {
-                    self.replaying = false;
-                    return Err(e);
                 }
             }
         }
@@ -525,10 +528,13 @@ impl Env {
         // Impulses resume at the hand-over as they start at an episode's first step.
         self.next_impulse_tick = self.sim.tick();
         self.retry_pending = false;
-        if ended {
+        if !replay? {
             return Ok(false);
         }
-        self.backplayed = Some((i, k as u32));
+        let k = k as u32;
+        self.backplayed = Some((i, k));
+        let after = self.backplay.as_ref().map_or(u32::MAX, |d| d.steps_after);
+        self.end_step = self.end_step.min(k.saturating_add(after));
         Ok(true)
     }
 
@@ -647,6 +653,7 @@ impl Env {
         }
         self.refs = ReferenceWindow::default();
         self.step = 0;
+        self.end_step = cfg.episode_steps;
         self.history_head = 0;
         self.acc = Accumulator::default();
         self.next_impulse_tick = 0;
@@ -984,11 +991,7 @@ impl Env {
             Some(_) => reward - self.termination_penalty,
             None => reward,
         };
-        let truncated = terminated.is_none()
-            && (self.step >= self.cfg.episode_steps
-                || self
-                    .backplayed
-                    .is_some_and(|(_, k)| self.step >= k.saturating_add(self.backplay_steps)));
+        let truncated = terminated.is_none() && self.step >= self.end_step;
         if let (Some(r), Some(cause), None) = (self.retry, terminated, self.backplayed) {
             self.retry_pending = cause != TerminationCause::NumericalFault
                 && self.step <= r.within_steps
