@@ -193,7 +193,9 @@ pub struct TrainingConfig {
     /// The hand-over step is drawn uniform over the first this fraction of a flight's
     /// recorded steps, in (0, 1] (unset: 1, the whole flight): where the rescue is decided.
     pub backplay_until: Option<f64>,
-    /// The backplay file's SHA-256 (hex), checked wherever it is read (every actor host);
+    /// The SHA-256 (hex) of the backplay file's uncompressed document, as `recover`,
+    /// `merge-backplay` and the learner's log print it (not `sha256sum` of the `.gz`, whose
+    /// bytes depend on the compressor), checked wherever it is read (every actor host);
     /// unset: any file that fits the environment.
     pub backplay_sha256: Option<String>,
 }

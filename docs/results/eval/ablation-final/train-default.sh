@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The history ablation at row 33c of the accuracy study, the default recipe until 2026-12-24
 # (the plain recipe plus behaviour cloning toward 178 176 committed rows recorded at H = 5, and
-# a fifth of the episodes without payload; configs/default.toml less row 38's flat MLP and third
-# demonstration file and row 39's rate loop, which `row33c` below sets back), 8 M env steps per run, two runs at a time with
+# a fifth of the episodes without payload; the configuration its seed-1 run wrote, whose
+# settings `row33c` below repeats), 8 M env steps per run, two runs at a time with
 # ppo.threads=1 on the 2-core VM. H = 5 is the default itself: the study's row 33c runs at
 # training seeds 1 and 2 (docs/results/study/screening/s-dagger1np-s1, -s2), whose last
 # checkpoints are kept as run folders in default/runs/d-h5-s1 and -s2.
@@ -11,6 +11,10 @@
 # rows observed ten steps back: the two committed searches are replayed (no search, the same
 # corrections flown again) and recorded with history 10, 15 and 5 min on one core. Cut back to
 # H = 5 those rows are the committed files to the bit.
+# The recipe is read from docs/results/eval/ablation-final/default/runs/d-h5-s1/config.toml
+# (the configuration that run wrote), not from
+# configs/default.toml, which has moved on since; only the run name, seed, update threads,
+# history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../.."
 bin=${BIN:-target/release}
@@ -33,7 +37,7 @@ row33c=(--set 'policy.history_encoder=[128,64]' --set 'policy.preview_encoder=[6
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
-  "$bin/roverfly-learner" --local --config configs/default.toml --runs-dir runs/ablation \
+  "$bin/roverfly-learner" --local --config docs/results/eval/ablation-final/default/runs/d-h5-s1/config.toml --runs-dir runs/ablation \
     --set run_name="$name" --set seed="$seed" --set ppo.threads=1 "${row33c[@]}" \
     --set env.observation.history="$h" "$@" --quiet > "runs/ablation/$name.log" 2>&1
 }

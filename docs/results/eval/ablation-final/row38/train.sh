@@ -8,6 +8,10 @@
 # rows observed ten steps back. Two of the three files were replayed at history 10 for the
 # ablation at row 33c (../default/demos/); the third search, row 38's searched starts, is
 # replayed here (no search: the same corrections flown again, recorded with history 10).
+# The recipe is read from docs/results/study/screening/s-flattrack-s1/config.toml
+# (the configuration that run wrote), not from
+# configs/default.toml, which has moved on since; only the run name, seed, update threads,
+# history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
 bin=${BIN:-target/release}
@@ -21,13 +25,14 @@ replays() {
     --replay docs/results/study/transient/seed7600001/recoveries.json.gz \
     --demonstrations runs/rec38/r7600001-h10.safetensors.gz --record-history 10
 }
-# configs/default.toml is row 39 since 2026-12-24: row 38 is it with the paper profile's rate loop.
+# Row 38 has the paper profile's rate loop (row 39 changed it); s-flattrack-s1's configuration
+# holds it already, the two settings below say so.
 row38=(--set 'env.sim.rate_controller.ki=[0.2,0.2,0.05]'
   --set 'env.sim.rate_controller.integral_limit=[0.15,0.15,0.05]')
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
-  "$bin/roverfly-learner" --local --runs-dir runs/ablation38 --set run_name="$name" \
+  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-flattrack-s1/config.toml --runs-dir runs/ablation38 --set run_name="$name" \
     --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "${row38[@]}" "$@" --quiet \
     > "runs/ablation38/$name.log" 2>&1
 }

@@ -7,11 +7,13 @@
 # H = 0 and 1 take the committed rows cut to their history (the learner does it). H = 10 reads
 # the three files replayed at history 10 (../default/demos/ and ../row38/demos/), which cut
 # back to H = 5 are the default's rows to the bit (../row38/check_cut.py).
-# `--config configs/default.toml` reads the file, not the copy compiled into the binary (a
-# binary built before the default last changed embeds an older recipe; the learner warns).
-# The runs of 2026-12-24 were started before configs/default.toml held row 41's two reward
-# scales and passed them on the command line (--set env.reward.scales.action_rate=1.0 --set
+# The runs of 2026-12-24 were trained from configs/default.toml of the day with row 41's two
+# reward scales on the command line (--set env.reward.scales.action_rate=1.0 --set
 # env.reward.scales.body_rate=0.5); their config.toml is what this script writes.
+# The recipe is read from docs/results/study/screening/s-smooth39-s1/config.toml
+# (the configuration that run wrote), not from
+# configs/default.toml, which has moved on since; only the run name, seed, update threads,
+# history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
 bin=${BIN:-target/release}
@@ -19,7 +21,7 @@ mkdir -p runs/ablation41
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
-  "$bin/roverfly-learner" --local --config configs/default.toml --runs-dir runs/ablation41 \
+  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-smooth39-s1/config.toml --runs-dir runs/ablation41 \
     --set run_name="$name" \
     --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
     > "runs/ablation41/$name.log" 2>&1

@@ -8,6 +8,10 @@
 # both). H = 10 reads the three files replayed at history 10 (../default/demos/ and
 # ../row38/demos/), which cut back to H = 5 are the default's rows to the bit
 # (../row38/check_cut.py).
+# The recipe is read from docs/results/study/screening/s-hc-s1/config.toml
+# (the configuration that run wrote), not from
+# configs/default.toml, which has moved on since; only the run name, seed, update threads,
+# history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
 bin=${BIN:-target/release}
@@ -15,7 +19,7 @@ mkdir -p runs/ablation59
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
-  "$bin/roverfly-learner" --local --config configs/default.toml --runs-dir runs/ablation59 \
+  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-hc-s1/config.toml --runs-dir runs/ablation59 \
     --set run_name="$name" \
     --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
     > "runs/ablation59/$name.log" 2>&1

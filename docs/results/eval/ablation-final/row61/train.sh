@@ -8,6 +8,10 @@
 # both). H = 10 reads the three files replayed at history 10 (../default/demos/ and
 # ../row38/demos/), which cut back to H = 5 are the default's rows to the bit
 # (../row38/check_cut.py).
+# The recipe is read from docs/results/study/screening/s-bpM-s1/config.toml
+# (the configuration that run wrote), not from
+# configs/default.toml, which has moved on since; only the run name, seed, update threads,
+# history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
 bin=${BIN:-target/release}
@@ -15,7 +19,7 @@ mkdir -p runs/ablation61
 train() { # name seed history [--set ...]
   local name=$1 seed=$2 h=$3
   shift 3
-  "$bin/roverfly-learner" --local --config configs/default.toml --runs-dir runs/ablation61 \
+  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-bpM-s1/config.toml --runs-dir runs/ablation61 \
     --set run_name="$name" \
     --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
     > "runs/ablation61/$name.log" 2>&1
@@ -23,6 +27,12 @@ train() { # name seed history [--set ...]
 a=docs/results/eval/ablation-final
 h10=(--set ppo.demonstrations.file=$a/default/demos/recipe-s1-seed7200001-h10.safetensors.gz
   --set "ppo.demonstrations.more_files=[\"$a/default/demos/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"$a/row38/demos/track-s1-seed7600001-h10.safetensors.gz\"]")
+if [ "${1:-}" = long ]; then
+  # H = 10 at twice the env steps (seed 1; 886 s beside other runs): does it learn later,
+  # or not at all? (h10long/)
+  train h10long-s1 1 10 "${h10[@]}" --set total_env_steps=16000000
+  exit
+fi
 train h0-s1 1 0 & train h5-s1 1 5 & wait
 train h10-s1 1 10 "${h10[@]}" & train h0-s2 2 0 & wait
 train h5-s2 2 5 & train h10-s2 2 10 "${h10[@]}" & wait

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The history ablation at row 62 of the accuracy study (configs/default.toml since
+# 2026-12-25, latest): 8 M env steps per run, three runs at a time with ppo.threads=1 on the 2-core
+# Zen 5 VM (bf16). H = 1 is the default itself: the study's row 62 runs at training seeds 1
+# and 2 (docs/results/study/screening/s-bpN-s1, -s2).
+#
+# H = 0 takes the committed rows cut to its history, H = 5 reads them whole (the learner does
+# both). H = 10 reads the three files replayed at history 10 (../default/demos/ and
+# ../row38/demos/), which cut back to H = 5 are the default's rows to the bit
+# (../row38/check_cut.py).
+# The recipe is read from docs/results/study/screening/s-bpN-s1/config.toml
+# (the configuration that run wrote), not from configs/default.toml, so that it stays row 62's
+# when the default moves on; only the run name, seed, update threads, history and the options
+# below are set on top.
+set -euo pipefail
+cd "$(dirname "$0")/../../../../.."
+bin=${BIN:-target/release}
+mkdir -p runs/ablation62
+train() { # name seed history [--set ...]
+  local name=$1 seed=$2 h=$3
+  shift 3
+  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-bpN-s1/config.toml --runs-dir runs/ablation62 \
+    --set run_name="$name" \
+    --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
+    > "runs/ablation62/$name.log" 2>&1
+}
+a=docs/results/eval/ablation-final
+h10=(--set ppo.demonstrations.file=$a/default/demos/recipe-s1-seed7200001-h10.safetensors.gz
+  --set "ppo.demonstrations.more_files=[\"$a/default/demos/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"$a/row38/demos/track-s1-seed7600001-h10.safetensors.gz\"]")
+train h0-s1 1 0 & train h5-s1 1 5 & train h10-s1 1 10 "${h10[@]}" & wait
+train h0-s2 2 0 & train h5-s2 2 5 & train h10-s2 2 10 "${h10[@]}" & wait
