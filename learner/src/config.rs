@@ -598,7 +598,7 @@ mod tests {
                 tr.backplay_seconds
             ),
             (
-                Some("docs/results/study/demos/merged4.backplay.json.gz"),
+                Some("docs/results/study/demos/merged7.backplay.json.gz"),
                 Some(0.8),
                 Some(2.0)
             )

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The history ablation at row 61 of the accuracy study (configs/default.toml since
-# 2026-12-25, later): 8 M env steps per run, two runs at a time with ppo.threads=1 on the 2-core
-# Zen 5 VM (bf16). H = 1 is the default itself: the study's row 61 runs at training seeds 1
+# The history ablation at row 61 of the accuracy study (configs/default.toml on 2026-12-25
+# until row 62): 8 M env steps per run, two runs at a time with ppo.threads=1 on the 2-core
+# Zen 5 VM (bf16). H = 1 is row 61 itself: the study's row 61 runs at training seeds 1
 # and 2 (docs/results/study/screening/s-bpM-s1, -s2).
 #
 # H = 0 takes the committed rows cut to its history, H = 5 reads them whole (the learner does
