@@ -7,21 +7,7 @@
 # Usage: evaluate.sh SEED...   (training seeds whose four runs are finished; default: 1 2)
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
-bin=${BIN:-target/release}
-here=docs/results/eval/ablation-final/row41
-runs=${RUNS:-runs/ablation41}
-seeds=("$@")
-[ ${#seeds[@]} -gt 0 ] || seeds=(1 2)
-for s in "${seeds[@]}"; do
-  "$bin/roverfly-eval" ablation "$runs/c-h0-s$s" "$runs/c-h1-s$s" \
-    "docs/results/study/screening/s-smooth39-s$s" "$runs/c-h10-s$s" \
-    --episodes 32 --threads "${THREADS:-1}" --quiet --out "$here/seed$s"
-  for h in 0 1 10; do
-    "$bin/roverfly-eval" run "$runs/c-h$h-s$s" --suites tracking --episodes 1000 \
-      --tracking-seconds 4 --seed 7300001 --threads "${THREADS:-1}" --quiet \
-      --out "$here/heldout/c-h$h-s$s"
-  done
-done
-# What is committed: the reports and summaries, and every episode gzipped.
-find "$here/seed"* "$here/heldout" -name episodes.csv -exec gzip -f {} + 2>/dev/null || true
-find "$here/seed"* "$here/heldout" \( -name results.json -o -name '*.png' \) -delete 2>/dev/null || true
+ABL_CONFIG=docs/results/study/screening/s-smooth39-s1/config.toml
+ABL_RUNS=runs/ablation41
+. docs/results/eval/ablation-final/lib.sh
+evaluate docs/results/eval/ablation-final/row41 "c-" 5 docs/results/study/screening/s-smooth39-s%s "$@"

@@ -7,21 +7,7 @@
 # Usage: evaluate.sh SEED...   (training seeds whose four runs are finished; default: 1 2)
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
-bin=${BIN:-target/release}
-here=docs/results/eval/ablation-final/row59
-runs=${RUNS:-runs/ablation59}
-seeds=("$@")
-[ ${#seeds[@]} -gt 0 ] || seeds=(1 2)
-for s in "${seeds[@]}"; do
-  "$bin/roverfly-eval" ablation "$runs/h0-s$s" "docs/results/study/screening/s-hc-s$s" \
-    "$runs/h5-s$s" "$runs/h10-s$s" \
-    --episodes 32 --threads "${THREADS:-1}" --quiet --out "$here/seed$s"
-  for h in 0 5 10; do
-    "$bin/roverfly-eval" run "$runs/h$h-s$s" --suites tracking --episodes 1000 \
-      --tracking-seconds 4 --seed 7300001 --threads "${THREADS:-1}" --quiet \
-      --out "$here/heldout/h$h-s$s"
-  done
-done
-# What is committed: the reports and summaries, and every episode gzipped.
-find "$here/seed"* "$here/heldout" -name episodes.csv -exec gzip -f {} + 2>/dev/null || true
-find "$here/seed"* "$here/heldout" \( -name results.json -o -name '*.png' \) -delete 2>/dev/null || true
+ABL_CONFIG=docs/results/study/screening/s-hc-s1/config.toml
+ABL_RUNS=runs/ablation59
+. docs/results/eval/ablation-final/lib.sh
+evaluate docs/results/eval/ablation-final/row59 "" 1 docs/results/study/screening/s-hc-s%s "$@"

@@ -14,19 +14,9 @@
 # history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
-bin=${BIN:-target/release}
-mkdir -p runs/ablation59
-train() { # name seed history [--set ...]
-  local name=$1 seed=$2 h=$3
-  shift 3
-  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-hc-s1/config.toml --runs-dir runs/ablation59 \
-    --set run_name="$name" \
-    --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
-    > "runs/ablation59/$name.log" 2>&1
-}
-a=docs/results/eval/ablation-final
-h10=(--set ppo.demonstrations.file=$a/default/demos/recipe-s1-seed7200001-h10.safetensors.gz
-  --set "ppo.demonstrations.more_files=[\"$a/default/demos/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"$a/row38/demos/track-s1-seed7600001-h10.safetensors.gz\"]")
+ABL_CONFIG=docs/results/study/screening/s-hc-s1/config.toml
+ABL_RUNS=runs/ablation59
+. docs/results/eval/ablation-final/lib.sh   # train, h10
 train h0-s1 1 0 & train h5-s1 1 5 & wait
 train h10-s1 1 10 "${h10[@]}" & train h0-s2 2 0 & wait
 train h5-s2 2 5 & train h10-s2 2 10 "${h10[@]}" & wait

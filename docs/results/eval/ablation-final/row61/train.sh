@@ -14,19 +14,9 @@
 # history and the options below are set on top.
 set -euo pipefail
 cd "$(dirname "$0")/../../../../.."
-bin=${BIN:-target/release}
-mkdir -p runs/ablation61
-train() { # name seed history [--set ...]
-  local name=$1 seed=$2 h=$3
-  shift 3
-  "$bin/roverfly-learner" --local --config docs/results/study/screening/s-bpM-s1/config.toml --runs-dir runs/ablation61 \
-    --set run_name="$name" \
-    --set seed="$seed" --set ppo.threads=1 --set env.observation.history="$h" "$@" --quiet \
-    > "runs/ablation61/$name.log" 2>&1
-}
-a=docs/results/eval/ablation-final
-h10=(--set ppo.demonstrations.file=$a/default/demos/recipe-s1-seed7200001-h10.safetensors.gz
-  --set "ppo.demonstrations.more_files=[\"$a/default/demos/bcbig05-s1-seed7400001-h10.safetensors.gz\",\"$a/row38/demos/track-s1-seed7600001-h10.safetensors.gz\"]")
+ABL_CONFIG=docs/results/study/screening/s-bpM-s1/config.toml
+ABL_RUNS=runs/ablation61
+. docs/results/eval/ablation-final/lib.sh   # train, h10
 if [ "${1:-}" = long ]; then
   # H = 10 at twice the env steps (seed 1; 886 s beside other runs): does it learn later,
   # or not at all? (h10long/)
