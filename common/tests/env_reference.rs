@@ -200,3 +200,54 @@ fn held_out_sets_are_named_by_their_seed() {
         }
     }
 }
+
+/// The reference code's derivatives (`task.omit_window_curvature`): per axis, with
+/// P = A(1 − cos θ), θ = ωt + φ and the cubic window w, the acceleration is w P̈ + 2 ẇ Ṗ, the
+/// jerk w P⃛ + 3 ẇ P̈ and the snap w P⁗ + 4 ẇ P⃛ (the code's closed forms); position and
+/// velocity are the exact ones, and in the middle of the motion (ẇ = ẅ = 0) all of it is exact.
+#[test]
+fn window_curvature_quirk_is_the_reference_codes_closed_form() {
+    let task = TaskConfig {
+        omit_window_curvature: true,
+        ..TaskConfig::default()
+    };
+    for seed in 0..20 {
+        let exact = sample(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let quirk = Trajectory::sample(&task, 30.0, &mut rng);
+        assert!(quirk.omit_window_curvature && !exact.omit_window_curvature);
+        for t in TIMES {
+            let (e, q) = (exact.payload(t), quirk.payload(t));
+            assert_eq!(e.pos, q.pos, "position at {t}");
+            assert_eq!(e.vel, q.vel, "velocity at {t}");
+            let [w, wd, ..] = exact.window(t);
+            let axis = |i: usize| {
+                let (a, om) = (quirk.amplitude[i], quirk.angular_frequency[i]);
+                let (s, c) = (om * t + quirk.phase[i]).sin_cos();
+                [
+                    w * a * om * om * c + 2.0 * wd * a * om * s,
+                    -w * a * om.powi(3) * s + 3.0 * wd * a * om * om * c,
+                    -w * a * om.powi(4) * c - 4.0 * wd * a * om.powi(3) * s,
+                ]
+            };
+            let want: [Vector3<f64>; 3] =
+                std::array::from_fn(|k| Vector3::from_fn(|i, _| axis(i)[k]));
+            assert_close(q.acc, want[0], 1e-12, "acceleration", t);
+            assert_close(q.jerk, want[1], 1e-12, "jerk", t);
+            assert_close(q.snap, want[2], 1e-12, "snap", t);
+            let in_ramp = (5.0..8.0).contains(&t) || (22.0..25.0).contains(&t);
+            if !in_ramp {
+                assert_close(q.acc, e.acc, 1e-12, "acceleration off the ramps", t);
+                assert_close(q.snap, e.snap, 1e-12, "snap off the ramps", t);
+            } else if w > 0.0 && w < 1.0 && e.acc != q.acc {
+                // In a ramp the omitted ẅ P term is what differs.
+                let wdd = exact.window(t)[2];
+                let p = Vector3::from_fn(|i, _| {
+                    quirk.amplitude[i]
+                        * (1.0 - (quirk.angular_frequency[i] * t + quirk.phase[i]).cos())
+                });
+                assert_close(e.acc - q.acc, p * wdd, 1e-12, "the omitted term", t);
+            }
+        }
+    }
+}

@@ -252,6 +252,12 @@ pub struct TaskConfig {
     /// zero, so the quadrotor reference equals the payload reference there. Only the
     /// reference profile sets this (its policy saw it in training).
     pub hover_zero_derivatives: bool,
+    /// Reference quirk: the reference's acceleration, jerk and snap omit every term with the
+    /// window's second or third derivative (ẅ, w⃛), as the reference code computes them
+    /// (`a = w P̈ + 2 ẇ Ṗ`, `j = w P⃛ + 3 ẇ P̈`, `s = w P⁗ + 4 ẇ P⃛`). Position and velocity stay
+    /// exact. It acts only in the ramps, through the cable direction and the quadrotor
+    /// reference built from them. Off everywhere unless set.
+    pub omit_window_curvature: bool,
 }
 
 impl Default for TaskConfig {
@@ -279,6 +285,7 @@ impl Default for TaskConfig {
                 Range::new(3.0, 6.0),
             ],
             hover_zero_derivatives: false,
+            omit_window_curvature: false,
         }
     }
 }

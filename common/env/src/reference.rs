@@ -36,6 +36,10 @@ pub struct Trajectory {
     pub ramp: f64,
     /// The reference quirk: zero derivatives and cable direction in the hover segments.
     pub hover_zero_derivatives: bool,
+    /// The reference quirk: acceleration, jerk and snap without the window's ẅ and w⃛ terms
+    /// ([`TaskConfig::omit_window_curvature`]). Absent (false) in files written before it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub omit_window_curvature: bool,
 }
 
 /// The payload reference and its time derivatives at one instant (world frame).
@@ -109,6 +113,7 @@ impl Trajectory {
             t_end: horizon,
             ramp: 1.0,
             hover_zero_derivatives: false,
+            omit_window_curvature: false,
         }
     }
 
@@ -182,6 +187,7 @@ impl Trajectory {
             t_end: horizon - task.hover_end,
             ramp: task.ramp,
             hover_zero_derivatives: task.hover_zero_derivatives,
+            omit_window_curvature: task.omit_window_curvature,
         }
     }
 
@@ -206,7 +212,8 @@ impl Trajectory {
         t <= self.t_start || t >= self.t_end
     }
 
-    /// The payload reference at time `t` (exact derivatives; see the module docs).
+    /// The payload reference at time `t` (exact derivatives, see the module docs, unless
+    /// [`Self::omit_window_curvature`]).
     #[inline]
     pub fn payload(&self, t: f64) -> PayloadReference {
         let w = self.window(t);
@@ -220,6 +227,12 @@ impl Trajectory {
         if w == [0.0; 5] {
             return r;
         }
+        // The window's curvature terms, or none under the reference quirk.
+        let (w2, w3, w4) = if self.omit_window_curvature {
+            (0.0, 0.0, 0.0)
+        } else {
+            (w[2], w[3], w[4])
+        };
         for i in 0..3 {
             let a = self.amplitude[i];
             let om = self.angular_frequency[i];
@@ -234,10 +247,9 @@ impl Trajectory {
             ];
             r.pos[i] += w[0] * p[0];
             r.vel[i] = w[1] * p[0] + w[0] * p[1];
-            r.acc[i] = w[2] * p[0] + 2.0 * w[1] * p[1] + w[0] * p[2];
-            r.jerk[i] = w[3] * p[0] + 3.0 * (w[2] * p[1] + w[1] * p[2]) + w[0] * p[3];
-            r.snap[i] =
-                w[4] * p[0] + 4.0 * (w[3] * p[1] + w[1] * p[3]) + 6.0 * w[2] * p[2] + w[0] * p[4];
+            r.acc[i] = w2 * p[0] + 2.0 * w[1] * p[1] + w[0] * p[2];
+            r.jerk[i] = w3 * p[0] + 3.0 * (w2 * p[1] + w[1] * p[2]) + w[0] * p[3];
+            r.snap[i] = w4 * p[0] + 4.0 * (w3 * p[1] + w[1] * p[3]) + 6.0 * w2 * p[2] + w[0] * p[4];
         }
         r
     }

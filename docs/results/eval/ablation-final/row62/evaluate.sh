@@ -10,4 +10,23 @@ cd "$(dirname "$0")/../../../../.."
 ABL_CONFIG=docs/results/study/screening/s-bpN-s1/config.toml
 ABL_RUNS=runs/ablation62
 . docs/results/eval/ablation-final/lib.sh
+if [ "${1:-}" = long ]; then
+  # H = 10 at 8, 16 and 24 M env steps (train.sh, then train.sh long and longer; the 16 M
+  # checkpoints kept as h10long16-s*) beside H = 1 at 16 M (row 64), per training seed, and the
+  # 24 M policies on the held-out starts. RUNS overrides where the runs are read from.
+  runs=${RUNS:-$ABL_RUNS}
+  here=docs/results/eval/ablation-final/row62
+  for s in 1 2; do
+    "$bin/roverfly-eval" ablation "$runs/h10-s$s" "$runs/h10long16-s$s" "$runs/h10long-s$s" \
+      docs/results/study/screening/s-bpN16-s$s --episodes 32 --threads "${THREADS:-1}" --quiet \
+      --out "$here/h10long/seed$s"
+    "$bin/roverfly-eval" run "$runs/h10long-s$s" --suites tracking --episodes 1000 \
+      --tracking-seconds 4 --seed 7300001 --threads "${THREADS:-1}" --quiet \
+      --out "$here/heldout/h10long-s$s"
+  done
+  find "$here/h10long" "$here/heldout" -name episodes.csv -exec gzip -f {} + 2>/dev/null || true
+  find "$here/h10long" "$here/heldout" \( -name results.json -o -name '*.png' \) -delete \
+    2>/dev/null || true
+  exit
+fi
 evaluate docs/results/eval/ablation-final/row62 "" 1 docs/results/study/screening/s-bpN-s%s "$@"
