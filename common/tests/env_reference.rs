@@ -220,7 +220,7 @@ fn window_curvature_quirk_is_the_reference_codes_closed_form() {
             let (e, q) = (exact.payload(t), quirk.payload(t));
             assert_eq!(e.pos, q.pos, "position at {t}");
             assert_eq!(e.vel, q.vel, "velocity at {t}");
-            let [w, wd, ..] = exact.window(t);
+            let [w, wd, wdd, ..] = exact.window(t);
             let axis = |i: usize| {
                 let (a, om) = (quirk.amplitude[i], quirk.angular_frequency[i]);
                 let (s, c) = (om * t + quirk.phase[i]).sin_cos();
@@ -235,18 +235,14 @@ fn window_curvature_quirk_is_the_reference_codes_closed_form() {
             assert_close(q.acc, want[0], 1e-12, "acceleration", t);
             assert_close(q.jerk, want[1], 1e-12, "jerk", t);
             assert_close(q.snap, want[2], 1e-12, "snap", t);
-            let in_ramp = (5.0..8.0).contains(&t) || (22.0..25.0).contains(&t);
-            if !in_ramp {
-                assert_close(q.acc, e.acc, 1e-12, "acceleration off the ramps", t);
-                assert_close(q.snap, e.snap, 1e-12, "snap off the ramps", t);
-            } else if w > 0.0 && w < 1.0 && e.acc != q.acc {
-                // In a ramp the omitted ẅ P term is what differs.
-                let wdd = exact.window(t)[2];
-                let p = Vector3::from_fn(|i, _| {
-                    quirk.amplitude[i]
-                        * (1.0 - (quirk.angular_frequency[i] * t + quirk.phase[i]).cos())
-                });
-                assert_close(e.acc - q.acc, p * wdd, 1e-12, "the omitted term", t);
+            // The omitted term is ẅ P in the acceleration: zero where the window is flat (the
+            // hover segments and the middle of the motion), where the quirk is exact.
+            let p = Vector3::from_fn(|i, _| {
+                quirk.amplitude[i] * (1.0 - (quirk.angular_frequency[i] * t + quirk.phase[i]).cos())
+            });
+            assert_close(e.acc - q.acc, p * wdd, 1e-12, "the omitted term", t);
+            if wd == 0.0 && wdd == 0.0 {
+                assert_close(q.snap, e.snap, 1e-12, "snap where the window is flat", t);
             }
         }
     }

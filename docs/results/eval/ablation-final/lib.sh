@@ -54,7 +54,11 @@ evaluate() {
         --out "$here/heldout/${prefix}h$h-s$s"
     done
   done
-  find "$here/seed"* "$here/heldout" -name episodes.csv -exec gzip -f {} + 2>/dev/null || true
-  find "$here/seed"* "$here/heldout" \( -name results.json -o -name '*.png' \) -delete \
-    2>/dev/null || true
+  tidy "$here/seed"* "$here/heldout"
+}
+
+# tidy DIR...: what is kept of an evaluation, reports and summaries with every episode gzipped.
+tidy() {
+  find "$@" -name episodes.csv -exec gzip -f {} + 2>/dev/null || true
+  find "$@" \( -name results.json -o -name '*.png' \) -delete 2>/dev/null || true
 }

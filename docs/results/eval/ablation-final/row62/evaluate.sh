@@ -24,9 +24,7 @@ if [ "${1:-}" = long ]; then
       --tracking-seconds 4 --seed 7300001 --threads "${THREADS:-1}" --quiet \
       --out "$here/heldout/h10long-s$s"
   done
-  find "$here/h10long" "$here/heldout" -name episodes.csv -exec gzip -f {} + 2>/dev/null || true
-  find "$here/h10long" "$here/heldout" \( -name results.json -o -name '*.png' \) -delete \
-    2>/dev/null || true
+  tidy "$here/h10long" "$here/heldout"
   exit
 fi
 evaluate docs/results/eval/ablation-final/row62 "" 1 docs/results/study/screening/s-bpN-s%s "$@"
