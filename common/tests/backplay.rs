@@ -144,6 +144,47 @@ fn backplay_draws_are_the_seeds_and_a_fraction_of_the_resets_backplays() {
 }
 
 #[test]
+fn backplay_waits_for_the_policy_version_it_is_set_to_start_at() {
+    let rec = recorded_env();
+    let (f, _) = flight(&rec, 3, 60);
+    let b = Arc::new(Backplay::new(&rec, vec![f]).expect("flights"));
+    let mut cfg = training_env(rec.clone(), "in memory", 1.0);
+    cfg.training.backplay_after_updates = Some(50);
+    cfg.validate().expect("valid");
+    let mut env = Env::with_backplay(Arc::new(cfg), 4, 1, Some(Arc::clone(&b))).expect("env");
+    let mut plain = Env::new(Arc::new(rec), 4, 1).expect("env");
+    let mut obs = vec![0.0; env.obs_dim()];
+    let mut plain_obs = obs.clone();
+    // Before update 50 every reset is the configured start, the same draws as without backplay.
+    for version in [0, 1, 49] {
+        env.set_policy_version(version);
+        env.reset(&mut obs).expect("reset");
+        plain.reset(&mut plain_obs).expect("reset");
+        assert_eq!(env.backplayed(), None, "version {version}");
+        assert_eq!(
+            obs, plain_obs,
+            "version {version}: the configured start, to the bit"
+        );
+    }
+    // From update 50 on, the fraction (here every reset) starts along the flight.
+    for version in [50, 51, 10_000] {
+        env.set_policy_version(version);
+        env.reset(&mut obs).expect("reset");
+        assert!(env.backplayed().is_some(), "version {version}");
+    }
+    // A batch on a file: its first episodes are configured starts, and it passes the version
+    // to each of its environments.
+    let path = scratch("after").join("flights.json.gz");
+    b.write(&path).expect("write");
+    let mut c = training_env(recorded_env(), &path.display().to_string(), 1.0);
+    c.training.backplay_after_updates = Some(3);
+    let mut v = VecEnv::new(Arc::new(c), 1, 4, 1).expect("envs");
+    assert!(v.envs().iter().all(|e| e.backplayed().is_none()));
+    v.set_policy_version(3);
+    assert!(v.envs().iter().all(|e| e.policy_version() == 3));
+}
+
+#[test]
 fn a_vec_env_reads_the_file_once_checks_its_digest_and_refuses_what_does_not_fit() {
     let rec = recorded_env();
     let (f, _) = flight(&rec, 3, 50);
@@ -330,6 +371,16 @@ fn backplay_settings_are_refused_by_name_when_they_do_not_go_together() {
     c.training.backplay_seconds = None;
     c.training.backplay_until = Some(0.5);
     assert_eq!(field(c.validate()), "training.backplay_until");
+    c.training.backplay_until = None;
+    c.training.backplay_after_updates = Some(1000);
+    assert_eq!(field(c.validate()), "training.backplay_after_updates");
+    let mut late = EnvConfig::paper();
+    late.training.backplay_file = Some("f".to_owned());
+    late.training.backplay_fraction = Some(0.5);
+    late.training.backplay_after_updates = Some(1000);
+    late.validate().expect("with a file");
+    late.training.backplay_after_updates = Some(2_000_000_000);
+    assert_eq!(field(late.validate()), "training.backplay_after_updates");
     for bad in [0.0, -0.1, 1.5, f64::NAN] {
         assert_eq!(
             field(set(Some("f"), Some(bad), None)),

@@ -525,7 +525,11 @@ mod tests {
         assert_eq!(empty.env.training.backplay_file, None);
         let tr = &mut file.env.training;
         assert!(tr.backplay_file.take().is_some(), "the default backplays");
-        (tr.backplay_fraction, tr.backplay_seconds) = (None, None);
+        (
+            tr.backplay_fraction,
+            tr.backplay_seconds,
+            tr.backplay_after_updates,
+        ) = (None, None, None);
         assert_eq!(empty.policy, PolicyConfig::default());
         assert_eq!(
             file.policy,
@@ -595,12 +599,14 @@ mod tests {
             (
                 tr.backplay_file.as_deref(),
                 tr.backplay_fraction,
-                tr.backplay_seconds
+                tr.backplay_seconds,
+                tr.backplay_after_updates
             ),
             (
                 Some("docs/results/study/demos/merged7.backplay.json.gz"),
                 Some(0.8),
-                Some(2.0)
+                Some(2.0),
+                Some(1000)
             )
         );
         d.env.training = Default::default();

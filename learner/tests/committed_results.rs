@@ -89,7 +89,7 @@ fn the_study_recipes_still_train() {
 }
 
 /// The default configuration (`configs/default.toml`, the README's first command) trains what
-/// the study trained for row 62 at three seeds (`screening/s-bpN-s{1,2,3}`): the configuration
+/// the study trained for row 67 at three seeds (`screening/s-bpL-s{1,2,3}`): the configuration
 /// its seed-1 run wrote, which names the three committed demonstration files, read under its
 /// layout to the 235 776 rows those runs imitated, and the committed backplay file of 1 548
 /// flights those runs started from.
@@ -98,7 +98,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let preset = TrainConfig::from_toml_str(roverfly_learner::config::DEFAULT_CONFIG, &[])
         .unwrap_or_else(|e| panic!("configs/default.toml: {e}"));
-    let used = results().join("study/screening/s-bpN-s1/config.toml");
+    let used = results().join("study/screening/s-bpL-s1/config.toml");
     let mut study = TrainConfig::from_file(&used, &["run_name=default".to_owned()])
         .unwrap_or_else(|e| panic!("{}: {e}", used.display()));
     // The study's runs ran with one update thread: threads change the order gradients are
@@ -106,15 +106,15 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
     study.ppo.threads = preset.ppo.threads;
     assert_eq!(
         preset, study,
-        "configs/default.toml is not row 62's configuration"
+        "configs/default.toml is not row 67's configuration"
     );
     for n in [2, 3] {
-        let p = results().join(format!("study/screening/s-bpN-s{n}/config.toml"));
+        let p = results().join(format!("study/screening/s-bpL-s{n}/config.toml"));
         let mut other = TrainConfig::from_file(&p, &["run_name=default".to_owned()])
             .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         other.ppo.threads = preset.ppo.threads;
         other.seed = preset.seed;
-        assert_eq!(preset, other, "row 62's seed {n} trained another recipe");
+        assert_eq!(preset, other, "row 67's seed {n} trained another recipe");
     }
     let mut env = preset.env.clone();
     let file = env
@@ -133,7 +133,7 @@ fn the_default_is_the_studys_best_run_from_committed_rows() {
             315_184,
             "6ea647a4d8a86e00c6a07928afc0e732e2b0a586d4950594c34581342102671d"
         ),
-        "the flights row 62's runs started from"
+        "the flights row 67's runs started from"
     );
     let dc = preset
         .ppo

@@ -193,12 +193,24 @@ pub struct TrainingConfig {
     /// The hand-over step is drawn uniform over the first this fraction of a flight's
     /// recorded steps, in (0, 1] (unset: 1, the whole flight): where the rescue is decided.
     pub backplay_until: Option<f64>,
+    /// Backplay begins only once the policy flying is from this learner update on (its
+    /// version; unset or 0: from the first): until then every training episode starts as
+    /// configured, so the policy first meets the whole task (with backplay from the first
+    /// update a 10-step history never saw enough of the tracking to learn it). One update trains
+    /// on one batch, `rollout.num_envs × steps_per_env × actors` env steps (4 096 at the
+    /// default: 1 000 updates are 4.1 M env steps). The rollout worker tells its environments
+    /// the version of the policy it flies ([`crate::VecEnv::set_policy_version`]).
+    pub backplay_after_updates: Option<u64>,
     /// The SHA-256 (hex) of the backplay file's uncompressed document, as `recover`,
     /// `merge-backplay` and the learner's log print it (not `sha256sum` of the `.gz`, whose
     /// bytes depend on the compressor), checked wherever it is read (every actor host);
     /// unset: any file that fits the environment.
     pub backplay_sha256: Option<String>,
 }
+
+/// [`TrainingConfig::backplay_after_updates`] is at most this (a run of a billion updates is
+/// four trillion env steps at the default batch).
+pub const MAX_BACKPLAY_AFTER_UPDATES: u64 = 1_000_000_000;
 
 /// [`TrainingConfig::failed_start_retries`] as an environment flies it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -1191,6 +1203,15 @@ impl EnvConfig {
                     "training.backplay_until",
                     v,
                     "a fraction in (0, 1], with training.backplay_file",
+                ));
+            }
+        }
+        if let Some(v) = tr.backplay_after_updates {
+            if v > MAX_BACKPLAY_AFTER_UPDATES || tr.backplay_file.is_none() {
+                return Err(ConfigError::invalid(
+                    "training.backplay_after_updates",
+                    v,
+                    "0..=1e9 learner updates, with training.backplay_file",
                 ));
             }
         }

@@ -52,8 +52,8 @@ pub use backplay::{
 pub use config::{
     ActionConfig, ActionKind, ClippedGaussian, DelayModel, EnvConfig, InitialStateConfig,
     InnerLoopState, NoiseConfig, ObservationConfig, Profile, QuadPoint, RandomizationConfig, Range,
-    StartRetry, TaskConfig, TaskKind, TrainingConfig, TvecConfig, MAX_HISTORY, MAX_PREVIEW,
-    REFERENCE_CABLE_NATURAL_FREQUENCY,
+    StartRetry, TaskConfig, TaskKind, TrainingConfig, TvecConfig, MAX_BACKPLAY_AFTER_UPDATES,
+    MAX_HISTORY, MAX_PREVIEW, REFERENCE_CABLE_NATURAL_FREQUENCY,
 };
 pub use disturbance::DisturbanceConfig;
 pub use error::{ConfigError, EnvError, ParamsError, SimError};
@@ -257,6 +257,9 @@ pub struct Env {
     /// The step this episode is truncated at: `episode_steps`, or earlier for a backplay
     /// episode ([`TrainingConfig::backplay_seconds`]).
     end_step: u32,
+    /// The version of the policy flying ([`Env::set_policy_version`]), against
+    /// [`TrainingConfig::backplay_after_updates`].
+    policy_version: u64,
 }
 
 /// [`TrainingConfig::backplay_file`] as an environment draws from it.
@@ -269,6 +272,8 @@ struct BackplayDraw {
     until: f64,
     /// [`TrainingConfig::backplay_seconds`] in policy steps (`u32::MAX` when unset).
     steps_after: u32,
+    /// [`TrainingConfig::backplay_after_updates`] (0 when unset).
+    after_updates: u64,
 }
 
 impl Env {
@@ -314,6 +319,7 @@ impl Env {
                     .round()
                     .clamp(1.0, f64::from(u32::MAX)) as u32
             }),
+            after_updates: tr.backplay_after_updates.unwrap_or(0),
         });
         let retry = cfg.start_retry();
         let termination_penalty = cfg.training.termination_penalty.unwrap_or(0.0);
@@ -388,6 +394,7 @@ impl Env {
             backplay,
             replaying: false,
             backplayed: None,
+            policy_version: 0,
             end_step: 0,
         };
         env.begin_episode_state();
@@ -470,7 +477,11 @@ impl Env {
             let episode = self.episode.clone();
             return self.start(episode, obs);
         }
-        if let Some(draw) = self.backplay.clone() {
+        if let Some(draw) = self
+            .backplay
+            .clone()
+            .filter(|d| self.policy_version >= d.after_updates)
+        {
             if self.rng.random::<f64>() < draw.fraction {
                 self.check_obs(obs)?;
                 self.retried = 0;
@@ -536,6 +547,18 @@ impl Env {
         let after = self.backplay.as_ref().map_or(u32::MAX, |d| d.steps_after);
         self.end_step = self.end_step.min(k.saturating_add(after));
         Ok(true)
+    }
+
+    /// The version of the policy that flies the next episodes (the learner update it came
+    /// from): under [`TrainingConfig::backplay_after_updates`] backplay resets begin once it
+    /// reaches that update. 0 until set.
+    pub fn set_policy_version(&mut self, version: u64) {
+        self.policy_version = version;
+    }
+
+    /// The version last given to [`Env::set_policy_version`] (0 until then).
+    pub fn policy_version(&self) -> u64 {
+        self.policy_version
     }
 
     /// For an episode started from a backplay flight ([`TrainingConfig::backplay_file`]):

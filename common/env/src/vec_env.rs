@@ -153,6 +153,14 @@ impl VecEnv {
         &self.finished
     }
 
+    /// Tells every environment the version of the policy that flies it
+    /// ([`Env::set_policy_version`], for [`crate::TrainingConfig::backplay_after_updates`]).
+    pub fn set_policy_version(&mut self, version: u64) {
+        for e in &mut self.envs {
+            e.set_policy_version(version);
+        }
+    }
+
     /// Steps every environment with its row of `actions` (`[n, action_dim]`), resetting those
     /// whose episode ends. A batch of the wrong length or with a NaN or infinite entry is
     /// refused before any environment moves.

@@ -89,6 +89,7 @@ impl RolloutWorker {
             version: snapshot.version,
             message: e.to_string(),
         })?;
+        self.envs.set_policy_version(p.version());
         self.policy = Some(p);
         Ok(())
     }

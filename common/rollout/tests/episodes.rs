@@ -224,3 +224,26 @@ fn the_observed_action_is_the_mean_only_when_asked() {
         assert!(checked > n * (steps - 1) / 2, "checked {checked}");
     }
 }
+
+/// `env.training.backplay_after_updates` reads the version of the policy a worker flies: the
+/// worker hands each new policy's version to its environments.
+#[test]
+fn a_worker_tells_its_environments_the_version_it_flies() {
+    let cfg = env();
+    let envs = VecEnv::new(Arc::clone(&cfg), 3, 5, 1).expect("envs");
+    let mut worker = RolloutWorker::new(0, 0, envs, 9);
+    assert!(worker.envs().envs().iter().all(|e| e.policy_version() == 0));
+    for version in [4, 1_000, 2] {
+        let mut snap = snapshot(&cfg);
+        snap.version = version;
+        worker.set_policy(&snap).expect("policy");
+        assert!(
+            worker
+                .envs()
+                .envs()
+                .iter()
+                .all(|e| e.policy_version() == version),
+            "version {version}"
+        );
+    }
+}

@@ -290,9 +290,13 @@ fn build_learner(
         let b = roverfly_common::env::Backplay::for_env(&cfg.env)
             .map_err(|e| anyhow!("env.training.backplay_file: {e}{hint}"))?
             .with_context(|| format!("env.training.backplay_file {file}: not read"))?;
+        let from = match cfg.env.training.backplay_after_updates {
+            Some(u) if u > 0 => format!(" from update {u} on"),
+            _ => String::new(),
+        };
         info!(
-            "backplay: {} of the training episodes start along {} recorded flights ({} steps) \
-             from {file} (SHA-256 {})",
+            "backplay: {} of the training episodes{from} start along {} recorded flights ({} \
+             steps) from {file} (SHA-256 {})",
             cfg.env.training.backplay_fraction.unwrap_or(0.0),
             b.len(),
             b.steps(),
