@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use roverfly_common::env::{
     ActionKind, Backplay, BackplayError, BackplayFlight, DelayModel, Env, EnvConfig,
-    EpisodeOverrides, VecEnv,
+    EpisodeOverrides, VecEnv, MAX_BACKPLAY_AFTER_UPDATES,
 };
 use roverfly_common::sim::State;
 use roverfly_common::ConfigError;
@@ -379,7 +379,11 @@ fn backplay_settings_are_refused_by_name_when_they_do_not_go_together() {
     late.training.backplay_fraction = Some(0.5);
     late.training.backplay_after_updates = Some(1000);
     late.validate().expect("with a file");
-    late.training.backplay_after_updates = Some(2_000_000_000);
+    for edge in [0, MAX_BACKPLAY_AFTER_UPDATES] {
+        late.training.backplay_after_updates = Some(edge);
+        late.validate().expect("at the bounds");
+    }
+    late.training.backplay_after_updates = Some(MAX_BACKPLAY_AFTER_UPDATES + 1);
     assert_eq!(field(late.validate()), "training.backplay_after_updates");
     for bad in [0.0, -0.1, 1.5, f64::NAN] {
         assert_eq!(

@@ -196,7 +196,8 @@ pub struct TrainingConfig {
     /// Backplay begins only once the policy flying is from this learner update on (its
     /// version; unset or 0: from the first): until then every training episode starts as
     /// configured, so the policy first meets the whole task (with backplay from the first
-    /// update a 10-step history never saw enough of the tracking to learn it). One update trains
+    /// update a 10-step history learned to track late, after 16–24 M env steps, or not at
+    /// all). One update trains
     /// on one batch, `rollout.num_envs × steps_per_env × actors` env steps (4 096 at the
     /// default: 1 000 updates are 4.1 M env steps). The rollout worker tells its environments
     /// the version of the policy it flies ([`crate::VecEnv::set_policy_version`]).

@@ -468,7 +468,9 @@ impl Env {
     /// drawn, its start is flown with the recorded actions up to `k` (without impulse
     /// disturbances; the observations carry their usual noise), and `obs` is the observation
     /// at step `k`. A replay that ends the episode (it cannot, for a flight that completed
-    /// under the same physics) falls back to a fresh draw.
+    /// under the same physics) falls back to a fresh draw. Under
+    /// [`TrainingConfig::backplay_after_updates`] no reset backplays (nor draws for it) until
+    /// [`Env::set_policy_version`] has reached that update.
     pub fn reset(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
         if self.retry_pending {
             self.check_obs(obs)?;

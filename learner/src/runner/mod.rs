@@ -294,6 +294,16 @@ fn build_learner(
             Some(u) if u > 0 => format!(" from update {u} on"),
             _ => String::new(),
         };
+        if let Some(u) = cfg.env.training.backplay_after_updates {
+            let updates = cfg.total_env_steps / (cfg.batch_steps().max(1) as u64);
+            if u >= updates {
+                warn!(
+                    "env.training.backplay_after_updates = {u}: the run ends at update {updates} \
+                     ({} env steps), so no training episode will backplay",
+                    cfg.total_env_steps
+                );
+            }
+        }
         info!(
             "backplay: {} of the training episodes{from} start along {} recorded flights ({} \
              steps) from {file} (SHA-256 {})",

@@ -1,4 +1,4 @@
-# Shared by the history ablations' train.sh and evaluate.sh (rows 41, 59, 61, 62), sourced
+# Shared by the history ablations' train.sh and evaluate.sh (rows 41, 59, 61, 62, 67 and row67/screen), sourced
 # from the repository root. Each row sets, before sourcing:
 #   ABL_CONFIG  the configuration every run starts from (the committed config.toml of the
 #               row's own run, so the script trains that row after configs/default.toml moves on)

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The history ablation at row 62 of the accuracy study (configs/default.toml since
-# 2026-12-25, latest): 8 M env steps per run, three runs at a time with ppo.threads=1 on the 2-core
-# Zen 5 VM (bf16). H = 1 is the default itself: the study's row 62 runs at training seeds 1
-# and 2 (docs/results/study/screening/s-bpN-s1, -s2).
+# The history ablation at row 62 of the accuracy study (configs/default.toml on 2026-12-25
+# until row 67): 8 M env steps per run, three runs at a time with ppo.threads=1 on the 2-core
+# Zen 5 VM (bf16). H = 1 is row 62 itself: the study's row 62 runs at training seeds 1 and 2
+# (docs/results/study/screening/s-bpN-s1, -s2).
 #
 # H = 0 takes the committed rows cut to its history, H = 5 reads them whole (the learner does
 # both). H = 10 reads the three files replayed at history 10 (../default/demos/ and
