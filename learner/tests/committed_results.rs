@@ -46,6 +46,9 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
     configs(&results(), &mut found);
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let mut imitating = 0;
+    // Most runs share their files and environment with others (every checkpoint's config is
+    // its run's; the study's seeds differ only in the seed): each distinct pair is read once.
+    let mut read: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     for p in &found {
         let cfg = TrainConfig::from_file_for_evaluation(p).expect("reads");
         let Some(dc) = &cfg.ppo.demonstrations else {
@@ -60,15 +63,23 @@ fn every_committed_demonstration_file_reads_under_its_runs_layout() {
             );
         }
         let files: Vec<_> = dc.files().iter().map(|f| root.join(f)).collect();
-        // As the learner reads them: each file's rows, recorded with a longer history, cut
-        // to the run's as the file is read.
-        let (d, _) = roverfly_common::policy::Demonstrations::read_joined_for_env(
-            &files,
-            roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
-            &cfg.env,
-        )
-        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-        assert!(d.rows() > 0, "{}: no rows", p.display());
+        let key = format!("{files:?} {:?}", cfg.env);
+        let rows = match read.get(&key) {
+            Some(&rows) => rows,
+            None => {
+                // As the learner reads them: each file's rows, recorded with a longer
+                // history, cut to the run's as the file is read.
+                let (d, _) = roverfly_common::policy::Demonstrations::read_joined_for_env(
+                    &files,
+                    roverfly_common::policy::MAX_DEMONSTRATION_BYTES,
+                    &cfg.env,
+                )
+                .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                read.insert(key, d.rows());
+                d.rows()
+            }
+        };
+        assert!(rows > 0, "{}: no rows", p.display());
         imitating += 1;
     }
     // The study's behaviour-cloning rows (STUDY.md rows 28–29), run and last checkpoint each.
