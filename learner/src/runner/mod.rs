@@ -291,19 +291,25 @@ fn build_learner(
             .map_err(|e| anyhow!("env.training.backplay_file: {e}{hint}"))?
             .with_context(|| format!("env.training.backplay_file {file}: not read"))?;
         let from = match cfg.env.training.backplay_after_updates {
-            Some(u) if u > 0 => format!(" from update {u} on"),
+            Some(u) if u > 0 => {
+                // The run updates while its env steps are short of the total; its last batch
+                // is flown by the policy of the update before the last.
+                let updates = cfg
+                    .total_env_steps
+                    .div_ceil(cfg.batch_steps().max(1) as u64);
+                if u >= updates {
+                    warn!(
+                        "env.training.backplay_after_updates = {u}: the run's last batch is \
+                         flown by the policy of update {} ({} env steps in all), so no \
+                         training episode will backplay",
+                        updates.saturating_sub(1),
+                        cfg.total_env_steps
+                    );
+                }
+                format!(" from update {u} on")
+            }
             _ => String::new(),
         };
-        if let Some(u) = cfg.env.training.backplay_after_updates {
-            let updates = cfg.total_env_steps / (cfg.batch_steps().max(1) as u64);
-            if u >= updates {
-                warn!(
-                    "env.training.backplay_after_updates = {u}: the run ends at update {updates} \
-                     ({} env steps), so no training episode will backplay",
-                    cfg.total_env_steps
-                );
-            }
-        }
         info!(
             "backplay: {} of the training episodes{from} start along {} recorded flights ({} \
              steps) from {file} (SHA-256 {})",
