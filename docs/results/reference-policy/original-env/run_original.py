@@ -9,6 +9,9 @@ usage: run_original.py SEED EPISODES COND OUT.csv [POLICY.onnx]     COND: nopayl
 (POLICY: default the published payload_tvec_filter_11.onnx)
 nopayload: m_P = 0, L = 0 after the randomiser's own draws (as 4df8938 hard-coded them);
 payload: m_P = 0.2, L = 1 (the paper's condition).  Actions clipped to [-1, 1] as SB3's predict does.
+FRESH_QUEUE=1: the delay queue cleared at every reset (the original carries it from one episode
+into the next).  MAX_SECONDS=T: each episode stopped at T s of flight, recorded as "horizon"
+(for counting the losses of the start alone, 15 times faster than whole 30 s episodes).
 """
 import os, sys, time, io, contextlib
 import numpy as np
@@ -21,6 +24,8 @@ from envs.utils import env_randomizer as er
 
 seed, n, cond, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 policy = os.path.abspath(sys.argv[5]) if len(sys.argv) > 5 else os.path.join(root, "train", "payload_tvec_filter_11.onnx")
+fresh = os.environ.get("FRESH_QUEUE") == "1"
+max_seconds = float(os.environ.get("MAX_SECONDS", "inf"))
 mass, length = (0.0, 0.0) if cond == "nopayload" else (0.2, 1.0)
 
 orig = er.EnvRandomizer.randomize_env
@@ -48,6 +53,9 @@ with open(out, "w") as f:
         sink = io.StringIO()
         with contextlib.redirect_stdout(sink):
             obs, _ = env.reset()
+            if fresh:
+                for e in env.action_queue:
+                    e[0], e[1] = env.data.time, env.action_offset
             se, k, end = 0.0, 0, "truncated"
             while True:
                 a = sess.run(None, {iname: obs.astype(np.float32)[None]})[0][0]
@@ -59,6 +67,9 @@ with open(out, "w") as f:
                 i = min(ts, env.max_timesteps - 1)
                 ep_ = np.linalg.norm(xP - env.xPd[i]); ev = np.linalg.norm(vP - env.vPd[i])
                 se += ep_ ** 2
+                if not term and env.time_in_sec >= max_seconds - 1e-9:
+                    end = "horizon"
+                    break
                 if term:
                     msg = sink.getvalue()
                     end = ("truncated" if "Max time" in msg else "pos" if "Pos error" in msg
