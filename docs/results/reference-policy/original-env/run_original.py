@@ -12,6 +12,9 @@ payload: m_P = 0.2, L = 1 (the paper's condition).  Actions clipped to [-1, 1] a
 FRESH_QUEUE=1: the delay queue cleared at every reset (the original carries it from one episode
 into the next).  MAX_SECONDS=T: each episode stopped at T s of flight, recorded as "horizon"
 (for counting the losses of the start alone, 15 times faster than whole 30 s episodes).
+HOOK_GAP=1: one more column, hook_gap, the largest distance between the payload body and the
+quadrotor's origin (where the hook sits) after the first second (with COND nopayload: how far
+the weightless body on the zero-length rope strays from the hook).
 """
 import os, sys, time, io, contextlib
 import numpy as np
@@ -26,6 +29,7 @@ seed, n, cond, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4
 policy = os.path.abspath(sys.argv[5]) if len(sys.argv) > 5 else os.path.join(root, "train", "payload_tvec_filter_11.onnx")
 fresh = os.environ.get("FRESH_QUEUE") == "1"
 max_seconds = float(os.environ.get("MAX_SECONDS", "inf"))
+hook_gap = os.environ.get("HOOK_GAP") == "1"
 mass, length = (0.0, 0.0) if cond == "nopayload" else (0.2, 1.0)
 
 orig = er.EnvRandomizer.randomize_env
@@ -47,7 +51,7 @@ so = ort.SessionOptions(); so.intra_op_num_threads = 1; so.inter_op_num_threads 
 sess = ort.InferenceSession(policy, so)
 iname = sess.get_inputs()[0].name
 with open(out, "w") as f:
-    f.write("episode,steps,end,end_time,pos_err,vel_err,rmse\n")
+    f.write("episode,steps,end,end_time,pos_err,vel_err,rmse" + (",hook_gap" if hook_gap else "") + "\n")
     for ep in range(n):
         t0 = time.time()
         sink = io.StringIO()
@@ -56,7 +60,7 @@ with open(out, "w") as f:
             if fresh:
                 for e in env.action_queue:
                     e[0], e[1] = env.data.time, env.action_offset
-            se, k, end = 0.0, 0, "truncated"
+            se, k, end, gap = 0.0, 0, "truncated", 0.0
             while True:
                 a = sess.run(None, {iname: obs.astype(np.float32)[None]})[0][0]
                 a = np.clip(a, -1.0, 1.0)
@@ -67,6 +71,8 @@ with open(out, "w") as f:
                 i = min(ts, env.max_timesteps - 1)
                 ep_ = np.linalg.norm(xP - env.xPd[i]); ev = np.linalg.norm(vP - env.vPd[i])
                 se += ep_ ** 2
+                if env.time_in_sec > 1.0:
+                    gap = max(gap, np.linalg.norm(xP - env.data.qpos[0:3]))
                 if not term and env.time_in_sec >= max_seconds - 1e-9:
                     end = "horizon"
                     break
@@ -76,6 +82,7 @@ with open(out, "w") as f:
                            else "vel" if "Vel error" in msg else "att" if "Att error" in msg
                            else "crash" if "Crashed" in msg else "other")
                     break
-        f.write(f"{ep},{k},{end},{env.time_in_sec:.2f},{ep_:.4f},{ev:.4f},{np.sqrt(se / k):.5f}\n")
+        f.write(f"{ep},{k},{end},{env.time_in_sec:.2f},{ep_:.4f},{ev:.4f},{np.sqrt(se / k):.5f}"
+                + (f",{gap:.6f}" if hook_gap else "") + "\n")
         f.flush()
         print(ep, k, end, round(env.time_in_sec, 2), round(np.sqrt(se / k), 4), f"{time.time() - t0:.1f}s", flush=True)
