@@ -42,7 +42,8 @@ def original(pattern):
         with open(f, newline="") as fh:
             for r in csv.DictReader(fh):
                 n += 1
-                if r["end"] != "horizon":
+                # the files are made with MAX_SECONDS=2: "horizon" is a start flown to HORIZON
+                if r["end"] != "horizon" and float(r["end_time"]) < HORIZON + 1e-9:
                     lost.append((float(r["end_time"]), CAUSE.get(r["end"], r["end"])))
     return n, lost
 
@@ -86,6 +87,8 @@ def ks(a, b):
 
 
 def quartiles(xs):
+    if not xs:
+        return "—"
     xs = sorted(xs)
     q = lambda f: xs[min(len(xs) - 1, int(f * (len(xs) - 1) + 0.5))]
     return f"{q(0.25):.2f} / {q(0.5):.2f} / {q(0.75):.2f}"
@@ -98,7 +101,7 @@ def main():
     for name in ORIGINAL:
         no, lo = original(ORIGINAL[name])
         nh, lh = ours(HERE_RUNS[name])
-        if no == 0:
+        if no == 0 or nh == 0:
             continue
         for sim, n, lost in (("original (MuJoCo)", no, lo), ("here (reference profile)", nh, lh)):
             pos = sum(c == "pos" for _, c in lost)
