@@ -14,7 +14,8 @@ into the next).  MAX_SECONDS=T: each episode stopped at T s of flight, recorded 
 (for counting the losses of the start alone, 15 times faster than whole 30 s episodes).
 HOOK_GAP=1: one more column, hook_gap, the largest distance between the payload body and the
 quadrotor's origin (where the hook sits) after the first second (with COND nopayload: how far
-the weightless body on the zero-length rope strays from the hook).
+the weightless body on the zero-length rope strays from the hook); 0 for an episode that ends
+within its first second.
 """
 import os, sys, time, io, contextlib
 import numpy as np
@@ -71,7 +72,7 @@ with open(out, "w") as f:
                 i = min(ts, env.max_timesteps - 1)
                 ep_ = np.linalg.norm(xP - env.xPd[i]); ev = np.linalg.norm(vP - env.vPd[i])
                 se += ep_ ** 2
-                if env.time_in_sec > 1.0:
+                if hook_gap and env.time_in_sec > 1.0:
                     gap = max(gap, np.linalg.norm(xP - env.data.qpos[0:3]))
                 if not term and env.time_in_sec >= max_seconds - 1e-9:
                     end = "horizon"
